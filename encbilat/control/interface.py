@@ -1,0 +1,116 @@
+"""The controller interface shared by the plaintext and the encrypted implementation.
+
+A :class:`JointController` is one joint (yaw or pitch) on one side (leader or
+follower). Per control step k the side does, in this order::
+
+    msg = ctrl.outgoing(theta_k)          # θ_own,k and τ̂_e,own,k−1 for the peer
+    ... send msg, receive the peer's message for step k ...
+    ctrl.incoming(peer_msg)               # validate / pre-decrypt (off the critical path)
+    out = ctrl.step(theta_k, omega_k, f_hat_k)   # ψ_k = Φ ξ_k, state advances
+    arm current <- out.current            # i_{k+1} = ψ₅
+
+so the input vector is (DESIGN §2, with own/peer swapped for the follower)
+
+.. math::
+
+    \\xi_k = [e_k, \\dot e_k, q_k, z_k, i_k,\\;
+             \\theta_{peer,k}, \\theta_{own,k}, \\omega_k,
+             \\hat\\tau^e_{peer,k-1}, \\hat\\tau^e_{own,k-1}, \\hat f(\\theta_k, \\omega_k)]
+
+Switching plaintext ↔ encrypted is a configuration value; callers only see this
+interface. In encrypted mode the message fields are :class:`~encbilat.crypto.Ciphertext`
+objects under the *receiver's* public key; in plaintext mode they are floats.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol, runtime_checkable
+
+__all__ = [
+    "PSI_CURRENT",
+    "PSI_TAU_D",
+    "PSI_TAU_E",
+    "N_PSI",
+    "N_XI",
+    "XI_F",
+    "XI_OMEGA",
+    "XI_TAU_OWN",
+    "XI_TAU_PEER",
+    "XI_THETA_OWN",
+    "XI_THETA_PEER",
+    "JointController",
+    "JointOutput",
+    "PeerMessage",
+    "Role",
+]
+
+Role = Literal["leader", "follower"]
+
+N_XI = 11
+N_PSI = 7
+# ξ indices: x = [e, ė, q, z, i] occupy 0..4, then v.
+XI_THETA_PEER = 5
+XI_THETA_OWN = 6
+XI_OMEGA = 7
+XI_TAU_PEER = 8
+XI_TAU_OWN = 9
+XI_F = 10
+# ψ indices: x_{k+1} occupies 0..4 (ψ₅ = i_{k+1} is index 4), then u = [τ̂_d, τ̂_e,own].
+PSI_CURRENT = 4
+PSI_TAU_D = 5
+PSI_TAU_E = 6
+
+
+@dataclass(frozen=True, slots=True)
+class PeerMessage:
+    """What one side sends its peer for one joint at step k.
+
+    Attributes:
+        theta: θ_own,k — float (plaintext mode) or Ciphertext under the receiver's key.
+        tau_e: τ̂_e,own,k−1 — float or Ciphertext under the receiver's key.
+        epoch: key epoch of the receiver's key the ciphertexts are under (0 in plaintext).
+    """
+
+    theta: Any
+    tau_e: Any
+    epoch: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class JointOutput:
+    """Result of one controller step for one joint.
+
+    Attributes:
+        current: i_{k+1} = ψ₅ in A, *before* plant-side saturation.
+        tau_d: τ̂_d,k (DOB disturbance estimate) in Nm.
+        tau_e: τ̂_e,own,k (RFOB reaction-torque estimate) in Nm; sent to the peer at k+1.
+        delta: quantization error δ_k = i_k − ĩ_k against the shadow plaintext
+            controller fed the same ξ (A); ``nan`` when no shadow runs.
+        compute_s: wall time of the step (encrypt ξ, products, decrypt) in seconds.
+    """
+
+    current: float
+    tau_d: float
+    tau_e: float
+    delta: float
+    compute_s: float
+
+
+@runtime_checkable
+class JointController(Protocol):
+    """One joint of one side; see the module docstring for the call order."""
+
+    role: Role
+
+    def outgoing(self, theta_own: float) -> PeerMessage:
+        """The message for the peer at step k: θ_own,k and the latest τ̂_e,own."""
+        ...
+
+    def incoming(self, msg: PeerMessage) -> None:
+        """Accept the peer's message; the next :meth:`step` uses it."""
+        ...
+
+    def step(self, theta_own: float, omega: float, f_hat: float) -> JointOutput:
+        """Evaluate ψ_k = Φ ξ_k, keep x_{k+1}, return the joint's outputs."""
+        ...

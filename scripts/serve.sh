@@ -1,0 +1,5 @@
+#!/usr/bin/env bash
+# Quick start, command 1: set up .venv/ and run the lab server on simulated arms
+# (SQLite file ./encbilat.db). Extra arguments go to `encbilat serve`.
+source "$(dirname "${BASH_SOURCE[0]}")/_venv.sh"
+exec .venv/bin/encbilat serve "$@"
