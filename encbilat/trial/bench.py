@@ -1,0 +1,74 @@
+"""Trial benchmark: how much faster than real time the lock-step runner goes.
+
+``python bench/trial.py --json`` (or ``encbilat bench trial --json``) prints one JSON
+object ``{"results": [{"mode", "group", "period_ms", "realtime_factor", ...}, ...]}``
+for ``free-motion`` plain and encrypted (safe-128, ffdhe2048) at T = 20 ms and 1 ms.
+``realtime_factor`` is simulated seconds per wall second, with both sides and the
+plant simulation on one core. Compare numbers of one run only (shared machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+__all__ = ["CASES", "main", "run_case"]
+
+# (mode, group, period_ms, simulated seconds)
+CASES: list[tuple[str, str | None, float, float]] = [
+    ("plain", None, 20.0, 20.0),
+    ("plain", None, 1.0, 4.0),
+    ("encrypted", "safe-128", 20.0, 8.0),
+    ("encrypted", "safe-128", 1.0, 2.0),
+    ("encrypted", "ffdhe2048", 20.0, 8.0),
+    ("encrypted", "ffdhe2048", 1.0, 1.0),
+]
+
+
+def run_case(mode: str, group: str | None, period_ms: float, duration_s: float) -> dict:
+    """Run one free-motion trial and return its timing figures."""
+    from encbilat.trial import TrialConfig, run_trial
+
+    config = TrialConfig(scenario="free-motion", mode=mode, group=group or "ffdhe2048",
+                         period_s=period_ms / 1000.0, duration_s=duration_s, seed=0,
+                         shadow=False)
+    t0 = time.perf_counter()
+    result = run_trial(config)
+    wall = time.perf_counter() - t0
+    m = result.metrics
+    return {
+        "mode": mode,
+        "group": group,
+        "period_ms": period_ms,
+        "simulated_s": duration_s,
+        "wall_s": round(wall, 4),
+        "realtime_factor": round(duration_s / wall, 3),
+        "tracking_error_max_deg": m.get("tracking_error_max_deg"),
+        "compute_ms_mean": m.get("compute_ms_mean"),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the trial benchmark; prints JSON with ``--json``."""
+    p = argparse.ArgumentParser(prog="bench/trial.py", description=__doc__.splitlines()[0])
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="multiply every simulated duration (e.g. 0.25 for a quick look)")
+    args = p.parse_args(argv)
+    results = [run_case(mode, group, period, dur * args.scale)
+               for mode, group, period, dur in CASES]
+    out = {"benchmark": "trial", "results": results}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for r in results:
+            print(f"{r['mode']:9s} {r['group'] or '-':10s} T={r['period_ms']:5.1f} ms  "
+                  f"x{r['realtime_factor']:.2f} real time")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
