@@ -10,11 +10,11 @@ __all__ = [
     "CiphertextError",
     "ConfigError",
     "DecodeBoundError",
+    "DriverError",
     "EncbilatError",
     "KeyEpochError",
     "OverflowRiskError",
     "PacketError",
-    "DriverError",
     "SafetyFault",
 ]
 

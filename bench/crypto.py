@@ -1,0 +1,16 @@
+"""Benchmark of the encrypted controller step; thin wrapper of :mod:`encbilat.crypto.bench`.
+
+Usage: ``python bench/crypto.py --json [--groups safe-128,ffdhe2048,ffdhe3072]``
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from encbilat.crypto.bench import main
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

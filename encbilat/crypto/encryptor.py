@@ -1,0 +1,105 @@
+"""Fast encryption under one public key: window tables plus a randomizer pool.
+
+An :class:`Encryptor` serves one public key — the plant side's own key or a *peer's*
+(the leader encrypts θ and τ̂_e for the follower under the follower's key). Per
+encryption the online cost is one encoding and one modular multiplication,
+``(g^r, m·h^r)``, with ``(g^r, h^r)`` taken from a pool that :meth:`Encryptor.refill`
+fills between control periods using fixed-base tables for ``g`` and ``h``. An empty
+pool never fails: the pair is then computed on the spot (slower; counted in
+``pool_misses``).
+
+Thread safety: one Encryptor is used from one thread (encrypt and refill on the same
+thread); different Encryptors may run in parallel (the shared ``g`` table is
+immutable and built under a lock).
+
+Example:
+    >>> from encbilat.crypto.group import generate_group
+    >>> from encbilat.crypto.keys import KeyPair
+    >>> from encbilat.crypto import reference
+    >>> kp = KeyPair.generate(generate_group(128))
+    >>> enc = Encryptor(kp.public, 1e6)
+    >>> enc.refill(8)
+    8
+    >>> ct = enc.encrypt(1.5)
+    >>> enc.encoder.decode_real(reference.decrypt(kp, ct))
+    1.5
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+from gmpy2 import mpz
+
+from encbilat.crypto.ciphertext import Ciphertext
+from encbilat.crypto.encoding import Encoder
+from encbilat.crypto.fastexp import FixedBaseTable, table_for
+from encbilat.crypto.keys import PublicKey, _resolve_bits, random_exponent
+
+__all__ = ["Encryptor"]
+
+
+class Encryptor:
+    """Encrypt reals under ``public_key`` with scaling ``gamma``.
+
+    Args:
+        public_key: the receiver's public key.
+        gamma: scaling γ (γ_p for signals).
+        exponent_bits: randomizer length; None = the group's default (short for RFC
+            groups, full for fresh groups).
+        pool_capacity: how many randomizers :meth:`refill` keeps ready by default.
+    """
+
+    def __init__(self, public_key: PublicKey, gamma: float, *,
+                 exponent_bits: int | None = None, pool_capacity: int = 32) -> None:
+        grp = public_key.group
+        self.public_key = public_key
+        self.group = grp
+        self.encoder = Encoder(grp, gamma)
+        self.exponent_bits = _resolve_bits(grp, exponent_bits)
+        self.pool_capacity = int(pool_capacity)
+        self._g_table = table_for(grp.g, grp.p, self.exponent_bits)
+        self._h_table = FixedBaseTable(public_key.h, grp.p, self.exponent_bits)
+        self._pool: deque[tuple[Any, Any]] = deque()
+        self.pool_misses = 0
+
+    @property
+    def epoch(self) -> int:
+        """Epoch of the public key encrypted under."""
+        return self.public_key.epoch
+
+    @property
+    def pool_size(self) -> int:
+        """Randomizer pairs ready for use."""
+        return len(self._pool)
+
+    def _fresh(self) -> tuple[Any, Any]:
+        r = random_exponent(self.group, self.exponent_bits)
+        return self._g_table.pow(r), self._h_table.pow(r)
+
+    def refill(self, n: int | None = None) -> int:
+        """Top the pool up to ``n`` pairs (default ``pool_capacity``); returns pairs added.
+
+        Call between control periods (off the critical path).
+        """
+        target = self.pool_capacity if n is None else int(n)
+        added = 0
+        pool = self._pool
+        while len(pool) < target:
+            pool.append(self._fresh())
+            added += 1
+        return added
+
+    def encrypt_plaintext(self, m: Any) -> Ciphertext:
+        """Encrypt an already-encoded plaintext ``m`` (a QR in ``[1, p)``)."""
+        if self._pool:
+            gr, hr = self._pool.popleft()
+        else:
+            self.pool_misses += 1
+            gr, hr = self._fresh()
+        return Ciphertext(gr, mpz(m) * hr % self.group.p)
+
+    def encrypt(self, x: float) -> Ciphertext:
+        """``Enc(encode(x))`` with a pooled randomizer (fresh if the pool is empty)."""
+        return self.encrypt_plaintext(self.encoder.encode(x))

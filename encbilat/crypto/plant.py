@@ -1,0 +1,422 @@
+"""The trusted plant side of the encrypted controller: encrypt ξ, decrypt and sum.
+
+:class:`PlantSide` holds the secret key. Per control step::
+
+    enc_xi = plant.encrypt_inputs(xi, foreign)     # online: 1 mulmod per own entry
+    prods  = controller.multiply(enc_xi)           # untrusted side (2 mulmods / entry)
+    psi    = plant.decrypt_sum(prods)              # online: 1 mulmod per product
+    plant.refill()                                 # between periods (offline)
+
+Fast path (DESIGN §4). Decrypting product (i, j) needs
+:math:`(c_1(\\Phi_{ij})\\,c_1(\\xi_j))^{-s} = M_{ij} N_j` with the per-key mask
+:math:`M_{ij} = c_1(\\Phi_{ij})^{-s}` (precomputed once; here it is simply
+:math:`h^{-r_{ij}}` from encrypting Φ) and :math:`N_j = c_1(\\xi_j)^{-s}`. For inputs
+this plant side encrypted itself :math:`N_j = h^{-r_j}` is known when the randomizer
+is drawn, so each pooled *step set* holds ``(g^{r_j}, h^{r_j})`` for every column and the
+combined masks :math:`D_{ij} = M_{ij} N_j`, all computed in :meth:`PlantSide.refill`
+with fixed-base tables. For a *foreign* input (encrypted by the peer under our key)
+:math:`N_j` costs one powmod in :meth:`PlantSide.prepare_foreign`, when its packet
+arrives. Online, the product decrypts as :math:`c_2 D_{ij}`.
+
+The fast path uses the plant's own record of ``c1`` instead of the ``c1`` the
+controller returns; this equals the textbook decryption whenever the controller is
+honest (``c1_prod = c1(Φ) c1(ξ)``). A dishonest controller can alter ``c2`` anyway;
+that and overflow are caught by the per-product bound check (:class:`DecodeBoundError`).
+:meth:`PlantSide.decode_products_reference` decrypts the returned ``(c1, c2)`` with the
+slow reference path (tests check both agree bit for bit).
+
+Thread safety: the step methods and :meth:`refill` of one PlantSide must run on the
+same thread. Constructing another PlantSide (key rotation: new key, same group) may
+run in a background thread while the old one is in use; they share only immutable
+tables.
+
+Example:
+    >>> import numpy as np
+    >>> from encbilat.crypto.group import generate_group
+    >>> from encbilat.crypto.keys import KeyPair
+    >>> from encbilat.crypto.matrix import ControllerSide
+    >>> kp = KeyPair.generate(generate_group(128))
+    >>> phi = np.array([[0.5, -1.0, 0.0]])
+    >>> plant = PlantSide(kp, phi, gamma_c=1e10, gamma_p=1e10, xi_bound=np.full(3, 10.0))
+    >>> ctrl = ControllerSide(plant.encrypted_matrix())
+    >>> psi = plant.decrypt_sum(ctrl.multiply(plant.encrypt_inputs(np.array([4.0, 1.0, 7.0]))))
+    >>> round(float(psi[0]), 6)
+    1.0
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gmpy2
+import numpy as np
+import numpy.typing as npt
+from gmpy2 import mpz
+
+from encbilat.crypto import reference
+from encbilat.crypto.ciphertext import Ciphertext
+from encbilat.crypto.encoding import Encoder, int_to_real, signed_decode
+from encbilat.crypto.fastexp import FixedBaseTable, table_for
+from encbilat.crypto.keys import KeyPair, PublicKey, _resolve_bits, random_exponent
+from encbilat.crypto.matrix import EncryptedMatrix, Products
+from encbilat.crypto.overflow import check_overflow, product_bounds
+from encbilat.errors import (
+    CiphertextError,
+    ConfigError,
+    DecodeBoundError,
+    KeyEpochError,
+)
+
+__all__ = ["ForeignInput", "PlantSide"]
+
+
+@dataclass(frozen=True, slots=True)
+class ForeignInput:
+    """A peer's ciphertext under our key, validated, with its decryption mask ready.
+
+    Created by :meth:`PlantSide.prepare_foreign`; only valid for that PlantSide.
+    """
+
+    ciphertext: Ciphertext
+    epoch: int
+    n_inv: Any = field(repr=False)
+    owner: int = field(repr=False)
+    column: int | None = None
+    d_col: tuple[Any, ...] | None = field(default=None, repr=False)
+
+
+class PlantSide:
+    """Secret-key holder: Enc(Φ), encrypt ξ, decrypt-and-sum ψ = Φ ξ.
+
+    Args:
+        keypair: this plant's key pair.
+        phi: controller matrix Φ (rows × cols, e.g. 7 × 11); structural zeros skipped.
+        gamma_c: scaling of Φ.
+        gamma_p: scaling of the signals ξ.
+        xi_bound: declared bound on |ξ_j| for every column (own and foreign inputs).
+        exponent_bits: randomizer length (None = group default).
+        pool_steps: step sets :meth:`refill` keeps ready by default (filled in __init__).
+        encrypted_phi: an existing Enc(Φ) under ``keypair`` (e.g. moved there with
+            :func:`encbilat.crypto.dynamic.update_encrypted_matrix`) to adopt instead
+            of encrypting Φ afresh; it is checked by decryption.
+
+    Raises:
+        OverflowRiskError: the configuration can overflow (see :func:`check_overflow`).
+        ConfigError: bad shapes/values or an ``encrypted_phi`` that does not match.
+    """
+
+    def __init__(self, keypair: KeyPair, phi: npt.ArrayLike, *, gamma_c: float,
+                 gamma_p: float, xi_bound: npt.ArrayLike, exponent_bits: int | None = None,
+                 pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None) -> None:
+        if not isinstance(keypair, KeyPair):
+            raise ConfigError(f"keypair: expected a KeyPair, got {type(keypair).__name__}")
+        grp = keypair.group
+        phi_a = np.array(phi, dtype=np.float64)
+        bound = np.array(xi_bound, dtype=np.float64)
+        report = check_overflow(phi_a, gamma_c, gamma_p, bound, grp)
+        report.raise_if_unsafe()
+        self.overflow_report = report
+        self._kp = keypair
+        self.group = grp
+        self.phi = phi_a
+        self.phi.setflags(write=False)
+        self.xi_bound = bound
+        self.encoder_c = Encoder(grp, gamma_c)
+        self.encoder_p = Encoder(grp, gamma_p)
+        self.scale = self.encoder_c.gamma * self.encoder_p.gamma
+        self.exponent_bits = _resolve_bits(grp, exponent_bits)
+        self.pool_steps = int(pool_steps)
+        self.shape: tuple[int, int] = (int(phi_a.shape[0]), int(phi_a.shape[1]))
+        mask = phi_a != 0
+        rows_idx, cols_idx = np.nonzero(mask)
+        self._entries = [(int(i), int(j)) for i, j in zip(rows_idx, cols_idx)]
+        self._cols = [j for _, j in self._entries]
+        self._col_entries: list[list[int]] = [[] for _ in range(self.shape[1])]
+        for k, (_, j) in enumerate(self._entries):
+            self._col_entries[j].append(k)
+        counts = np.bincount(rows_idx, minlength=self.shape[0]) if len(rows_idx) else \
+            np.zeros(self.shape[0], dtype=int)
+        ends = np.cumsum(counts)
+        self._row_slices = [(int(e - c), int(e)) for c, e in zip(counts, ends)]
+        phi_bar = {(i, j): self.encoder_c.quantize(float(phi_a[i, j])) for i, j in self._entries}
+        bounds = product_bounds(phi_bar, self.encoder_p.gamma, bound)
+        self._bounds = [bounds[e] for e in self._entries]
+        p = grp.p
+        self._g_table = table_for(grp.g, p, self.exponent_bits)
+        self._h_table = FixedBaseTable(keypair.public.h, p, self.exponent_bits)
+        plain = [mpz(phi_bar[e]) % p for e in self._entries]
+        if encrypted_phi is None:
+            cts: list[Ciphertext] = []
+            masks: list[Any] = []
+            for m in plain:
+                r = random_exponent(grp, self.exponent_bits)
+                hr = self._h_table.pow(r)
+                cts.append(Ciphertext(self._g_table.pow(r), m * hr % p))
+                masks.append(gmpy2.invert(hr, p))
+        else:
+            cts, masks = self._adopt(encrypted_phi, mask, plain)
+        self._M = masks
+        self._enc_matrix = EncryptedMatrix(keypair.public, mask, cts)
+        self._pool: deque[tuple[list[Any], list[Any], list[Any]]] = deque()
+        self._pending: list[Any] | None = None
+        self.pool_misses = 0
+        self.last_decoded_ints: tuple[int, ...] = ()
+        self.last_row_sums: tuple[int, ...] = ()
+        self.refill()
+
+    def _adopt(self, em: EncryptedMatrix, mask: npt.NDArray[np.bool_],
+               plain: list[Any]) -> tuple[list[Ciphertext], list[Any]]:
+        pk = self._kp.public
+        if em.public_key.h != pk.h or em.group.p != self.group.p:
+            raise ConfigError(
+                f"encrypted_phi: under key {em.public_key.fingerprint}, expected "
+                f"{pk.fingerprint}; update it to this key first"
+            )
+        if em.shape != self.shape or not np.array_equal(em.mask, mask):
+            raise ConfigError("encrypted_phi: shape or nonzero mask differs from phi")
+        p = self.group.p
+        c1s = [ct.c1 for ct in em.ciphertexts]
+        pw = gmpy2.powmod_base_list(c1s, self._kp._s, p) if c1s else []
+        masks = [gmpy2.invert(x, p) for x in pw]
+        for k, (ct, mk, m) in enumerate(zip(em.ciphertexts, masks, plain)):
+            if ct.c2 * mk % p != m:
+                i, j = self._entries[k]
+                raise ConfigError(
+                    f"encrypted_phi: entry ({i},{j}) does not decrypt to the encoded Φ; "
+                    "it is for another Φ, γ_c or key"
+                )
+        return list(em.ciphertexts), masks
+
+    # -- public material ---------------------------------------------------------------
+
+    @property
+    def epoch(self) -> int:
+        """Key epoch."""
+        return self._kp.epoch
+
+    @property
+    def public_key(self) -> PublicKey:
+        """This plant's public key (what the peer encrypts under)."""
+        return self._kp.public
+
+    @property
+    def nnz(self) -> int:
+        """Number of products per step (nonzero entries of Φ)."""
+        return len(self._entries)
+
+    @property
+    def pool_size(self) -> int:
+        """Step sets ready in the randomizer pool."""
+        return len(self._pool)
+
+    def encrypted_matrix(self) -> EncryptedMatrix:
+        """Enc(Φ) with the public key: everything the controller side needs."""
+        return self._enc_matrix
+
+    def __repr__(self) -> str:
+        return (f"PlantSide({self.group.name}, epoch={self.epoch}, shape={self.shape}, "
+                f"nnz={self.nnz}, key={self._kp.fingerprint})")
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise TypeError("PlantSide holds a secret key and cannot be pickled or copied")
+
+    # -- offline work ------------------------------------------------------------------
+
+    def _step_set(self) -> tuple[list[Any], list[Any], list[Any]]:
+        grp = self.group
+        p = grp.p
+        gt, ht = self._g_table, self._h_table
+        grs: list[Any] = []
+        hrs: list[Any] = []
+        ninv: list[Any] = []
+        for _ in range(self.shape[1]):
+            r = random_exponent(grp, self.exponent_bits)
+            hr = ht.pow(r)
+            grs.append(gt.pow(r))
+            hrs.append(hr)
+            ninv.append(gmpy2.invert(hr, p))
+        d = [mk * ninv[j] % p for mk, j in zip(self._M, self._cols)]
+        return grs, hrs, d
+
+    def refill(self, n: int | None = None) -> int:
+        """Top the pool up to ``n`` step sets (default ``pool_steps``); returns sets added.
+
+        One step set = fresh randomizers for every column plus the combined masks;
+        call between control periods.
+        """
+        target = self.pool_steps if n is None else int(n)
+        added = 0
+        while len(self._pool) < target:
+            self._pool.append(self._step_set())
+            added += 1
+        return added
+
+    def prepare_foreign(self, ct: Ciphertext, column: int | None = None) -> ForeignInput:
+        """Validate a peer's ciphertext under our key and compute its mask ``c1^(−s)``.
+
+        Call when the peer's packet arrives (off the critical path; one powmod).
+        ``column``, if given, also precomputes the combined masks for that ξ column.
+
+        Raises:
+            CiphertextError: a component is not in the group.
+        """
+        if not isinstance(ct, Ciphertext):
+            raise CiphertextError(f"prepare_foreign: expected a Ciphertext, got {type(ct)!r}")
+        grp = self.group
+        ct = ct.validated(grp)
+        p = grp.p
+        n_inv = gmpy2.invert(gmpy2.powmod(ct.c1, self._kp._s, p), p)
+        d_col = None
+        if column is not None:
+            self._check_column(column)
+            d_col = tuple(self._M[k] * n_inv % p for k in self._col_entries[column])
+        return ForeignInput(ct, self.epoch, n_inv, id(self), column, d_col)
+
+    def decrypt_foreign(self, fi: ForeignInput) -> Any:
+        """Plaintext ``m`` (QR in ``[1, p)``) of a prepared foreign input (one mulmod)."""
+        self._check_owner(fi, "decrypt_foreign")
+        return fi.ciphertext.c2 * fi.n_inv % self.group.p
+
+    def decrypt_foreign_real(self, fi: ForeignInput) -> float:
+        """The peer's value as a real: ``decode(m) / γ_p`` (the plant side is trusted)."""
+        return self.encoder_p.decode_real(self.decrypt_foreign(fi))
+
+    def prepare_own_int(self, m: Any) -> ForeignInput:
+        """Encrypt an already-encoded plaintext ``m`` under this key, as a ForeignInput.
+
+        Used on key rotation: a peer value decrypted with the old key is re-encrypted
+        under the new key as the *same integer plaintext*, so the decoded output does not
+        change. ``m`` must be a group element (CiphertextError otherwise).
+        """
+        grp = self.group
+        m = grp.validate_element(m, "plaintext")
+        r = random_exponent(grp, self.exponent_bits)
+        hr = self._h_table.pow(r)
+        ct = Ciphertext(self._g_table.pow(r), m * hr % grp.p)
+        return ForeignInput(ct, self.epoch, gmpy2.invert(hr, grp.p), id(self))
+
+    def _check_owner(self, fi: ForeignInput, what: str) -> None:
+        if not isinstance(fi, ForeignInput):
+            raise ConfigError(
+                f"{what}: expected a ForeignInput from prepare_foreign, got {type(fi).__name__}"
+            )
+        if fi.owner != id(self) or fi.epoch != self.epoch:
+            raise KeyEpochError(
+                f"{what}: input prepared for key epoch {fi.epoch} by another PlantSide; "
+                f"this one is epoch {self.epoch}. Call prepare_foreign on this PlantSide"
+            )
+
+    def _check_column(self, j: int) -> None:
+        if not 0 <= int(j) < self.shape[1]:
+            raise ConfigError(f"column: expected 0..{self.shape[1] - 1}, got {j}")
+
+    # -- online work -------------------------------------------------------------------
+
+    def encrypt_inputs(self, xi: npt.ArrayLike,
+                       foreign: Mapping[int, ForeignInput] | None = None) -> list[Ciphertext]:
+        """Encrypt ξ for one step; entries in ``foreign`` are the peer's ciphertexts as given.
+
+        Args:
+            xi: the input vector (values at foreign positions are ignored).
+            foreign: column → :class:`ForeignInput` from :meth:`prepare_foreign`.
+
+        Raises:
+            DecodeBoundError: an own entry exceeds its declared bound (the overflow
+                guarantee would not hold; clip it or fault).
+            KeyEpochError: a foreign input was prepared by another key/PlantSide.
+        """
+        x = np.asarray(xi, dtype=np.float64)
+        ncols = self.shape[1]
+        if x.shape != (ncols,):
+            raise ConfigError(f"xi: expected shape ({ncols},), got {x.shape}")
+        fmap = foreign or {}
+        own = [j for j in range(ncols) if j not in fmap]
+        over = [j for j in own if not abs(x[j]) <= self.xi_bound[j]]
+        if over:
+            j = over[0]
+            raise DecodeBoundError(
+                f"encrypt_inputs: |ξ[{j}]| = {abs(x[j]):.6g} exceeds its declared bound "
+                f"{self.xi_bound[j]:.6g}; clip the signal or declare a larger bound"
+            )
+        if self._pool:
+            grs, hrs, d = self._pool.popleft()
+        else:
+            self.pool_misses += 1
+            grs, hrs, d = self._step_set()
+        p = self.group.p
+        enc = self.encoder_p
+        out: list[Ciphertext | None] = [None] * ncols
+        for j in own:
+            out[j] = Ciphertext(grs[j], enc.encode(x[j]) * hrs[j] % p)
+        for j, fi in fmap.items():
+            self._check_owner(fi, f"foreign[{j}]")
+            self._check_column(j)
+            ks = self._col_entries[j]
+            if fi.column == j and fi.d_col is not None:
+                vals: Sequence[Any] = fi.d_col
+            else:
+                vals = [self._M[k] * fi.n_inv % p for k in ks]
+            for k, v in zip(ks, vals):
+                d[k] = v
+            out[j] = fi.ciphertext
+        self._pending = d
+        return out  # type: ignore[return-value]
+
+    def decrypt_sum(self, products: Products) -> npt.NDArray[np.float64]:
+        """Decrypt every product, check its bound, sum rows exactly, scale by 1/(γ_c γ_p).
+
+        Decrypts the products of the most recent :meth:`encrypt_inputs` call.
+
+        Raises:
+            KeyEpochError: products under another key epoch.
+            CiphertextError: wrong number of products.
+            DecodeBoundError: a decoded product beyond ``|Φ̄_ij| B_j`` (overflow or tampering).
+        """
+        d = self._pending
+        if d is None:
+            raise ConfigError("decrypt_sum: call encrypt_inputs for this step first")
+        if products.epoch != self.epoch:
+            raise KeyEpochError(
+                f"decrypt_sum: products are under key epoch {products.epoch}, "
+                f"this plant side is epoch {self.epoch}"
+            )
+        if len(products) != len(d):
+            raise CiphertextError(
+                f"decrypt_sum: expected {len(d)} products (nonzeros of Φ), got {len(products)}"
+            )
+        p = self.group.p
+        q = self.group.q
+        ms = [c * dk % p for c, dk in zip(products.c2, d)]
+        vals = [int(m) if m <= q else int(m - p) for m in ms]
+        self._pending = None
+        return self._finish(vals)
+
+    def _finish(self, vals: list[int]) -> npt.NDArray[np.float64]:
+        for k, (v, b) in enumerate(zip(vals, self._bounds)):
+            if not -b <= v <= b:
+                i, j = self._entries[k]
+                raise DecodeBoundError(
+                    f"decrypt_sum: product ({i},{j}) decoded to {v.bit_length()} bits, "
+                    f"beyond its declared bound ({b.bit_length()} bits): overflow or a "
+                    "tampered ciphertext; the step is refused"
+                )
+        self.last_decoded_ints = tuple(vals)
+        sums = tuple(sum(vals[a:b]) for a, b in self._row_slices)
+        self.last_row_sums = sums
+        scale = self.scale
+        return np.array([int_to_real(s, scale) for s in sums], dtype=np.float64)
+
+    def decode_products_reference(self, products: Products) -> list[int]:
+        """Decoded ints of ``products`` by the slow reference decryption of (c1, c2)."""
+        grp = self.group
+        return [signed_decode(reference.decrypt(self._kp, ct), grp)
+                for ct in products.ciphertexts()]
+
+    def decrypt_sum_reference(self, products: Products) -> npt.NDArray[np.float64]:
+        """Reference counterpart of :meth:`decrypt_sum` (one powmod per product)."""
+        if products.epoch != self.epoch:
+            raise KeyEpochError(f"products epoch {products.epoch} != {self.epoch}")
+        return self._finish(self.decode_products_reference(products))
