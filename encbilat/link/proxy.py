@@ -7,6 +7,9 @@ own :class:`~encbilat.link.ImpairmentPipeline` (seeded ``seed`` and ``seed + 1``
 with second-based delays on the real monotonic clock. Both nodes simply use the
 proxy's address as their peer.
 
+Setting :attr:`ImpairmentProxy.cut` cuts the link (both directions) until it is
+cleared, as a pulled cable would.
+
 It runs in a daemon thread and is bounded: it stops by itself after
 ``max_packets`` datagrams or ``max_seconds``, or when :meth:`ImpairmentProxy.close`
 is called (also on leaving a ``with`` block).
@@ -99,6 +102,8 @@ class ImpairmentProxy:
         self.max_seconds = float(max_seconds)
         self.counts: Counter[str] = Counter()
         self._stop = threading.Event()
+        self.cut = threading.Event()
+        """Set to cut the link: every datagram is dropped (counted "cut") until cleared."""
         self._thread = threading.Thread(target=self._run, name="encbilat-impair-proxy",
                                         daemon=True)
         self._thread.start()
@@ -147,6 +152,12 @@ class ImpairmentProxy:
                             continue
                         received += 1
                         self.counts["received"] += 1
+                        if self.cut.is_set():
+                            # A cut link: learn the client, deliver nothing either way.
+                            self.counts["cut"] += 1
+                            if (source[0], source[1]) != self._forward_key:
+                                self._client = source
+                            continue
                         if (source[0], source[1]) == self._forward_key:
                             self.backward.push(data, now)
                         else:
