@@ -1,0 +1,215 @@
+"""``create_app(settings) -> FastAPI``: the lab server (nothing is built at import).
+
+Start-up (the lifespan): open the database (WAL, migrations), import recovery files
+and mark interrupted runs ``aborted``, create and print the first admin token if there
+is none, start the trial supervisor. Shut-down: stop running trials safely, store
+their records, close the database.
+
+Example::
+
+    >>> from server.app import create_app
+    >>> from server.settings import Settings
+    >>> app = create_app(Settings(db_path="/tmp/doctest-encbilat.db"))
+    >>> app.title
+    'encbilat lab server'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+import migrations
+from encbilat import __version__
+from server import auth, crud
+from server.deps import AppContext
+from server.live import LiveHub
+from server.realtime import RealtimeBackend, RealtimeUnavailable
+from server.recovery import import_recovery_files
+from server.settings import Settings, get_settings
+from server.storage import Storage
+from server.supervisor import Conflict, Supervisor
+from server.trials import load_backend
+
+__all__ = ["API_PREFIX", "create_app", "mount_console"]
+
+log = logging.getLogger("encbilat.server")
+API_PREFIX = "/api/v1"
+
+
+class BodySizeLimit:
+    """ASGI middleware: refuse request bodies over ``max_bytes`` with 413."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", []):
+            if name == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
+                await self._reject(send)
+                return
+        seen = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return msg
+
+        async def tracking_send(msg: Message) -> None:
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await self._reject(send)
+
+    async def _reject(self, send: Send) -> None:
+        body = (b'{"detail":"request body too large: the limit is %d bytes '
+                b'(setting max_body_bytes)"}' % self.max_bytes)
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _startup(ctx: AppContext) -> None:
+    s = ctx.settings
+    ctx.storage.open()
+    reports = import_recovery_files(ctx.storage, s.recovery_dir)
+    for r in reports:
+        log.warning("recovery file %s: run %d, %d rows, %d added%s", r.path, r.run_id,
+                    r.rows_in_file, r.rows_added, f", error: {r.error}" if r.error else "")
+    aborted = ctx.storage.write(lambda db: crud.mark_interrupted(
+        db, reason="server stopped during the trial (crash or kill); no recovery file "
+        "was found, samples stored before the stop are kept"))
+    if aborted:
+        log.warning("marked interrupted runs as aborted: %s", aborted)
+
+    def bootstrap(db: Any) -> str | None:
+        if db.execute("SELECT count(*) FROM tokens").fetchone()[0]:
+            return None
+        _, token = auth.create_token(db, role="admin", name="bootstrap-admin",
+                                     created_by="server first start")
+        crud.audit(db, actor="server", action="token.create", target="bootstrap-admin",
+                   detail={"role": "admin"})
+        return token
+
+    token = ctx.storage.write(bootstrap)
+    if token is not None:
+        # Printed exactly once, on the first start with an empty database.
+        print("encbilat serve: empty database, created the first admin token "
+              "(shown only now, store it safely):", flush=True)
+        print(f"encbilat serve: admin token: {token}", flush=True)
+    ctx.supervisor.start()
+    host = "127.0.0.1" if s.host in ("0.0.0.0", "::") else s.host  # noqa: S104
+    print(f"encbilat serve: console at http://{host}:{s.port}/  "
+          f"(API docs at http://{host}:{s.port}/docs, database {s.db_path})", flush=True)
+
+
+def mount_console(app: FastAPI, settings: Settings) -> Path | None:
+    """Serve the web console at ``/``: ``web/dist`` if it exists, else ``web/``.
+
+    This is the hook for the console's static files; it must be called after every
+    API router is included (the mount at ``/`` catches everything else).
+    """
+    web = settings.resolved_web_dir()
+    if web is None:
+        @app.get("/", include_in_schema=False)
+        def _no_console() -> HTMLResponse:
+            return HTMLResponse("<!doctype html><title>encbilat</title><h1>encbilat lab "
+                                "server</h1><p>No console build found (web/). The API is at "
+                                f"<a href='/docs'>/docs</a> ({API_PREFIX}).</p>")
+        return None
+    from fastapi.staticfiles import StaticFiles
+
+    app.mount("/", StaticFiles(directory=web, html=True), name="console")
+    return web
+
+
+def create_app(settings: Settings | None = None, *,
+               realtime: RealtimeBackend | None = None) -> FastAPI:
+    """Build the lab server app (routers, middleware, lifespan) for ``settings``."""
+    from server.routes import ROUTERS
+
+    s = settings or get_settings()
+    storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s)
+    hub = LiveHub()
+    backend = load_backend(s.trial_backend)
+    supervisor = Supervisor(storage, hub, backend_spec=s.trial_backend,
+                            workers=s.batch_workers, recovery_dir=s.recovery_dir,
+                            realtime=realtime, shutdown_timeout_s=s.shutdown_timeout_s,
+                            key_rotation_interval_s=s.key_rotation_interval_s)
+    ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
+                     backend=backend, limiter=auth.LoginLimiter(
+                         max_failures=s.login_max_failures, window_s=s.login_window_s))
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        _startup(ctx)
+        try:
+            yield
+        finally:
+            print("encbilat serve: shutting down; stopping trials and storing records",
+                  file=sys.stderr, flush=True)
+            supervisor.shutdown()
+            storage.close()
+
+    app = FastAPI(title="encbilat lab server", version=__version__, lifespan=lifespan,
+                  description="Encrypted four-channel bilateral teleoperation: trials, "
+                  "samples, keys, plant models, safety. Authenticate with "
+                  "'Authorization: Bearer <token>' (or the console's session cookie).")
+    app.state.ctx = ctx
+    app.add_middleware(BodySizeLimit, max_bytes=s.max_body_bytes)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""),
+                   "type": e.get("type", "")} for e in exc.errors()]
+        summary = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
+                            for e in errors)
+        return JSONResponse(status_code=422, content={
+            "detail": errors, "message": f"invalid request: {summary}"})
+
+    @app.exception_handler(Conflict)
+    async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(exc)})
+
+    @app.exception_handler(RealtimeUnavailable)
+    async def _no_rt(request: Request, exc: RealtimeUnavailable) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(exc)})
+
+    for router in ROUTERS:
+        app.include_router(router, prefix=API_PREFIX)
+    mount_console(app, s)
+    return app
+
+
+def schema_version(ctx: AppContext) -> str | None:
+    """The database's schema version (last applied migration)."""
+    with ctx.storage.reader() as db:
+        return migrations.schema_version(db)

@@ -1,0 +1,25 @@
+"""REST routers, one module per resource; all are mounted under ``/api/v1``."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from server.routes import (
+    compare,
+    health,
+    keys,
+    live,
+    login,
+    models,
+    runs,
+    safety,
+    samples,
+    tokens,
+)
+
+__all__ = ["ROUTERS"]
+
+ROUTERS: list[APIRouter] = [
+    health.router, login.router, tokens.router, runs.router, samples.router,
+    compare.router, keys.router, models.router, safety.router, live.router,
+]

@@ -1,0 +1,51 @@
+"""Compare the metrics of 2-4 runs side by side."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Query, status
+
+from server import crud
+from server.deps import DbDep, ViewerDep
+
+router = APIRouter(tags=["compare"])
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+@router.get("/compare")
+def compare(db: DbDep, _: ViewerDep,
+            ids: Annotated[str, Query(max_length=100, description="e.g. 3,5,8",
+                                      examples=["1,2"])]) -> dict[str, Any]:
+    """Config and metrics of 2-4 runs; ``metrics`` maps each key to one value per run."""
+    try:
+        run_ids = [int(x) for x in ids.split(",") if x.strip()]
+    except ValueError:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+                            detail=f"ids must be comma-separated run ids; got {ids!r}") from None
+    if not 2 <= len(run_ids) <= 4 or len(set(run_ids)) != len(run_ids):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+                            detail=f"compare needs 2 to 4 distinct run ids; got {run_ids}")
+    runs = []
+    for rid in run_ids:
+        run = crud.get_run(db, rid)
+        if run is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {rid} not found")
+        runs.append(run)
+    flat = [_flatten(r["metrics"]) for r in runs]
+    keys = sorted(set().union(*flat))
+    return {
+        "runs": [{k: r[k] for k in ("id", "scenario", "kind", "mode", "group", "period_s",
+                                    "duration_s", "status", "tags", "created")} for r in runs],
+        "metrics": {k: [f.get(k) for f in flat] for k in keys},
+    }

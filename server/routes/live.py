@@ -1,0 +1,42 @@
+"""WebSocket ``/api/v1/live``: the active trial's state at ~30 Hz.
+
+Authenticate with the console's session cookie or ``Authorization: Bearer``. Messages
+are JSON snapshots of :class:`server.live.LiveHub` (sent only when they changed):
+``{"active": {...} | null, "safety": ..., "batch": {run_id: {status, progress}},
+"server_time": ...}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, status
+
+from server import crud
+from server.deps import get_ctx, get_principal
+
+router = APIRouter(tags=["live"])
+
+
+@router.websocket("/live")
+async def live(websocket: WebSocket) -> None:
+    """Stream live state (auth checked before the handshake is accepted)."""
+    ctx = get_ctx(websocket)
+    try:
+        await asyncio.to_thread(get_principal, websocket, ctx)
+    except HTTPException:
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION)
+        return
+    await websocket.accept()
+    period = 1.0 / ctx.settings.live_hz
+    last = -1
+    try:
+        while True:
+            version, snap = ctx.hub.snapshot()
+            if version != last:
+                last = version
+                await websocket.send_text(json.dumps(crud.clean_json(snap)))
+            await asyncio.sleep(period)
+    except (WebSocketDisconnect, RuntimeError):
+        return

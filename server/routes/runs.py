@@ -1,0 +1,172 @@
+"""Runs: create (validated), list/filter/page, get, stop, tags & notes, delete (admin)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, HTTPException, Query, status
+
+from server import crud
+from server.deps import AdminDep, CtxDep, DbDep, OperatorDep, ViewerDep
+from server.schemas import RunCreate, RunPatch
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+
+Status = Literal["queued", "running", "completed", "stopped", "failed", "aborted",
+                 "cancelled"]
+
+
+def _not_found(run_id: int) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found")
+
+
+def _unprocessable(msg: str) -> HTTPException:
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, detail=msg)
+
+
+@router.post("", status_code=status.HTTP_201_CREATED)
+def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
+    """Start a trial (batch: queued for a worker; realtime: the node processes)."""
+    s = ctx.settings
+    if body.duration_s is not None and body.duration_s > s.max_duration_s:
+        raise _unprocessable(f"duration_s={body.duration_s} is too long: expected at most "
+                             f"{s.max_duration_s} s (setting max_duration_s)")
+    with ctx.storage.reader() as db:
+        if body.model_id is not None:
+            model = crud.get_model(db, body.model_id)
+            if model is None:
+                raise _unprocessable(f"model_id {body.model_id} does not exist; "
+                                     "see GET /api/v1/models")
+        else:
+            model = crud.get_default_model(db)
+    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id"})
+    request = {k: v for k, v in request.items() if v is not None}
+    if model is not None:
+        request["plant_model"] = {"id": model["id"], "coefficients": model["coefficients"]}
+    try:
+        config = ctx.backend.validate(request)
+    except (ValueError, TypeError) as exc:
+        raise _unprocessable(f"invalid trial configuration: {exc}") from None
+    duration = config.get("duration_s")
+    if isinstance(duration, int | float) and duration > s.max_duration_s:
+        raise _unprocessable(f"the scenario's duration {duration} s exceeds the limit "
+                             f"{s.max_duration_s} s (setting max_duration_s); pass duration_s")
+    ctx.supervisor.check_can_start(body.kind)
+
+    def tx(db: Any) -> int:
+        rid = crud.create_run(
+            db, kind=body.kind, scenario=body.scenario, mode=config.get("mode", body.mode),
+            group=config.get("group", body.group),
+            period_s=float(config.get("period_s") or 0.0),
+            duration_s=float(config.get("duration_s") or 0.0), config=config,
+            operator=who.actor, tags=body.tags, notes=body.notes)
+        crud.audit(db, actor=who.actor, action="run.create", target=str(rid),
+                   detail={"scenario": body.scenario, "kind": body.kind})
+        return rid
+
+    run_id = ctx.storage.write(tx)
+    try:
+        ctx.supervisor.submit(run_id, config, kind=body.kind)
+    except Exception:  # e.g. RealtimeUnavailable (409): nothing may stay stored
+        ctx.storage.write(lambda db: crud.delete_run(db, run_id))
+        raise
+    with ctx.storage.reader() as db:
+        return crud.get_run(db, run_id) or {"id": run_id}
+
+
+@router.get("")
+def list_runs(
+    db: DbDep,
+    _: ViewerDep,
+    scenario: Annotated[str | None, Query(max_length=64)] = None,
+    mode: Literal["plain", "encrypted"] | None = None,
+    group: Annotated[str | None, Query(max_length=32)] = None,
+    status_: Annotated[Status | None, Query(alias="status")] = None,
+    tag: Annotated[str | None, Query(max_length=64)] = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
+    q: Annotated[str | None, Query(max_length=200, description="text in notes")] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> dict[str, Any]:
+    """Runs, newest first, filtered and paged."""
+    items, total = crud.list_runs(
+        db, scenario=scenario, mode=mode, group=group, status=status_, tag=tag,
+        since=since.isoformat() if since else None, until=until.isoformat() if until else None,
+        text=q, limit=limit, offset=offset)
+    return {"items": items, "total": total, "limit": limit, "offset": offset}
+
+
+@router.get("/{run_id}")
+def get_run(run_id: int, db: DbDep, ctx: CtxDep, _: ViewerDep) -> dict[str, Any]:
+    """One run: config, metrics, status, events."""
+    run = crud.get_run(db, run_id)
+    if run is None:
+        raise _not_found(run_id)
+    run["events"] = crud.list_events(db, run_id)
+    for a in ctx.supervisor.status()["active_batch"]:
+        if a["run_id"] == run_id:
+            run["progress"] = a["progress"]
+    return run
+
+
+@router.post("/{run_id}/stop")
+def stop_run(run_id: int, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
+    """Stop a queued or running trial; its record so far is stored."""
+    with ctx.storage.reader() as db:
+        if crud.get_run(db, run_id) is None:
+            raise _not_found(run_id)
+    result = ctx.supervisor.stop_run(run_id, actor=who.actor)
+    ctx.storage.submit(lambda db: crud.audit(db, actor=who.actor, action="run.stop",
+                                             target=str(run_id), detail={"result": result}))
+    return {"id": run_id, "result": result}
+
+
+@router.patch("/{run_id}")
+def patch_run(run_id: int, body: RunPatch, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
+    """Set tags (replace, add, remove) and notes."""
+    def tx(db: Any) -> dict[str, Any] | None:
+        run = crud.get_run(db, run_id)
+        if run is None:
+            return None
+        tags = set(body.tags if body.tags is not None else run["tags"])
+        tags |= set(body.add_tags)
+        tags -= set(body.remove_tags)
+        if len(tags) > 32:
+            raise ValueError(f"a run has at most 32 tags; this would give {len(tags)}")
+        upd: dict[str, Any] = {"tags": sorted(tags)}
+        if body.notes is not None:
+            upd["notes"] = body.notes
+        crud.update_run(db, run_id, **upd)
+        crud.audit(db, actor=who.actor, action="run.annotate", target=str(run_id),
+                   detail={"tags": sorted(tags), "notes_changed": body.notes is not None})
+        return crud.get_run(db, run_id)
+
+    try:
+        run = ctx.storage.write(tx)
+    except ValueError as exc:
+        raise _unprocessable(str(exc)) from None
+    if run is None:
+        raise _not_found(run_id)
+    return run
+
+
+@router.delete("/{run_id}")
+def delete_run(run_id: int, ctx: CtxDep, who: AdminDep) -> dict[str, Any]:
+    """Delete a finished run with its samples and events (admin)."""
+    st = ctx.supervisor.status()
+    if run_id in st["queued_runs"] or run_id == st["active_realtime"] or any(
+            a["run_id"] == run_id for a in st["active_batch"]):
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            detail=f"run {run_id} is queued or running; stop it first")
+
+    def tx(db: Any) -> bool:
+        ok = crud.delete_run(db, run_id)
+        if ok:
+            crud.audit(db, actor=who.actor, action="run.delete", target=str(run_id))
+        return ok
+
+    if not ctx.storage.write(tx):
+        raise _not_found(run_id)
+    return {"id": run_id, "deleted": True}

@@ -1,0 +1,96 @@
+"""Request bodies of the REST API (pydantic), with the limits that give clear 422s."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+__all__ = ["LoginBody", "ModelCreate", "RotateBody", "RunCreate", "RunPatch",
+           "ScheduleBody", "TokenCreate"]
+
+Tag = Annotated[str, StringConstraints(min_length=1, max_length=64,
+                                       pattern=r"^[A-Za-z0-9_.:+-]+$")]
+OverrideValue = float | int | bool | str
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class RunCreate(_Body):
+    """A new trial. Omitted optional values take the scenario's defaults."""
+
+    scenario: str = Field(min_length=1, max_length=64, examples=["free-motion"])
+    kind: Literal["batch", "realtime"] = Field(
+        "batch", description="batch = lock-step in a worker process; realtime = node processes")
+    mode: Literal["plain", "encrypted"] = "encrypted"
+    group: str = Field("ffdhe2048", pattern=r"^(ffdhe(2048|3072|4096)|safe-\d{2,3})$",
+                       description="ElGamal group: ffdhe2048/3072/4096 or safe-N (insecure)")
+    period_s: float | None = Field(None, ge=0.0005, le=0.5, description="control period T")
+    duration_s: float | None = Field(None, gt=0, description="simulated duration in s")
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    gamma_c: float | None = Field(None, ge=1.0, le=1e40, description="parameter scaling γ_c")
+    gamma_p: float | None = Field(None, ge=1.0, le=1e40, description="signal scaling γ_p")
+    overrides: dict[Annotated[str, StringConstraints(min_length=1, max_length=64)],
+                    OverrideValue] = Field(default_factory=dict, max_length=64)
+    model_id: int | None = Field(None, description="stored plant model for f̂ (default: the "
+                                 "server's default model, if any)")
+    f_model: Literal["identified", "seed", "true", "zero"] | None = Field(
+        None, description="built-in f̂ source; overrides any stored model")
+    shadow: bool | None = Field(None, description="encrypted: run a plaintext shadow for δ")
+    tags: list[Tag] = Field(default_factory=list, max_length=32)
+    notes: str = Field("", max_length=10_000)
+
+
+class RunPatch(_Body):
+    """Change a run's tags and/or notes."""
+
+    tags: list[Tag] | None = Field(None, max_length=32)
+    add_tags: list[Tag] = Field(default_factory=list, max_length=32)
+    remove_tags: list[Tag] = Field(default_factory=list, max_length=32)
+    notes: str | None = Field(None, max_length=10_000)
+
+
+class TokenCreate(_Body):
+    """A new API token."""
+
+    role: Literal["viewer", "operator", "admin"]
+    name: str = Field("token", min_length=1, max_length=100)
+
+
+class LoginBody(_Body):
+    """Console login with an API token."""
+
+    token: str = Field(min_length=1, max_length=200)
+
+
+class RotateBody(_Body):
+    """Which node's keys to rotate."""
+
+    node: Literal["leader", "follower", "both"] = "both"
+
+
+class ScheduleBody(_Body):
+    """Periodic key rotation of the active real-time trial (``None`` = off)."""
+
+    interval_s: float | None = Field(None, ge=1.0, le=86_400.0)
+
+
+class ModelCreate(_Body):
+    """Identified f̂ coefficients (per joint) with the run they came from."""
+
+    name: str = Field(min_length=1, max_length=100)
+    coefficients: dict[Annotated[str, StringConstraints(min_length=1, max_length=32)],
+                       dict[Annotated[str, StringConstraints(min_length=1, max_length=32)],
+                            float]] = Field(max_length=8, examples=[{
+                                "yaw": {"a_c": 0.01, "b_c": 0.0, "a_f": 0.02, "b_f": 50.0,
+                                        "c_f": 0.0, "d_f": 0.0}}])
+    ident_run_id: int | None = None
+    notes: str = Field("", max_length=10_000)
+    make_default: bool = False
+
+
+def dump(model: BaseModel) -> dict[str, Any]:
+    """``model_dump`` without unset optional values."""
+    return model.model_dump(exclude_none=True)

@@ -1,0 +1,142 @@
+"""Server settings: one typed place, read from env vars (``ENCBILAT_*``) and a config file.
+
+Precedence, highest first: constructor arguments (the CLI flags), environment variables
+``ENCBILAT_<FIELD>`` (e.g. ``ENCBILAT_PORT=8080``, ``ENCBILAT_DB_PATH=/data/lab.db``),
+the config file, then the defaults below. The config file is TOML (``.toml``) or JSON
+(``.json``) with the same field names; its path comes from ``ENCBILAT_CONFIG`` or
+``encbilat serve --config FILE``.
+
+Example::
+
+    >>> from server.settings import Settings
+    >>> s = Settings(port=8123)
+    >>> s.port, s.host
+    (8123, '127.0.0.1')
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings", "load_settings"]
+
+
+class _ConfigFileSource(PydanticBaseSettingsSource):
+    """Reads the TOML/JSON file named by ``ENCBILAT_CONFIG`` (or ``_config_file``)."""
+
+    def __init__(self, settings_cls: type[BaseSettings], path: Path | None) -> None:
+        super().__init__(settings_cls)
+        self._data: dict[str, Any] = {}
+        if path is None:
+            return
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"config file {path} does not exist; fix ENCBILAT_CONFIG or --config"
+            )
+        text = path.read_text(encoding="utf-8")
+        if path.suffix == ".json":
+            self._data = json.loads(text)
+        elif path.suffix == ".toml":
+            self._data = tomllib.loads(text)
+        else:
+            raise ValueError(f"config file {path}: expected a .toml or .json file")
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:
+        return self._data.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return {k: v for k, v in self._data.items() if k in self.settings_cls.model_fields}
+
+
+class Settings(BaseSettings):
+    """Every knob of the lab server (documented field by field)."""
+
+    model_config = SettingsConfigDict(env_prefix="ENCBILAT_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="interface uvicorn binds to")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0 = pick a free one)")
+    db_path: Path = Field(Path("encbilat.db"), description="SQLite database file")
+    recovery_dir: Path = Field(
+        Path("recovery"),
+        description="directory where nodes and batch workers leave recovery CSV/NPZ files",
+    )
+    web_dir: Path | None = Field(
+        None, description="console static files; default web/dist if it exists, else web/"
+    )
+    batch_workers: int = Field(1, ge=1, le=16, description="parallel batch-trial processes")
+    trial_backend: str = Field(
+        "server.trials:EncbilatTrialBackend",
+        description="'module:attr' of the batch-trial backend (tests substitute a fake)",
+    )
+    max_duration_s: float = Field(3600.0, gt=0, description="longest trial accepted")
+    max_body_bytes: int = Field(65536, ge=1024, description="largest request body accepted")
+    writer_interval_s: float = Field(0.1, gt=0, le=5, description="writer batch period")
+    login_max_failures: int = Field(5, ge=1, description="failed logins per window and client")
+    login_window_s: float = Field(60.0, gt=0, description="failed-login window")
+    session_ttl_s: float = Field(12 * 3600.0, gt=0, description="console session lifetime")
+    cookie_secure: bool = Field(False, description="mark the session cookie Secure (HTTPS)")
+    key_rotation_interval_s: float | None = Field(
+        None, gt=0, description="rotate the active real-time trial's keys periodically"
+    )
+    shutdown_timeout_s: float = Field(20.0, gt=0, description="wait for trials on shutdown")
+    live_hz: float = Field(30.0, gt=0, le=100, description="WebSocket live feed rate")
+    log_level: str = Field("info", description="uvicorn log level")
+
+    @field_validator("host")
+    @classmethod
+    def _host_not_empty(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("host must not be empty; use 127.0.0.1 for loopback")
+        return v
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        cfg = os.environ.get("ENCBILAT_CONFIG")
+        file_source = _ConfigFileSource(settings_cls, Path(cfg) if cfg else None)
+        return (init_settings, env_settings, file_source)
+
+    def resolved_web_dir(self, repo_root: Path | None = None) -> Path | None:
+        """The console directory to mount at ``/``: the setting, web/dist, web/, or None."""
+        if self.web_dir is not None:
+            return self.web_dir if self.web_dir.is_dir() else None
+        root = repo_root or Path(__file__).resolve().parent.parent
+        for cand in (root / "web" / "dist", root / "web"):
+            if cand.is_dir() and (cand / "index.html").is_file():
+                return cand
+        return None
+
+
+def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
+    """Build settings from a config file (optional), the environment and overrides."""
+    if config_file is not None:
+        old = os.environ.get("ENCBILAT_CONFIG")
+        os.environ["ENCBILAT_CONFIG"] = str(config_file)
+        try:
+            return Settings(**overrides)
+        finally:
+            if old is None:
+                os.environ.pop("ENCBILAT_CONFIG", None)
+            else:
+                os.environ["ENCBILAT_CONFIG"] = old
+    return Settings(**overrides)
+
+
+@functools.lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings, built on first use (never at import)."""
+    return Settings()

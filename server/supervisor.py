@@ -1,0 +1,444 @@
+"""Trial supervisor: the batch queue, worker processes, safety state, the real-time seam.
+
+- **Batch trials** (lock-step, faster than real time) queue FIFO and run in spawned
+  worker processes (at most ``workers`` at once) so the API stays responsive; each
+  worker reports progress and its record over a pipe (:mod:`server.worker`).
+- **Real-time trials** go to the :class:`~server.realtime.RealtimeBackend` (node
+  processes); at most one at a time.
+- **Safety**: :meth:`Supervisor.estop` works in every state — it stops every trial and
+  holds the queue until :meth:`Supervisor.resume`.
+
+Every end of a trial is stored: samples + metrics + events with status ``completed``,
+``stopped`` (with the reason) or ``failed`` (with the fault); queued trials cancelled by
+a shutdown are marked ``cancelled`` with the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server import crud
+from server.live import LiveHub
+from server.realtime import NoRealtimeBackend, RealtimeBackend, RealtimeUnavailable
+from server.recovery import write_recovery_npz
+from server.storage import Storage, utcnow
+from server.worker import worker_main
+
+__all__ = ["Conflict", "Supervisor"]
+
+log = logging.getLogger("encbilat.server.supervisor")
+
+
+class Conflict(RuntimeError):
+    """The request conflicts with the current state (HTTP 409); message says why."""
+
+
+@dataclass
+class _Active:
+    run_id: int
+    process: BaseProcess
+    conn: Connection
+    started: float = field(default_factory=time.monotonic)
+    progress: float = 0.0
+    stop_reason: str | None = None
+    thread: threading.Thread | None = None
+
+
+class _RunSink:
+    """:class:`~server.realtime.RealtimeSink` that stores into the run and the hub."""
+
+    def __init__(self, sup: Supervisor, run_id: int) -> None:
+        self.sup, self.run_id = sup, run_id
+
+    def samples(self, columns: list[str], data: np.ndarray) -> None:
+        cols, arr, rid = list(columns), np.array(data, np.float64), self.run_id
+        self.sup.storage.submit(lambda db: crud.append_samples(db, rid, cols, arr),
+                                urgent=False)
+
+    def event(self, event: dict[str, Any]) -> None:
+        ev, rid = dict(event), self.run_id
+        self.sup.storage.submit(lambda db: crud.add_events(db, rid, [ev]), urgent=False)
+
+    def state(self, state: dict[str, Any]) -> None:
+        self.sup.hub.publish({"active": {"run_id": self.run_id, "kind": "realtime", **state}})
+
+    def key(self, *, node: str, epoch: int, group: str, fingerprint: str) -> None:
+        rid = self.run_id
+        self.sup.storage.submit(lambda db: crud.record_key(
+            db, node=node, epoch=epoch, group=group, fingerprint=fingerprint, run_id=rid))
+
+    def finished(self, *, status: str, reason: str | None, metrics: dict[str, Any]) -> None:
+        rid = self.run_id
+        self.sup.storage.write(lambda db: crud.update_run(
+            db, rid, status=status, incomplete_reason=reason, metrics=metrics,
+            ended=utcnow(), progress=1.0))
+        with self.sup._cv:
+            self.sup._realtime_run = None
+            self.sup._cv.notify_all()
+        self.sup.hub.publish({"active": None})
+
+
+class Supervisor:
+    """Queue and run trials; see the module docstring.
+
+    Args:
+        storage: the opened :class:`~server.storage.Storage`.
+        hub: live-state hub for the WebSocket feed.
+        backend_spec: ``"module:attr"`` of the batch trial backend (:mod:`server.trials`).
+        workers: batch worker processes at once.
+        recovery_dir: where workers write recovery files if the server dies.
+        realtime: the real-time node backend (default: none available).
+    """
+
+    def __init__(self, storage: Storage, hub: LiveHub, *, backend_spec: str, workers: int = 1,
+                 recovery_dir: Path = Path("recovery"),
+                 realtime: RealtimeBackend | None = None,
+                 shutdown_timeout_s: float = 20.0,
+                 key_rotation_interval_s: float | None = None) -> None:
+        self.storage, self.hub = storage, hub
+        self.backend_spec = backend_spec
+        self.workers = int(workers)
+        self.recovery_dir = Path(recovery_dir)
+        self.realtime: RealtimeBackend = realtime or NoRealtimeBackend()
+        self.shutdown_timeout_s = shutdown_timeout_s
+        self.key_rotation_interval_s = key_rotation_interval_s
+        self._ctx = mp.get_context("spawn")
+        self._cv = threading.Condition()
+        self._queue: deque[tuple[int, dict[str, Any]]] = deque()
+        self._active: dict[int, _Active] = {}
+        self._realtime_run: int | None = None
+        self._safety = "normal"
+        self._shutting_down = False
+        self._threads: list[threading.Thread] = []
+
+    # -- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the dispatcher and the key-rotation timer threads."""
+        for target, name in ((self._dispatch_loop, "encbilat-dispatch"),
+                             (self._rotation_loop, "encbilat-key-rotation")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def shutdown(self) -> None:
+        """Cancel queued trials, stop running ones safely and store their records."""
+        with self._cv:
+            if self._shutting_down:
+                return
+            self._shutting_down = True
+            queued = list(self._queue)
+            self._queue.clear()
+            active = list(self._active.values())
+            rt = self._realtime_run
+            self._cv.notify_all()
+        reason = "server shut down before the trial started"
+        for run_id, _ in queued:
+            self.storage.write(lambda db, r=run_id: crud.update_run(
+                db, r, status="cancelled", incomplete_reason=reason, ended=utcnow()))
+        for act in active:
+            self._request_stop(act, "server shut down during the trial")
+        if rt is not None:
+            try:
+                self.realtime.stop("server shut down during the trial")
+            except RealtimeUnavailable:
+                pass
+        deadline = time.monotonic() + self.shutdown_timeout_s
+        for act in active:
+            if act.thread is not None:
+                act.thread.join(max(0.0, deadline - time.monotonic()))
+        for act in active:
+            if act.thread is not None and act.thread.is_alive():
+                log.error("run %d: worker did not stop in time; killing it", act.run_id)
+                act.process.kill()
+                act.thread.join(5.0)
+
+    # -- requests --------------------------------------------------------------------
+    def check_can_start(self, kind: str) -> None:
+        """Raise :class:`Conflict` if a new trial of this kind may not start now."""
+        with self._cv:
+            if self._shutting_down:
+                raise Conflict("the server is shutting down; no new trials")
+            if self._safety != "normal":
+                raise Conflict(f"safety state is {self._safety!r}; "
+                               "POST /api/v1/safety/resume before starting trials")
+            if kind == "realtime" and self._realtime_run is not None:
+                raise Conflict(f"real-time run {self._realtime_run} is active; there is "
+                               "one pair of arms — stop it first or use kind='batch'")
+
+    def submit(self, run_id: int, config: dict[str, Any], *, kind: str = "batch") -> None:
+        """Queue a batch trial or start a real-time one (raises ``RealtimeUnavailable``)."""
+        self.check_can_start(kind)
+        if kind == "realtime":
+            with self._cv:
+                self._realtime_run = run_id
+            try:
+                self.realtime.start(run_id, config, _RunSink(self, run_id))
+            except BaseException:
+                with self._cv:
+                    self._realtime_run = None
+                raise
+            self.storage.write(lambda db: crud.update_run(db, run_id, status="running",
+                                                          started=utcnow()))
+            return
+        with self._cv:
+            self._queue.append((run_id, config))
+            self._cv.notify_all()
+        self.hub.publish_batch(run_id, {"status": "queued", "progress": 0.0})
+
+    def stop_run(self, run_id: int, *, actor: str) -> str:
+        """Stop a run: ``"cancelled"`` (was queued) or ``"stopping"`` (was running).
+
+        Raises:
+            Conflict: the run is neither queued nor running.
+        """
+        with self._cv:
+            for item in list(self._queue):
+                if item[0] == run_id:
+                    self._queue.remove(item)
+                    break
+            else:
+                item = None
+            act = self._active.get(run_id)
+            rt = self._realtime_run == run_id
+        if item is not None:
+            reason = f"cancelled by {actor} before it started"
+            self.storage.write(lambda db: crud.update_run(
+                db, run_id, status="cancelled", incomplete_reason=reason, ended=utcnow()))
+            self.hub.publish_batch(run_id, None)
+            return "cancelled"
+        if act is not None:
+            self._request_stop(act, f"stopped by {actor}")
+            return "stopping"
+        if rt:
+            self.realtime.stop(f"stopped by {actor}")
+            return "stopping"
+        raise Conflict(f"run {run_id} is not queued or running; nothing to stop")
+
+    def estop(self, *, actor: str) -> dict[str, Any]:
+        """Emergency stop: every trial stops, the queue holds until :meth:`resume`."""
+        with self._cv:
+            self._safety = "estop"
+            active = list(self._active.values())
+            rt = self._realtime_run
+        self.realtime.estop()
+        for act in active:
+            self._request_stop(act, f"e-stop by {actor}")
+        stopped = [a.run_id for a in active] + ([rt] if rt is not None else [])
+        for rid in stopped:
+            self.storage.submit(lambda db, r=rid: crud.add_events(
+                db, r, [{"kind": "estop", "detail": {"by": actor}}]))
+        self.hub.publish({"safety": "estop"})
+        return {"safety": "estop", "stopped_runs": stopped}
+
+    def resume(self, *, actor: str) -> dict[str, Any]:
+        """Leave e-stop / safe hold.
+
+        Raises:
+            Conflict: the safety state is already normal.
+        """
+        with self._cv:
+            if self._safety == "normal":
+                raise Conflict("safety state is already 'normal'; nothing to resume "
+                               "(resume is for after an e-stop or a safe hold)")
+            rt = self._realtime_run
+        if rt is not None:
+            self.realtime.resume()
+        with self._cv:
+            self._safety = "normal"
+            self._cv.notify_all()
+        self.hub.publish({"safety": "normal"})
+        return {"safety": "normal"}
+
+    def rotate_keys(self, node: str, *, actor: str) -> list[dict[str, Any]]:
+        """Rotate keys of the active real-time trial (raises ``RealtimeUnavailable``)."""
+        with self._cv:
+            rt = self._realtime_run
+        if rt is None:
+            raise RealtimeUnavailable(
+                "no real-time trial is active; key rotation acts on the running nodes' keys "
+                "— start a real-time trial first (batch trials use fresh keys per run)")
+        infos = self.realtime.rotate_keys(node)  # type: ignore[arg-type]
+        for info in infos:
+            self.storage.write(lambda db, i=info: crud.record_key(
+                db, node=str(i["node"]), epoch=int(i["epoch"]), group=str(i["group"]),
+                fingerprint=str(i["fingerprint"]), run_id=rt))
+        return infos
+
+    def status(self) -> dict[str, Any]:
+        """Queue length, active trials with progress, safety state."""
+        with self._cv:
+            return {
+                "queue_length": len(self._queue),
+                "queued_runs": [r for r, _ in self._queue],
+                "active_batch": [{"run_id": a.run_id, "progress": a.progress,
+                                  "stopping": a.stop_reason is not None}
+                                 for a in self._active.values()],
+                "active_realtime": self._realtime_run,
+                "safety": self._safety,
+                "workers": self.workers,
+            }
+
+    # -- internals -------------------------------------------------------------------
+    def _request_stop(self, act: _Active, reason: str) -> None:
+        if act.stop_reason is None:
+            act.stop_reason = reason
+        try:
+            act.conn.send("stop")
+        except (OSError, ValueError):
+            pass
+
+    def _dispatch_loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._shutting_down and (
+                        not self._queue or len(self._active) >= self.workers
+                        or self._safety != "normal"):
+                    self._cv.wait()
+                if self._shutting_down:
+                    return
+                run_id, config = self._queue.popleft()
+                try:
+                    self._launch(run_id, config)
+                except Exception as exc:
+                    log.exception("run %d: could not start a worker", run_id)
+                    msg = f"could not start a worker process: {exc}"
+                    self.storage.submit(lambda db, r=run_id, m=msg: crud.update_run(
+                        db, r, status="failed", fault_summary=m, ended=utcnow()))
+
+    def _launch(self, run_id: int, config: dict[str, Any]) -> None:
+        """Spawn the worker (called with ``_cv`` held)."""
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(
+            target=worker_main, name=f"encbilat-trial-{run_id}", daemon=True,
+            args=(child, self.backend_spec, run_id, config, str(self.recovery_dir)))
+        self.storage.write(lambda db: crud.update_run(db, run_id, status="running",
+                                                      started=utcnow()))
+        proc.start()
+        child.close()
+        act = _Active(run_id, proc, parent)
+        act.thread = threading.Thread(target=self._monitor, args=(act,),
+                                      name=f"encbilat-monitor-{run_id}", daemon=True)
+        self._active[run_id] = act
+        act.thread.start()
+        self.hub.publish_batch(run_id, {"status": "running", "progress": 0.0})
+
+    def _monitor(self, act: _Active) -> None:
+        result: dict[str, Any] | None = None
+        error: str | None = None
+        last_db = 0.0
+        while True:
+            try:
+                if not act.conn.poll(0.25):
+                    if not act.process.is_alive():
+                        # drain anything sent just before exit
+                        if act.conn.poll(0):
+                            continue
+                        break
+                    continue
+                msg = act.conn.recv()
+            except (EOFError, OSError):
+                break
+            if msg[0] == "progress":
+                act.progress = float(msg[1])
+                self.hub.publish_batch(act.run_id, {"status": "running",
+                                                    "progress": act.progress})
+                now = time.monotonic()
+                if now - last_db > 1.0:
+                    last_db = now
+                    p, r = act.progress, act.run_id
+                    self.storage.submit(lambda db, p=p, r=r: crud.update_run(
+                        db, r, progress=p), urgent=False)
+            elif msg[0] == "result":
+                result = msg[1]
+                break
+            elif msg[0] == "error":
+                error = str(msg[1])
+                break
+        try:
+            self._finish(act, result, error)
+        finally:
+            try:
+                act.conn.close()
+            except OSError:
+                pass
+            act.process.join(10.0)
+            with self._cv:
+                self._active.pop(act.run_id, None)
+                self._cv.notify_all()
+            self.hub.publish_batch(act.run_id, None)
+            self.hub.publish({"last_finished": act.run_id})
+
+    def _finish(self, act: _Active, result: dict[str, Any] | None, error: str | None) -> None:
+        rid = act.run_id
+        if result is not None:
+            stopped = bool(result.get("stopped")) or act.stop_reason is not None
+            status = "stopped" if stopped else "completed"
+            reason = (act.stop_reason or "stopped early") if stopped else None
+            cols, data = list(result["columns"]), np.asarray(result["data"], np.float64)
+
+            def store(db: Any) -> None:
+                if data.size:
+                    crud.append_samples(db, rid, cols, data)
+                crud.add_events(db, rid, result.get("events") or [])
+                for k in result.get("keys") or []:
+                    crud.record_key(db, node=str(k.get("node")), epoch=int(k.get("epoch", 0)),
+                                    group=str(k.get("group")),
+                                    fingerprint=str(k.get("fingerprint")), run_id=rid)
+                crud.update_run(db, rid, status=status, metrics=result.get("metrics") or {},
+                                incomplete_reason=reason, ended=utcnow(),
+                                progress=1.0 if not stopped else act.progress)
+            try:
+                self.storage.write(store, timeout=300.0)
+            except Exception as exc:
+                log.exception("run %d: storing the record failed", rid)
+                path = write_recovery_npz(self.recovery_dir / f"run-{rid}-batch.npz",
+                                          cols, data, result.get("metrics"),
+                                          result.get("events"))
+                msg = f"storing samples failed ({exc}); record kept in {path}"
+                self.storage.submit(lambda db: crud.update_run(
+                    db, rid, status="failed", fault_summary=msg, incomplete_reason=msg,
+                    ended=utcnow()))
+                return
+            try:
+                act.conn.send("ack")
+            except (OSError, ValueError):
+                pass
+            return
+        if error is not None:
+            msg = error
+        else:
+            code = act.process.exitcode
+            msg = f"worker process exited (code {code}) before reporting a result"
+        reason = f"{act.stop_reason}; then: {msg}" if act.stop_reason else msg
+        self.storage.write(lambda db: crud.update_run(
+            db, rid, status="failed", fault_summary=msg, incomplete_reason=reason,
+            ended=utcnow()))
+
+    def _rotation_loop(self) -> None:
+        last = time.monotonic()
+        while not self._shutting_down:
+            time.sleep(0.5)
+            interval = self.key_rotation_interval_s
+            if not interval or self._realtime_run is None:
+                last = time.monotonic()
+                continue
+            if time.monotonic() - last >= interval:
+                last = time.monotonic()
+                try:
+                    self.rotate_keys("both", actor="schedule")
+                    detail = {"periodic": True, "interval_s": interval}
+                    self.storage.submit(lambda db, d=detail: crud.audit(
+                        db, actor="schedule", action="keys.rotate", target="both", detail=d))
+                except Exception:
+                    log.exception("periodic key rotation failed")
