@@ -28,11 +28,11 @@ from dataclasses import dataclass
 from typing import Any, Literal, Protocol, runtime_checkable
 
 __all__ = [
+    "N_PSI",
+    "N_XI",
     "PSI_CURRENT",
     "PSI_TAU_D",
     "PSI_TAU_E",
-    "N_PSI",
-    "N_XI",
     "XI_F",
     "XI_OMEGA",
     "XI_TAU_OWN",

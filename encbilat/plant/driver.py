@@ -1,0 +1,141 @@
+"""The hardware driver protocol: what a control node needs from an arm.
+
+A node talks to its arm only through :class:`ArmDriver`, so the same loop drives the
+simulated arm (:class:`encbilat.plant.SimulatedArm`), a remote simulated arm, or a real
+two-axis arm (servo amplifiers in current mode + encoder counter board).
+
+Contract
+--------
+
+An arm has two joints, ``axes = ("yaw", "pitch")``, always in that order. Units are SI:
+angles in rad, speeds in rad/s, currents in A.
+
+``limits`` → :class:`ArmLimits`
+    Per joint: the software joint range, the rated current (the amplifier's saturation)
+    and the largest expected speed. Constant for the driver's life.
+``enable()`` / ``disable()`` / ``enabled``
+    ``enable()`` energizes the amplifiers (servo-on). ``disable()`` commands zero
+    current and turns them off; it is idempotent and must be safe to call from any state,
+    including after a fault (it is what the safety layer calls).
+``read_angles() -> (θ_yaw, θ_pitch)``
+    The latest encoder angles (quantized to the encoder resolution, 131072 counts/rev on
+    the seed's motors). Never blocks for long; raises :class:`~encbilat.errors.DriverError`
+    if the encoder cannot be read.
+``write_currents(i_yaw, i_pitch)``
+    Command motor currents, held until the next write (zero-order hold). Values beyond
+    ±rated current are clamped by the driver (as the amplifier would) and reported by
+    ``saturated``. Raises :class:`~encbilat.errors.DriverError` when not enabled or on
+    non-finite input (the amplifier is then left at zero current).
+``saturated -> (bool, bool)``
+    Whether the last write was clamped, per joint.
+``advance(dt)``
+    Let dt seconds of plant time pass. A simulated arm integrates its dynamics over dt;
+    a hardware driver returns immediately, since time passes by itself. This is what lets
+    the same node loop drive both (lock-step trials call it; the real-time loop calls it
+    and then sleeps until the next period).
+``close()``
+    Disable and release the hardware (idempotent).
+
+Example:
+    >>> from encbilat.plant import SimulatedArm, ArmDriver
+    >>> arm = SimulatedArm()
+    >>> isinstance(arm, ArmDriver)
+    True
+    >>> arm.enable(); arm.write_currents(0.0, 0.9); arm.advance(0.02)
+    >>> len(arm.read_angles())
+    2
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+from encbilat.errors import ConfigError
+
+__all__ = ["AXES", "ArmDriver", "ArmLimits", "JointLimits"]
+
+AXES: tuple[str, str] = ("yaw", "pitch")
+
+
+@dataclass(frozen=True, slots=True)
+class JointLimits:
+    """Limits of one joint.
+
+    Attributes:
+        theta_min, theta_max: software joint range in rad.
+        current_max: rated current (saturation) in A.
+        omega_max: largest expected speed in rad/s (used for signal bounds).
+        tau_max: largest expected external torque in Nm (used for signal bounds).
+    """
+
+    theta_min: float
+    theta_max: float
+    current_max: float
+    omega_max: float = 6.0
+    tau_max: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("theta_min", "theta_max", "current_max", "omega_max", "tau_max"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"JointLimits.{name}: expected a finite number, got {v!r}")
+        if not self.theta_min < self.theta_max:
+            raise ConfigError(
+                f"JointLimits: theta_min ({self.theta_min}) must be < theta_max ({self.theta_max})"
+            )
+        for name in ("current_max", "omega_max", "tau_max"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"JointLimits.{name}: must be > 0, got {getattr(self, name)}")
+
+    def signal_bound_kwargs(self, f_max: float) -> dict[str, object]:
+        """Keyword arguments for :func:`encbilat.control.signal_bounds` from these limits."""
+        return {
+            "theta_range": (self.theta_min, self.theta_max),
+            "current_max": 4.0 * self.current_max,  # commanded (unsaturated) current state
+            "omega_max": self.omega_max,
+            "tau_max": self.tau_max,
+            "f_max": f_max,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class ArmLimits:
+    """Limits of both joints."""
+
+    yaw: JointLimits
+    pitch: JointLimits
+
+    def __getitem__(self, axis: str) -> JointLimits:
+        if axis == "yaw":
+            return self.yaw
+        if axis == "pitch":
+            return self.pitch
+        raise KeyError(f"axis: expected 'yaw' or 'pitch', got {axis!r}")
+
+
+@runtime_checkable
+class ArmDriver(Protocol):
+    """A two-axis arm: read angles, write currents, enable/disable, limits, advance."""
+
+    @property
+    def limits(self) -> ArmLimits: ...
+
+    @property
+    def enabled(self) -> bool: ...
+
+    @property
+    def saturated(self) -> tuple[bool, bool]: ...
+
+    def enable(self) -> None: ...
+
+    def disable(self) -> None: ...
+
+    def read_angles(self) -> tuple[float, float]: ...
+
+    def write_currents(self, i_yaw: float, i_pitch: float) -> None: ...
+
+    def advance(self, dt: float) -> None: ...
+
+    def close(self) -> None: ...

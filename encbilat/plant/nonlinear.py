@@ -1,0 +1,217 @@
+"""Models of the nonlinear terms f(θ, ω) (cable spring, gravity, friction), seed §III-C.
+
+Two typed, JSON-serializable forms (θ in rad, ω in rad/s, f in Nm; f is part of the
+disturbance τ_d, so a positive f opposes positive motion):
+
+.. math::
+
+    f_{yaw} = a_c \\theta + b_c + a_f \\arctan(b_f \\omega + c_f) + d_f
+
+    f_{pitch} = a_g \\sin(b_g \\theta + c_g) + a_f \\arctan(b_f \\omega + c_f) + d_f \\omega + e_f
+
+Presets:
+
+- :data:`TRUE_F_YAW`, :data:`TRUE_F_PITCH` — the simulated arm's true terms (odd-symmetric
+  friction: c_f = 0 and no constant friction offset; gravity −0.05 Nm · cos θ, a hanging link).
+- :data:`SEED_F_YAW`, :data:`SEED_F_PITCH` — the seed's Table II coefficients, literally
+  (one-sided fits with unstated units; b_g ≈ 0.0189 suggests θ in degrees). Not a default.
+- :data:`ZERO_F` — f ≡ 0.
+
+Example:
+    >>> from encbilat.plant.nonlinear import CableFrictionModel, model_from_json
+    >>> m = CableFrictionModel(a_c=0.06, b_c=0.01, a_f=0.03, b_f=40.0)
+    >>> round(m(0.0, 0.0), 6)
+    0.01
+    >>> model_from_json(m.to_json()) == m
+    True
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, ClassVar
+
+import numpy as np
+import numpy.typing as npt
+
+from encbilat.errors import ConfigError
+
+__all__ = [
+    "SEED_F_PITCH",
+    "SEED_F_YAW",
+    "TRUE_F_PITCH",
+    "TRUE_F_YAW",
+    "ZERO_F",
+    "CableFrictionModel",
+    "FModel",
+    "GravityFrictionModel",
+    "ZeroModel",
+    "model_from_dict",
+    "model_from_json",
+]
+
+_atan = math.atan
+_sin = math.sin
+
+
+class _Base:
+    form: ClassVar[str]
+
+    def __post_init__(self) -> None:
+        for f in fields(self):  # type: ignore[arg-type]
+            v = getattr(self, f.name)
+            try:
+                fv = float(v)
+            except (TypeError, ValueError):
+                raise ConfigError(
+                    f"{type(self).__name__}.{f.name}: expected a finite number, got {v!r}"
+                ) from None
+            if not math.isfinite(fv):
+                raise ConfigError(
+                    f"{type(self).__name__}.{f.name}: expected a finite number, got {fv!r}"
+                )
+            object.__setattr__(self, f.name, fv)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"form": ..., <coefficients>}``, the JSON form (see :func:`model_from_dict`)."""
+        return {"form": self.form, **asdict(self)}  # type: ignore[call-overload]
+
+    def to_json(self) -> str:
+        """The model as a JSON string."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def coefficients(self) -> dict[str, float]:
+        """Coefficient name → value."""
+        return asdict(self)  # type: ignore[call-overload]
+
+    def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Vectorized f(θ, ω) over numpy arrays."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True, slots=True)
+class CableFrictionModel(_Base):
+    """Yaw form: ``f = a_c θ + b_c + a_f atan(b_f ω + c_f) + d_f``."""
+
+    form: ClassVar[str] = "cable_friction"
+    a_c: float = 0.0
+    b_c: float = 0.0
+    a_f: float = 0.0
+    b_f: float = 1.0
+    c_f: float = 0.0
+    d_f: float = 0.0
+
+    def __call__(self, theta: float, omega: float) -> float:
+        return (
+            self.a_c * theta + self.b_c + self.a_f * _atan(self.b_f * omega + self.c_f) + self.d_f
+        )
+
+    def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        th, w = np.asarray(theta, float), np.asarray(omega, float)
+        return self.a_c * th + self.b_c + self.a_f * np.arctan(self.b_f * w + self.c_f) + self.d_f
+
+
+@dataclass(frozen=True, slots=True)
+class GravityFrictionModel(_Base):
+    """Pitch form: ``f = a_g sin(b_g θ + c_g) + a_f atan(b_f ω + c_f) + d_f ω + e_f``."""
+
+    form: ClassVar[str] = "gravity_friction"
+    a_g: float = 0.0
+    b_g: float = 1.0
+    c_g: float = 0.0
+    a_f: float = 0.0
+    b_f: float = 1.0
+    c_f: float = 0.0
+    d_f: float = 0.0
+    e_f: float = 0.0
+
+    def __call__(self, theta: float, omega: float) -> float:
+        return (
+            self.a_g * _sin(self.b_g * theta + self.c_g)
+            + self.a_f * _atan(self.b_f * omega + self.c_f)
+            + self.d_f * omega
+            + self.e_f
+        )
+
+    def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        th, w = np.asarray(theta, float), np.asarray(omega, float)
+        return (
+            self.a_g * np.sin(self.b_g * th + self.c_g)
+            + self.a_f * np.arctan(self.b_f * w + self.c_f)
+            + self.d_f * w
+            + self.e_f
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class ZeroModel(_Base):
+    """f ≡ 0 (no compensation)."""
+
+    form: ClassVar[str] = "zero"
+
+    def __call__(self, theta: float, omega: float) -> float:
+        return 0.0
+
+    def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        return np.zeros(np.broadcast(np.asarray(theta), np.asarray(omega)).shape)
+
+
+FModel = CableFrictionModel | GravityFrictionModel | ZeroModel
+_FORMS: dict[str, type] = {
+    "cable_friction": CableFrictionModel,
+    "gravity_friction": GravityFrictionModel,
+    "zero": ZeroModel,
+}
+
+
+def model_from_dict(data: dict[str, Any]) -> FModel:
+    """Inverse of ``to_dict``: ``{"form": "cable_friction"|"gravity_friction"|"zero", ...}``."""
+    if not isinstance(data, dict) or "form" not in data:
+        raise ConfigError(
+            f"f model: expected a dict with a 'form' key ({sorted(_FORMS)}), got {data!r}"
+        )
+    form = data["form"]
+    cls = _FORMS.get(form)
+    if cls is None:
+        raise ConfigError(f"f model: unknown form {form!r}; expected one of {sorted(_FORMS)}")
+    coeffs = {k: v for k, v in data.items() if k != "form"}
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(coeffs) - names)
+    if unknown:
+        raise ConfigError(
+            f"f model {form!r}: unknown coefficient(s) {unknown}; expected {sorted(names)}"
+        )
+    return cls(**coeffs)  # type: ignore[no-any-return]
+
+
+def model_from_json(text: str) -> FModel:
+    """Parse a model from its JSON string."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"f model: invalid JSON ({exc})") from exc
+    return model_from_dict(data)
+
+
+#: The simulated arm's true yaw terms: cable spring 0.06 Nm/rad with 0.01 Nm pretension,
+#: Coulomb-like friction 0.015·atan(40 ω) (≤ 0.024 Nm), odd-symmetric.
+TRUE_F_YAW = CableFrictionModel(a_c=0.06, b_c=0.01, a_f=0.015, b_f=40.0, c_f=0.0, d_f=0.0)
+#: The simulated arm's true pitch terms: gravity −0.05·cos θ Nm (θ = the link's angle
+#: below the horizontal: the link hangs, gravity pulls it toward 90°; a 51 g mass at 0.1 m,
+#: consistent with the reflected inertia 4e-4 kg m²), friction 0.005·atan(50 ω) + 0.01 ω,
+#: odd-symmetric. (A link *above* the horizontal is a negative stiffness a_g sin θ that the
+#: seed's PD + DOB differential mode resists only up to ≈ J̄(K_p + g_d K_d) ≈ 0.33 Nm/rad,
+#: less at T = 20 ms; the seed's 0.47 Nm there makes the simulated pitch loop unstable.)
+TRUE_F_PITCH = GravityFrictionModel(
+    a_g=0.05, b_g=1.0, c_g=-math.pi / 2, a_f=0.005, b_f=50.0, c_f=0.0, d_f=0.01, e_f=0.0
+)
+#: Seed Table II yaw coefficients, literally.
+SEED_F_YAW = CableFrictionModel(a_c=0.0009979, b_c=0.03152, a_f=0.05736, b_f=12.98, c_f=1.275,
+                                d_f=0.7802)  # fmt: skip
+#: Seed Table II pitch coefficients, literally.
+SEED_F_PITCH = GravityFrictionModel(a_g=0.4696, b_g=0.01893, c_g=1.575, a_f=0.009764, b_f=-1197.0,
+                                    c_f=0.0, d_f=0.05194, e_f=0.003254)  # fmt: skip
+#: No nonlinear terms.
+ZERO_F = ZeroModel()

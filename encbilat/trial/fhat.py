@@ -1,0 +1,69 @@
+"""Where the controllers' f̂(θ, ω) comes from (a trial's ``f_model`` choice).
+
+- ``"identified"`` (default): the seed's identification procedure run on the default
+  simulated arm (:func:`encbilat.trial.ident.default_f_hat`, a committed result that a
+  test regenerates and compares);
+- ``"seed"``: the seed's Table II coefficients, literally;
+- ``"true"``: the simulated arm's true terms (an oracle, for comparison);
+- ``"zero"``: no compensation;
+- anything else: a JSON file ``{"yaw": {...}, "pitch": {...}}`` as written by
+  :func:`save_f_models`.
+
+Example:
+    >>> sorted(resolve_f_models("true"))
+    ['pitch', 'yaw']
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from encbilat.errors import ConfigError
+from encbilat.plant.nonlinear import (
+    SEED_F_PITCH,
+    SEED_F_YAW,
+    TRUE_F_PITCH,
+    TRUE_F_YAW,
+    ZERO_F,
+    FModel,
+    model_from_dict,
+)
+
+__all__ = ["load_f_models", "resolve_f_models", "save_f_models"]
+
+
+def save_f_models(models: dict[str, FModel], path: str | Path) -> None:
+    """Write ``{"yaw": model.to_dict(), "pitch": ...}`` as JSON."""
+    Path(path).write_text(json.dumps({k: m.to_dict() for k, m in models.items()}, indent=2))
+
+
+def load_f_models(path: str | Path) -> dict[str, FModel]:
+    """Read a JSON file written by :func:`save_f_models`."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(
+            f"f_model: {str(path)!r} is neither one of identified/seed/true/zero nor a JSON file"
+        )
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"f_model: {p} is not valid JSON ({exc})") from exc
+    if not isinstance(data, dict) or not {"yaw", "pitch"} <= set(data):
+        raise ConfigError(f"f_model: {p} must hold an object with 'yaw' and 'pitch' models")
+    return {"yaw": model_from_dict(data["yaw"]), "pitch": model_from_dict(data["pitch"])}
+
+
+def resolve_f_models(choice: str) -> dict[str, FModel]:
+    """f̂ per joint for a ``TrialConfig.f_model`` value."""
+    if choice == "identified":
+        from encbilat.trial.ident import default_f_hat
+
+        return default_f_hat()
+    if choice == "seed":
+        return {"yaw": SEED_F_YAW, "pitch": SEED_F_PITCH}
+    if choice == "true":
+        return {"yaw": TRUE_F_YAW, "pitch": TRUE_F_PITCH}
+    if choice == "zero":
+        return {"yaw": ZERO_F, "pitch": ZERO_F}
+    return load_f_models(choice)

@@ -1,0 +1,471 @@
+"""The lock-step runner: leader and follower stepped in one process, as fast as possible.
+
+Per step k, each side (:class:`SideCore`), exactly the seed's equations with zero-delay
+θ and one-step-old τ̂_e:
+
+1. read θ_k from its arm, ω_k by the pseudo-derivative, f̂_k = f̂(θ_k, ω_k);
+2. ``msg = ctrl.outgoing(θ_k)`` per joint, sent through the side's
+   :class:`~encbilat.trial.transport.Endpoint`;
+3. receive the peer's messages, ``ctrl.incoming(peer_msg)``;
+4. ``out = ctrl.step(θ_k, ω_k, f̂_k)``; plant-side saturation of ``out.current``;
+   ``arm.write_currents``; then both arms ``advance(T)``.
+
+Plain mode is deterministic. Controllers are built (and in encrypted mode the overflow
+check runs) before the first step.
+
+Example:
+    >>> from encbilat.trial import TrialConfig, run_trial
+    >>> res = run_trial(TrialConfig(scenario="free-motion", duration_s=1.0, f_model="true"))
+    >>> len(res.record), res.metrics["deadline_misses"]
+    (50, 0)
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from encbilat.control.bilateral import controller_matrix, signal_bounds
+from encbilat.control.factory import JOINTS, SideKeys, build_side_controllers
+from encbilat.control.interface import JointController, PeerMessage, Role
+from encbilat.control.observers import PseudoDerivative
+from encbilat.control.params import SEED_PITCH, SEED_YAW, ControllerParams
+from encbilat.errors import ConfigError
+from encbilat.plant.arm import DEFAULT_ARM, ArmParams, SimulatedArm
+from encbilat.plant.driver import ArmDriver
+from encbilat.plant.environment import Block
+from encbilat.plant.nonlinear import FModel
+from encbilat.plant.operator import (
+    Chirp,
+    Constant,
+    CsvTrajectory,
+    Hand,
+    HoldAndPush,
+    InteractiveTarget,
+    Sine,
+    Trajectory,
+)
+from encbilat.trial.config import TrialConfig
+from encbilat.trial.fhat import resolve_f_models
+from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder, TrialRecord
+from encbilat.trial.scenario import Scenario
+from encbilat.trial.transport import Endpoint, EndpointPairFactory, memory_pair
+
+__all__ = [
+    "CONTROLLER_PARAMS",
+    "SideCore",
+    "TrialResult",
+    "build_scene",
+    "run_trial",
+]
+
+#: Servo-on settling time on the brakes before t = 0 (s).
+PREROLL_S = 0.5
+#: Controller parameters per joint (seed Table II).
+CONTROLLER_PARAMS: dict[str, ControllerParams] = {"yaw": SEED_YAW, "pitch": SEED_PITCH}
+
+
+@dataclass
+class TrialResult:
+    """What :func:`run_trial` returns.
+
+    Attributes:
+        record: the merged :class:`~encbilat.trial.record.TrialRecord`.
+        metrics: JSON-able metrics (:func:`~encbilat.trial.metrics.compute_metrics`).
+        events: JSON-able event list (start, contact, saturation, stop, end...).
+        config: the configuration that ran.
+        nodes: the per-node records {"leader": ..., "follower": ...}.
+    """
+
+    record: TrialRecord
+    metrics: dict[str, Any]
+    events: list[dict[str, Any]]
+    config: TrialConfig
+    nodes: dict[str, Any] = field(default_factory=dict)
+
+
+class SideCore:
+    """One side's plant-side step logic (arm I/O, ω, f̂, controllers, saturation).
+
+    Args:
+        role: "leader" or "follower".
+        arm: any :class:`~encbilat.plant.ArmDriver`.
+        controllers: {"yaw": JointController, "pitch": JointController}.
+        f_hat: {"yaw": FModel, "pitch": FModel} used as f̂(θ, ω).
+        period_s: T.
+        g_p: {"yaw": g_p, "pitch": g_p} pseudo-derivative cut-offs.
+    """
+
+    def __init__(
+        self,
+        role: Role,
+        arm: ArmDriver,
+        controllers: dict[str, JointController],
+        f_hat: dict[str, FModel],
+        period_s: float,
+        g_p: dict[str, float],
+    ) -> None:
+        self.role = role
+        self.arm = arm
+        self.ctrl_yaw = controllers["yaw"]
+        self.ctrl_pitch = controllers["pitch"]
+        self.f_yaw = f_hat["yaw"]
+        self.f_pitch = f_hat["pitch"]
+        self.pd_yaw = PseudoDerivative(g_p["yaw"], period_s)
+        self.pd_pitch = PseudoDerivative(g_p["pitch"], period_s)
+        lim = arm.limits
+        self.imax_yaw = lim.yaw.current_max
+        self.imax_pitch = lim.pitch.current_max
+        self.T = period_s
+        self._sense: tuple[float, ...] = (0.0,) * 6
+        self._last_peer: dict[str, PeerMessage] | None = None
+
+    def sense(self) -> dict[str, PeerMessage]:
+        """Steps 1–2: read θ_k, compute ω_k and f̂_k, return the outgoing messages."""
+        th_y, th_p = self.arm.read_angles()
+        w_y = self.pd_yaw.step(th_y)
+        w_p = self.pd_pitch.step(th_p)
+        f_y = self.f_yaw(th_y, w_y)
+        f_p = self.f_pitch(th_p, w_p)
+        self._sense = (th_y, th_p, w_y, w_p, f_y, f_p)
+        return {"yaw": self.ctrl_yaw.outgoing(th_y), "pitch": self.ctrl_pitch.outgoing(th_p)}
+
+    def actuate(self, step: int, peer: dict[str, PeerMessage] | None) -> tuple[Any, ...]:
+        """Steps 3–4: feed the peer's messages, step the controllers, write currents.
+
+        ``peer`` None (nothing arrived) holds the last input and flags ``stale_input``.
+        Returns the record row in :data:`~encbilat.trial.record.NODE_COLUMNS` order.
+        """
+        stale = 0
+        if peer is None:
+            peer = self._last_peer
+            stale = 1
+            if peer is None:
+                raise ConfigError(
+                    f"{self.role}: no peer message at step {step} (none ever received)"
+                )
+        self._last_peer = peer
+        th_y, th_p, w_y, w_p, f_y, f_p = self._sense
+        cy, cp = self.ctrl_yaw, self.ctrl_pitch
+        cy.incoming(peer["yaw"])
+        cp.incoming(peer["pitch"])
+        oy = cy.step(th_y, w_y, f_y)
+        op = cp.step(th_p, w_p, f_p)
+        iy, ip = oy.current, op.current
+        my, mp = self.imax_yaw, self.imax_pitch
+        sy = sp = 0
+        if iy > my:
+            iy, sy = my, 1
+        elif iy < -my:
+            iy, sy = -my, 1
+        if ip > mp:
+            ip, sp = mp, 1
+        elif ip < -mp:
+            ip, sp = -mp, 1
+        if not (math.isfinite(iy) and math.isfinite(ip)):
+            self.arm.disable()
+            raise ConfigError(
+                f"{self.role}: controller produced a non-finite current at step {step}"
+            )
+        self.arm.write_currents(iy, ip)
+        epoch = getattr(peer["yaw"], "epoch", 0)
+        return (
+            step, step * self.T, th_y, th_p, w_y, w_p, iy, ip, oy.current, op.current,
+            oy.tau_e, op.tau_e, oy.tau_d, op.tau_d, oy.delta, op.delta, f_y, f_p,
+            (oy.compute_s + op.compute_s) * 1e3, sy, sp, math.nan, 0, stale, 0, epoch,
+        )  # fmt: skip
+
+
+def _trajectory(sc: Scenario, axis: str, rng: random.Random) -> Trajectory:
+    center = math.radians(getattr(sc, f"{axis}_center_deg"))
+    amp = math.radians(getattr(sc, f"{axis}_amplitude_deg"))
+    freq = getattr(sc, f"{axis}_freq_hz")
+    kind = sc.trajectory
+    if kind == "sine":
+        return Sine(center, amp, freq)
+    if kind == "chirp":
+        return Chirp(center, amp, freq, sc.chirp_f1_hz, sc.duration_s)
+    if kind == "interactive":
+        return InteractiveTarget(center)
+    if kind == "csv":
+        if axis == "yaw":
+            return CsvTrajectory.from_csv(sc.csv_path, degrees=True)
+        return Constant(center)
+    # hold-and-push: only the block's axis moves and pushes; the other holds its center
+    if axis != sc.block_axis:
+        return Constant(center)
+    hold = math.radians(sc.block_angle_deg)
+    direction = 1.0 if hold >= center else -1.0
+    return HoldAndPush(
+        start=center, hold=hold, push=direction * sc.push_torque_nm, t_start=0.5,
+        t_move=sc.move_s, t_push=sc.push_start_s, t_ramp=sc.push_ramp_s, t_hold=sc.push_hold_s,
+        t_return=sc.move_s,
+    )  # fmt: skip
+
+
+@dataclass
+class Scene:
+    """The physical set-up of a teleoperation trial (two arms, hands, block)."""
+
+    leader_arm: SimulatedArm
+    follower_arm: SimulatedArm
+    hands: dict[str, Hand]
+    block: Block | None
+
+
+def build_scene(sc: Scenario, *, arm: ArmParams = DEFAULT_ARM, seed: int = 0) -> Scene:
+    """Build the arms, the operator's hands and the follower's environment for a scenario."""
+    rng = random.Random(seed)
+    theta0 = []
+    hands: dict[str, Hand] = {}
+    for axis in ("yaw", "pitch"):
+        traj = _trajectory(sc, axis, rng)
+        hands[axis] = Hand(
+            traj, getattr(sc, f"hand_stiffness_{axis}"), getattr(sc, f"hand_damping_{axis}")
+        )
+        th0 = traj.sample(0.0)[0]
+        if isinstance(traj, InteractiveTarget):
+            traj._t_last = None  # sampling at 0 must not consume time
+        theta0.append(th0)
+    leader = SimulatedArm(arm, theta0=(theta0[0], theta0[1]))
+    follower = SimulatedArm(arm, theta0=(theta0[0], theta0[1]))
+    for axis, hand in hands.items():
+        leader.attach(axis, hand)
+        if sc.hand_noise_nm > 0:
+            leader.attach(axis, _Tremor(sc.hand_noise_nm, rng.random()))
+    block = None
+    if sc.environment != "free":
+        block_theta = math.radians(sc.block_angle_deg)
+        center = math.radians(getattr(sc, f"{sc.block_axis}_center_deg"))
+        direction = 1 if block_theta >= center else -1
+        block = Block(block_theta, sc.block_stiffness, sc.block_damping, direction,
+                      "aluminum" if sc.environment == "hard" else "sponge")  # fmt: skip
+        follower.attach(sc.block_axis, block)
+    return Scene(leader, follower, hands, block)
+
+
+class _Tremor:
+    """Seeded band-limited hand tremor (a push term), deterministic per seed."""
+
+    def __init__(self, amplitude: float, seed: float) -> None:
+        self._rng = random.Random(seed)
+        self.amplitude = amplitude
+        self._value = 0.0
+
+    def terms(self, t: float) -> Any:
+        from encbilat.plant.terms import SpringTerm
+
+        self._value = 0.98 * self._value + 0.2 * self._rng.gauss(0.0, self.amplitude)
+        return SpringTerm(0.0, 0.0, 0.0, 0.0, self._value)
+
+
+def _resolve_endpoints(
+    endpoints: EndpointPairFactory | tuple[Endpoint, Endpoint] | None,
+) -> tuple[Endpoint, Endpoint]:
+    if endpoints is None:
+        return memory_pair()
+    if callable(endpoints):
+        pair = endpoints()
+    else:
+        pair = endpoints
+    if not (isinstance(pair, tuple) and len(pair) == 2):
+        raise ConfigError("endpoints: expected a factory returning (leader_ep, follower_ep)")
+    return pair
+
+
+def _recv_step(ep: Endpoint, step: int) -> dict[str, PeerMessage] | None:
+    """The peer's messages for ``step``: older ones are skipped; None if absent."""
+    while True:
+        got = ep.recv()
+        if got is None:
+            return None
+        k, msgs = got
+        if k == step:
+            return msgs
+        if k > step:  # from the future: cannot happen in lock-step; treat as current
+            return msgs
+
+
+def _make_keys(config: TrialConfig) -> tuple[SideKeys, SideKeys]:
+    import importlib
+
+    try:
+        crypto = importlib.import_module("encbilat.crypto")
+    except ImportError as exc:
+        raise ConfigError(f"mode 'encrypted' needs encbilat.crypto ({exc})") from exc
+    group = crypto.get_group(config.group)
+    kl = crypto.KeyPair.generate(group, epoch=0)
+    kf = crypto.KeyPair.generate(group, epoch=0)
+    return SideKeys(kl, kf.public), SideKeys(kf, kl.public)
+
+
+def run_trial(
+    config: TrialConfig,
+    *,
+    progress: Callable[[float], None] | None = None,
+    stop: threading.Event | None = None,
+    endpoints: EndpointPairFactory | tuple[Endpoint, Endpoint] | None = None,
+    arm: ArmParams = DEFAULT_ARM,
+) -> TrialResult:
+    """Run one trial to completion (or until ``stop`` is set).
+
+    Args:
+        config: the trial configuration (validated on construction).
+        progress: called with the completed fraction (0…1) about every 1 %.
+        stop: set it to end the trial early (the record keeps the steps run).
+        endpoints: factory (or ready pair) of (leader, follower) endpoints; default
+            in-memory.
+        arm: the simulated arms' true physics (both arms alike).
+
+    Returns:
+        :class:`TrialResult` with the merged record, metrics and events.
+
+    Raises:
+        ConfigError: invalid configuration (before any step runs).
+        OverflowRiskError: encrypted mode with γ's that could overflow (before any step).
+    """
+    if not isinstance(config, TrialConfig):
+        raise ConfigError(f"run_trial: expected a TrialConfig, got {type(config).__name__}")
+    sc = config.resolved_scenario()
+    if sc.is_ident:
+        from encbilat.trial.ident import run_ident_trial
+
+        return run_ident_trial(config, progress=progress, stop=stop, arm=arm)
+    T = config.period_s
+    n = config.n_steps()
+    f_hat = resolve_f_models(config.f_model)
+    phis = {j: controller_matrix(CONTROLLER_PARAMS[j], T) for j in JOINTS}
+    g_p = {j: CONTROLLER_PARAMS[j].g_p for j in JOINTS}
+    if config.mode == "encrypted":
+        config.check_overflow()  # refuse unsafe γ's before generating keys or stepping
+        keys_l, keys_f = _make_keys(config)
+        bounds = {
+            j: signal_bounds(CONTROLLER_PARAMS[j], T,
+                             **arm.limits[j].signal_bound_kwargs(f_max=2.0))  # type: ignore[arg-type]
+            for j in JOINTS
+        }  # fmt: skip
+        kw: dict[str, Any] = dict(gamma_c=config.gamma_c, gamma_p=config.gamma_p,
+                                  xi_bounds=bounds, shadow=config.shadow)  # fmt: skip
+        ctrl_l = build_side_controllers("encrypted", "leader", phis, keys=keys_l, **kw)
+        ctrl_f = build_side_controllers("encrypted", "follower", phis, keys=keys_f, **kw)
+    else:
+        ctrl_l = build_side_controllers("plain", "leader", phis)
+        ctrl_f = build_side_controllers("plain", "follower", phis)
+    scene = build_scene(sc, arm=arm, seed=config.seed)
+    ep_l, ep_f = _resolve_endpoints(endpoints)
+    leader = SideCore("leader", scene.leader_arm, ctrl_l, f_hat, T, g_p)
+    follower = SideCore("follower", scene.follower_arm, ctrl_f, f_hat, T, g_p)
+    meta = {"period_s": T, "mode": config.mode, "scenario": sc.name}
+    rec_l = NodeRecordBuilder("leader", NODE_COLUMNS, meta)
+    rec_f = NodeRecordBuilder("follower", NODE_COLUMNS, meta)
+    extras_rows: list[tuple[float, float, float, int, float]] = []
+    events: list[dict[str, Any]] = [{"step": 0, "t": 0.0, "event": "start",
+                                     "scenario": sc.name, "mode": config.mode}]  # fmt: skip
+    hand_y, hand_p = scene.hands["yaw"], scene.hands["pitch"]
+    block = scene.block
+    block_idx = 0 if sc.block_axis == "yaw" else 1
+    arm_l, arm_f = scene.leader_arm, scene.follower_arm
+    arm_l.enable()
+    arm_f.enable()
+    # Servo-on settling: both arms on their brakes while the observers converge
+    # (unrecorded steps with negative numbers), then release at t = 0.
+    n_pre = round(PREROLL_S / T)
+    for arm_ in (arm_l, arm_f):
+        arm_.set_brake(True)
+    for k in range(-n_pre, 0):
+        ml = leader.sense()
+        mf = follower.sense()
+        ep_l.send(k, ml)
+        ep_f.send(k, mf)
+        leader.actuate(k, _recv_step(ep_l, k))
+        follower.actuate(k, _recv_step(ep_f, k))
+        arm_l.advance(T)
+        arm_f.advance(T)
+    for arm_ in (arm_l, arm_f):
+        arm_.set_brake(False)
+        arm_.t = 0.0
+    every = max(1, n // 100)
+    in_contact = False
+    sat_prev = (0, 0, 0, 0)
+    wall0 = time.perf_counter()
+    k = 0
+    try:
+        for k in range(n):
+            if stop is not None and k % 16 == 0 and stop.is_set():
+                events.append({"step": k, "t": k * T, "event": "stopped"})
+                break
+            ml = leader.sense()
+            mf = follower.sense()
+            ep_l.send(k, ml)
+            ep_f.send(k, mf)
+            row_l = leader.actuate(k, _recv_step(ep_l, k))
+            row_f = follower.actuate(k, _recv_step(ep_f, k))
+            rec_l.append_row(row_l)
+            rec_f.append_row(row_f)
+            # the hand's target for this period is sampled inside advance(); record it after
+            arm_l.advance(T)
+            arm_f.advance(T)
+            sink = 0.0
+            contact = 0
+            if block is not None:
+                pen = block.penetration(row_f[2 + block_idx])
+                sink = math.degrees(pen)
+                contact = 1 if pen > 0.0 else 0
+                if contact != in_contact:
+                    in_contact = bool(contact)
+                    events.append({"step": k, "t": k * T,
+                                   "event": "contact" if contact else "release"})  # fmt: skip
+            extras_rows.append(
+                (hand_y.last_target[0], hand_p.last_target[0], hand_y.last_target[2] +
+                 hand_p.last_target[2], contact, sink)
+            )  # fmt: skip
+            sat = (row_l[19], row_l[20], row_f[19], row_f[20])
+            if sat != sat_prev:
+                if any(s and not p for s, p in zip(sat, sat_prev)):
+                    events.append({"step": k, "t": k * T, "event": "saturation",
+                                   "which": [n_ for n_, s, p in zip(
+                                       ("l_yaw", "l_pitch", "f_yaw", "f_pitch"), sat, sat_prev)
+                                       if s and not p]})  # fmt: skip
+                sat_prev = sat
+            if progress is not None and k % every == 0:
+                progress(k / n)
+    finally:
+        arm_l.disable()
+        arm_f.disable()
+    wall = time.perf_counter() - wall0
+    node_l, node_f = rec_l.build(), rec_f.build()
+    if extras_rows:
+        cols = list(zip(*extras_rows))
+    else:
+        cols = [[], [], [], [], []]
+    extras = {
+        "target_l_yaw": cols[0],
+        "target_l_pitch": cols[1],
+        "push_nm": cols[2],
+        "contact": cols[3],
+        "sink_deg": cols[4],
+    }
+    trial_meta = {
+        "scenario": sc.to_dict(),
+        "config": config.to_dict(),
+        "wall_s": wall,
+        "realtime_factor": (len(node_l) * T / wall) if wall > 0 else None,
+        "block": None if block is None else {
+            "axis": sc.block_axis, "theta_contact": block.theta_contact,
+            "stiffness": block.stiffness, "direction": block.direction,
+        },
+    }  # fmt: skip
+    record = TrialRecord.from_nodes(node_l, node_f, extras, trial_meta)
+    events.append({"step": len(node_l), "t": len(node_l) * T, "event": "end", "wall_s": wall})
+    if progress is not None:
+        progress(1.0)
+    from encbilat.trial.metrics import compute_metrics
+
+    metrics = compute_metrics(record)
+    metrics["realtime_factor"] = trial_meta["realtime_factor"]
+    return TrialResult(record, metrics, events, config, {"leader": node_l, "follower": node_f})
