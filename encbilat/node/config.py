@@ -17,8 +17,10 @@ the fix. Example (leader of a two-process run on loopback)::
       "scenario": "free-motion", "overrides": {}, "seed": 0,
       "watchdog_periods": null,       # default: the number of periods in 100 ms
       "rotate_every_s": null,         # periodic key rotation
+      "f_model": "identified",        # f̂ source: identified | seed | true | zero
       "record_path": "out/leader.npz",
-      "recovery_dir": "recovery"
+      "recovery_dir": "recovery",     # recovery file: run-<run_id>-<role>.npz
+      "run_id": 17                    # optional, set by the lab server
     }
 """
 
@@ -82,6 +84,8 @@ class NodeConfig:
     record_path: Path | None = None
     recovery_dir: Path = Path("recovery")
     telemetry_period_s: float = 0.02
+    f_model: str = "identified"
+    run_id: int | None = None
 
     @classmethod
     def load(cls, path: str | Path) -> NodeConfig:
@@ -163,6 +167,12 @@ class NodeConfig:
             val = data.get(key, 1e16)
             if not isinstance(val, int | float) or not math.isfinite(val) or val < 1:
                 raise ConfigError(f"{key} must be a finite number ≥ 1; got {val!r}")
+        f_model = data.get("f_model", "identified")
+        if not isinstance(f_model, str):
+            raise ConfigError(f"f_model must be a name like 'identified'; got {f_model!r}")
+        run_id = data.get("run_id")
+        if run_id is not None and (not isinstance(run_id, int) or run_id < 0):
+            raise ConfigError(f"run_id must be a non-negative integer; got {run_id!r}")
         seed = data.get("seed", 0)
         if not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer; got {seed!r}")
@@ -178,4 +188,5 @@ class NodeConfig:
             record_path=Path(data["record_path"]) if data.get("record_path") else None,
             recovery_dir=Path(data.get("recovery_dir", "recovery")),
             telemetry_period_s=float(data.get("telemetry_period_s", 0.02)),
+            f_model=f_model, run_id=run_id,
         )

@@ -23,6 +23,8 @@ opcode   request payload     ok response payload
 ``A``    f64 dt [s]          — (simulators: let dt of plant time pass;
                              hardware: ignore, time passes by itself)
 ``S``    f64 × 2, f64 dt     u8 × 2 saturated, f64 × 2 angles: W, A, R at once
+``B``    u8 engaged (0/1)    — (holding brake; a bridge without one ignores it;
+                             a simulator restarts its scenario clock on release)
 ``Q``    —                   — (close the connection)
 =======  ==================  ===============================================
 
@@ -159,6 +161,10 @@ class RemoteArmDriver:
         """Let dt seconds of plant time pass (a hardware bridge ignores this)."""
         self._call(b"A" + _F1.pack(float(dt)))
 
+    def set_brake(self, engaged: bool) -> None:
+        """Engage or release the holding brake (ignored by bridges without one)."""
+        self._call(b"B" + bytes([1 if engaged else 0]))
+
     def step(self, i_yaw: float, i_pitch: float, dt: float) -> tuple[float, float]:
         """Write, advance and read in one round trip; returns the new angles."""
         out = self._call(b"S" + _F3.pack(float(i_yaw), float(i_pitch), float(dt)), 18)
@@ -221,7 +227,7 @@ class ArmServer:
             b"R": (0, self._read),
             b"W": (16, self._write),
             b"A": (8, self._advance),
-            b"S": (24, self._step),
+            b"S": (24, self._step), b"B": (1, self._brake),
         }
         while not self._stop.is_set():
             try:
@@ -285,6 +291,12 @@ class ArmServer:
         if not (0.0 < dt <= 1.0):
             raise DriverError(f"advance dt must be within (0, 1] s; got {dt}")
         self.arm.advance(dt)
+        return b""
+
+    def _brake(self, payload: bytes) -> bytes:
+        setter = getattr(self.arm, "set_brake", None)
+        if setter is not None:
+            setter(bool(payload[0]))
         return b""
 
     def _step(self, payload: bytes) -> bytes:

@@ -1,0 +1,560 @@
+"""One side (leader or follower) in real time: the node's step loop.
+
+Every period T the node
+
+1. waits for the deadline (sleeps to just before it, spins the rest) and records the
+   start jitter;
+2. reads the arm, computes ω by pseudo-differentiation and f̂(θ, ω);
+3. runs the controller of each joint on the latest valid peer input (encrypted: the
+   peer's ciphertexts were pre-decrypted when their packet arrived), applies the
+   current after the plant-side limits (saturation, joint range);
+4. sends θ_k and τ̂_e,k to the peer (under the peer's key) in one authenticated packet;
+
+and between periods it receives and checks packets, pre-decrypts peer inputs,
+refills randomizer pools, runs the key-rotation protocol, the watchdog and the
+supervisor channel. The step itself does no work that could have been done earlier.
+
+Safety (see :mod:`encbilat.node.safety`): peer silent for more than
+``watchdog_periods`` → SAFE_HOLD (the follower holds its last angle with a local
+plaintext position loop, the leader drops force feedback); a decoded value beyond
+its bound → fault → SAFE_HOLD; e-stop → zero current from the next period; nothing
+resumes without a resume command.
+
+Key rotation (``rotate`` command or ``rotate_every_s``): the node prepares a new key
+and Enc(Φ) in a background thread, announces it (epoch e+1) with a switch step, the
+peer acknowledges and encrypts under the new key, the node switches its controllers
+at the switch step, keeps the old secret for ``grace_steps`` and then drops it; data
+under a retired epoch is then rejected by the link ("epoch").
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from encbilat.control.interface import JointController, PeerMessage
+from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
+from encbilat.node.config import NodeConfig
+from encbilat.node.safety import SafetyMonitor, SafetyState
+from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder
+
+__all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
+
+JOINTS = ("yaw", "pitch")
+_SPIN_S = 0.0004  # sleep until this long before the deadline, then spin
+
+
+@dataclass
+class NodeResult:
+    """What a node hands its supervisor at the end of a trial."""
+
+    role: str
+    record: Any  # encbilat.trial.record.NodeRecord
+    events: list[dict]
+    link: dict[str, int]
+    counters: dict[str, int]
+    keys: list[dict]
+    record_path: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+class RealtimeNode:
+    """A leader or follower node running in real time.
+
+    Parameters
+    ----------
+    config : NodeConfig
+        Validated configuration.
+    link_secret : bytes
+        The session's 32-byte link secret.
+    transport : DatagramTransport
+        Where packets go (UDP in production; any transport in tests).
+    arm : ArmDriver
+        The arm (in-process simulation, remote bridge or hardware).
+    setup : encbilat.node.plant.SideSetup
+        Controller matrices, signal bounds, f̂ models and limits of this side.
+    channel : SupervisorChannel or None
+        Telemetry out, commands in.
+    """
+
+    def __init__(self, config: NodeConfig, *, link_secret: bytes, transport: Any, arm: Any,
+                 setup: Any, channel: Any = None, group: Any = None) -> None:
+        from encbilat.link import LinkConfig, LinkReceiver, LinkSender
+
+        self.cfg = config
+        self.role = config.role
+        self.arm = arm
+        self.setup = setup
+        self.transport = transport
+        self.channel = channel
+        self.group = group
+        self.monitor = SafetyMonitor(node=self.role)
+        link_cfg = LinkConfig(session_id=config.session_id, mode=config.mode,
+                              group=group if config.mode == "encrypted" else None,
+                              max_age_steps=config.stale_steps)
+        self.tx = LinkSender(link_secret, link_cfg, self.role)
+        self.rx = LinkReceiver(link_secret, link_cfg, self.role)
+        self.counters: Counter[str] = Counter()
+        self.record = NodeRecordBuilder(self.role)
+        self.keys_log: list[dict] = []
+        self._commands: list[dict] = []
+        self._cmd_lock = threading.Lock()
+        self._keypair: Any = None
+        self._peer_pk: Any = None
+        self._ctrl: dict[str, JointController] = {}
+        self._k = 0
+        self._last_peer_data_step = -1
+        self._last_peer_rx_k = -1
+        self._peer_used_step = -1
+        self._peer_fresh = False
+        self._hold_angles: np.ndarray | None = None
+        self._rotation: dict[str, Any] | None = None
+        self._next_rotation_k: int | None = None
+        self._retire_at: int | None = None
+        self._peer_stopped = False
+        self._prev_pending: dict[str, PeerMessage] | None = None
+
+    # ------------------------------------------------------------------ commands
+    def command(self, cmd: dict) -> None:
+        """Queue a supervisor command (thread-safe); e-stop takes effect next period."""
+        if cmd.get("cmd") == "estop":
+            # Act before the queue is drained: the next step already writes zero current.
+            self.monitor.estop(self._k, "e-stop command")
+        with self._cmd_lock:
+            self._commands.append(cmd)
+
+    def _take_commands(self) -> list[dict]:
+        with self._cmd_lock:
+            cmds, self._commands = self._commands, []
+        return cmds
+
+    # ------------------------------------------------------------------ keys
+    def _new_keypair(self, epoch: int) -> Any:
+        from encbilat.crypto import KeyPair
+
+        kp = KeyPair.generate(self.group, epoch=epoch)
+        self.keys_log.append({"node": self.role, "epoch": epoch, "fingerprint": kp.fingerprint,
+                              "group": self.group.name, "created": time.time(),
+                              "retired": None})
+        self._send_channel({"type": "keys", "epoch": epoch, "fingerprint": kp.fingerprint,
+                            "group": self.group.name})
+        return kp
+
+    def _send_channel(self, msg: dict, *, droppable: bool = False) -> None:
+        if self.channel is not None:
+            self.channel.send(msg, droppable=droppable)
+
+    def _event(self, kind: str, detail: str = "") -> None:
+        ev = self.monitor.log(self._k, kind, detail)
+        self._send_channel({"type": "event", **ev.to_dict()})
+
+    # ------------------------------------------------------------------ handshake
+    def handshake(self, timeout_s: float = 15.0) -> None:
+        """Exchange hellos (public keys) with the peer; raises on timeout."""
+        from encbilat.link import PacketType
+
+        if self.cfg.mode == "encrypted":
+            self._keypair = self._new_keypair(0)
+        deadline = time.monotonic() + timeout_s
+        got_peer = False
+        acked = False
+        next_send = 0.0
+        while time.monotonic() < deadline:
+            now = time.monotonic()
+            if now >= next_send:
+                pk = self._keypair.public if self._keypair is not None else None
+                self.transport.send(self.tx.pack_hello(0, public_key=pk))
+                if got_peer:
+                    self.transport.send(self.tx.pack_key_ack(0, epoch=0))
+                next_send = now + 0.05
+            data = self.transport.recv()
+            if data is None:
+                if got_peer and acked:
+                    break
+                time.sleep(0.002)
+                continue
+            pkt = self.rx.accept(data)
+            if pkt is None:
+                continue
+            if pkt.type == PacketType.HELLO:
+                if self.cfg.mode == "encrypted":
+                    self._peer_pk = pkt.payload.public_key
+                got_peer = True
+            elif pkt.type == PacketType.KEY_ACK:
+                acked = True
+            elif pkt.type == PacketType.DATA and got_peer:
+                acked = True  # the peer is already running: it has our key
+        else:
+            raise SafetyFault(f"{self.role}: no handshake with the peer within {timeout_s} s")
+        # Tell the peer once more that we have its key, then start.
+        self.transport.send(self.tx.pack_key_ack(0, epoch=0))
+        self._event("handshake", "public keys exchanged" if self._peer_pk else "plain mode")
+        self._build_controllers()
+
+    def _build_controllers(self) -> None:
+        from encbilat.control.factory import build_side_controllers
+
+        keys = None
+        if self.cfg.mode == "encrypted":
+            from encbilat.control.factory import SideKeys
+
+            keys = SideKeys(own=self._keypair, peer_public=self._peer_pk)
+        self._ctrl = build_side_controllers(
+            self.cfg.mode, self.role, self.setup.phis, keys=keys, gamma_c=self.cfg.gamma_c,
+            gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True)
+
+    # ------------------------------------------------------------------ rotation
+    def _start_rotation(self) -> None:
+        if self.cfg.mode != "encrypted" or self._rotation is not None:
+            return
+        epoch = self._keypair.epoch + 1
+        kp = self._new_keypair(epoch)
+        state: dict[str, Any] = {"keypair": kp, "ready": threading.Event(), "error": None}
+
+        def prepare() -> None:
+            # Building Enc(Φ) is ~40 ms of pure Python holding the GIL; a short switch
+            # interval keeps the control thread's start jitter small meanwhile.
+            previous = sys.getswitchinterval()
+            sys.setswitchinterval(2e-4)
+            try:
+                for ctrl in self._ctrl.values():
+                    ctrl.prepare_rotation(kp)  # type: ignore[attr-defined]
+            except Exception as exc:  # reported on the loop thread
+                state["error"] = exc
+            finally:
+                sys.setswitchinterval(previous)
+            state["ready"].set()
+
+        threading.Thread(target=prepare, daemon=True, name="key-rotation").start()
+        self._rotation = state
+        self._event("key_rotation_started", f"epoch {epoch}")
+
+    def _rotation_tick(self) -> None:
+        rot = self._rotation
+        k = self._k
+        if rot is not None:
+            if rot["ready"].is_set() and "switch_step" not in rot:
+                if rot["error"] is not None:
+                    self._event("key_rotation_failed", str(rot["error"]))
+                    self._rotation = None
+                    return
+                kp = rot["keypair"]
+                lead = max(3, math.ceil(0.03 / self.cfg.period_s))
+                rot["switch_step"] = k + lead
+                self.rx.set_valid_epochs({self._keypair.epoch, kp.epoch})
+                self.transport.send(self.tx.pack_key_announce(
+                    k, public_key=kp.public, epoch=kp.epoch, switch_step=rot["switch_step"]))
+                self._event("key_announced", f"epoch {kp.epoch}, switch at step "
+                            f"{rot['switch_step']}")
+            elif "switch_step" in rot:
+                if not rot.get("acked") and (k - rot["switch_step"]) % 5 == 0:
+                    # Re-announce until acked, as a fresh packet (same bytes would be a replay).
+                    kp = rot["keypair"]
+                    self.transport.send(self.tx.pack_key_announce(
+                        k, public_key=kp.public, epoch=kp.epoch, switch_step=rot["switch_step"]))
+                if k >= rot["switch_step"]:
+                    for ctrl in self._ctrl.values():
+                        ctrl.switch_own_key()  # type: ignore[attr-defined]
+                    old = self._keypair
+                    self._keypair = rot["keypair"]
+                    self._retire_at = k + self.cfg.grace_steps
+                    self._retiring_epoch = old.epoch
+                    self._rotation = None
+                    self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
+        if self._retire_at is not None and k >= self._retire_at:
+            for ctrl in self._ctrl.values():
+                ctrl.retire_old_key()  # type: ignore[attr-defined]
+            self.rx.set_valid_epochs({self._keypair.epoch})
+            for entry in self.keys_log:
+                if entry["epoch"] == self._retiring_epoch and entry["retired"] is None:
+                    entry["retired"] = time.time()
+            self._retire_at = None
+            self._event("key_retired", f"epoch {self._retiring_epoch} dropped")
+        if (self.cfg.rotate_every_s and self._next_rotation_k is not None
+                and k >= self._next_rotation_k):
+            self._next_rotation_k = k + max(1, round(self.cfg.rotate_every_s / self.cfg.period_s))
+            self._start_rotation()
+
+    # ------------------------------------------------------------------ receive
+    def _receive(self) -> None:
+        from encbilat.link import PacketType
+
+        newest: Any = None
+        while True:
+            data = self.transport.recv()
+            if data is None:
+                break
+            pkt = self.rx.accept(data)
+            if pkt is None:
+                continue
+            self._last_peer_rx_k = self._k
+            t = pkt.type
+            if t == PacketType.DATA:
+                if pkt.step > self._last_peer_data_step and (
+                        newest is None or pkt.step > newest.step):
+                    newest = pkt
+                else:
+                    self.counters["out_of_order_data"] += 1
+            elif t == PacketType.KEY_ANNOUNCE:
+                pay = pkt.payload
+                if self._peer_pk is None or pay.epoch > self._peer_pk.epoch:
+                    self._peer_pk = pay.public_key
+                    for ctrl in self._ctrl.values():
+                        ctrl.set_peer_key(pay.public_key)  # type: ignore[attr-defined]
+                    self._event("peer_key", f"peer epoch {pay.epoch}")
+                self.transport.send(self.tx.pack_key_ack(self._k, epoch=pay.epoch))
+            elif t == PacketType.KEY_ACK:
+                if self._rotation is not None and pkt.epoch == self._rotation["keypair"].epoch:
+                    self._rotation["acked"] = True
+            elif t == PacketType.STOP:
+                self._peer_stopped = True
+                self._event("peer_stop", f"reason {pkt.payload.reason}")
+            elif t == PacketType.HELLO:
+                # The peer restarted its handshake loop late: answer with an ack.
+                self.transport.send(self.tx.pack_key_ack(self._k, epoch=0))
+        if newest is not None:
+            values = newest.payload.values
+            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch),
+                    "pitch": PeerMessage(values[2], values[3], newest.epoch)}
+            try:
+                for joint, msg in msgs.items():
+                    self._ctrl[joint].incoming(msg)
+                self._last_peer_data_step = newest.step
+                self._peer_fresh = True
+            except KeyEpochError as exc:
+                self.counters["epoch_after_accept"] += 1
+                self._event("peer_input_rejected", str(exc))
+            except EncbilatError as exc:
+                self.counters["peer_input_fault"] += 1
+                self._fault(f"peer input rejected by the plant side: {exc}")
+
+    # ------------------------------------------------------------------ safety
+    def _fault(self, reason: str) -> None:
+        self.counters["faults"] += 1
+        ev = self.monitor.enter_safe_hold(self._k, reason)
+        self._event("fault", reason)
+        if ev is not None:
+            self._send_channel({"type": "event", **ev.to_dict()})
+
+    def _apply_commands(self) -> bool:
+        stop = False
+        for cmd in self._take_commands():
+            name = cmd.get("cmd")
+            if name == "estop":
+                self.monitor.estop(self._k, "e-stop command")
+                self._send_channel({"type": "event", "step": self._k, "kind": "estop",
+                                    "detail": "e-stop command", "node": self.role})
+            elif name == "resume":
+                if self.monitor.resume(self._k) is not None:
+                    self._send_channel({"type": "event", "step": self._k, "kind": "resume",
+                                        "detail": "resume command", "node": self.role})
+                    self._hold_angles = None
+                    self._last_peer_rx_k = self._k  # give the peer a fresh watchdog window
+                    self._build_controllers_keep_keys()
+            elif name == "rotate":
+                self._start_rotation()
+            elif name == "stop":
+                stop = True
+            elif name == "target":
+                setter = getattr(self.arm, "set_operator_target", None)
+                if setter is not None:
+                    try:
+                        setter(float(cmd["yaw"]), float(cmd["pitch"]))
+                    except (KeyError, TypeError, ValueError):
+                        self.counters["bad_commands"] += 1
+            else:
+                self.counters["bad_commands"] += 1
+        return stop
+
+    def _build_controllers_keep_keys(self) -> None:
+        # After a hold the controller states are stale; restart them from zero under
+        # the current keys (a new Enc(Φ) is prepared, the keys do not change).
+        self._build_controllers()
+
+    def _limits(self, theta: np.ndarray, currents: np.ndarray) -> tuple[np.ndarray, bool]:
+        lim = self.setup.limits
+        currents = np.where(np.isfinite(currents), currents, 0.0)
+        out = np.clip(currents, -lim.current_max, lim.current_max)
+        saturated = bool(np.any(out != currents))
+        # At a joint limit, refuse current that pushes further out.
+        beyond_low = (theta <= lim.angle_min) & (out < 0)
+        beyond_high = (theta >= lim.angle_max) & (out > 0)
+        if np.any(beyond_low | beyond_high):
+            out = np.where(beyond_low | beyond_high, 0.0, out)
+            self.counters["joint_limit_events"] += 1
+        return out, saturated
+
+    def _hold_currents(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
+                       ) -> np.ndarray:
+        comp = f_hat / self.setup.torque_constant  # gravity + spring + friction compensation
+        if self.role == "leader":
+            return comp  # force feedback dropped: the operator feels only the bare arm
+        if self._hold_angles is None:
+            self._hold_angles = theta.copy()
+        kp, kd = self.setup.hold_gains
+        acc = kp * (self._hold_angles - theta) - kd * omega
+        return comp + self.setup.nominal_inertia * acc / self.setup.torque_constant
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> NodeResult:
+        """Enable the arm, run until the duration, a stop command or the peer's stop."""
+        from encbilat.control.observers import PseudoDerivative
+
+        cfg = self.cfg
+        T = cfg.period_s
+        # Servo-on settling as in the lock-step runner: the arm on its holding brake
+        # (where it has one) while the observers converge; those steps are not recorded.
+        pre = self.setup.preroll_steps
+        brake = getattr(self.arm, "set_brake", None)
+        n_steps = None if cfg.duration_s is None else pre + round(cfg.duration_s / T)
+        diff = [PseudoDerivative(self.setup.g_p[j], T) for j in range(2)]
+        if cfg.rotate_every_s:
+            self._next_rotation_k = max(1, round(cfg.rotate_every_s / T))
+        self.arm.enable()
+        if brake is not None:
+            brake(True)
+        simulated = bool(getattr(self.arm, "simulated", True))
+        t0 = time.perf_counter() + 0.01
+        last_tele = 0
+        batch: list[list[float]] = []
+        columns = list(NODE_COLUMNS)
+        supervisor_lost_at: int | None = None
+        stop_reason = "duration reached"
+        try:
+            while n_steps is None or self._k < n_steps:
+                k = self._k
+                if k == pre and brake is not None:
+                    brake(False)
+                deadline = t0 + k * T
+                now = time.perf_counter()
+                if deadline - now > _SPIN_S:
+                    time.sleep(deadline - now - _SPIN_S)
+                while time.perf_counter() < deadline:
+                    pass
+                t_start = time.perf_counter()
+                jitter = t_start - deadline
+                theta = np.asarray(self.arm.read_angles(), dtype=float)
+                omega = np.array([diff[0].step(theta[0]), diff[1].step(theta[1])])
+                f_hat = self.setup.f_hat(theta, omega)
+                state = self.monitor.state
+                cmd = np.zeros(2)
+                delta = np.full(2, np.nan)
+                tau_e = np.full(2, np.nan)
+                tau_d = np.full(2, np.nan)
+                stale = not self._peer_fresh
+                if stale:
+                    self.counters["stale_inputs"] += 1
+                self._peer_fresh = False
+                if state == SafetyState.RUNNING and self._last_peer_data_step < 0:
+                    # No peer input yet: stepping Φ on a made-up θ_peer = 0 would kick the
+                    # error states. Hold still (on the brake in the pre-roll) until it comes.
+                    cmd = self._hold_currents(theta, omega, f_hat) if k >= pre else cmd
+                elif state == SafetyState.RUNNING:
+                    try:
+                        for j, joint in enumerate(JOINTS):
+                            out = self._ctrl[joint].step(float(theta[j]), float(omega[j]),
+                                                         float(f_hat[j]))
+                            cmd[j] = out.current
+                            delta[j], tau_e[j], tau_d[j] = out.delta, out.tau_e, out.tau_d
+                    except DecodeBoundError as exc:
+                        self._fault(f"decoded value beyond its bound: {exc}")
+                        state = self.monitor.state
+                if state == SafetyState.SAFE_HOLD:
+                    cmd = self._hold_currents(theta, omega, f_hat)
+                elif state in (SafetyState.ESTOP, SafetyState.STOPPED):
+                    cmd = np.zeros(2)
+                applied, saturated = self._limits(theta, cmd)
+                self.arm.write_currents(float(applied[0]), float(applied[1]))
+                t_written = time.perf_counter()
+                compute = t_written - t_start
+                # A miss: the current of step k was not applied within period k.
+                miss = (t_written - deadline) > T
+                if state == SafetyState.RUNNING and self._ctrl:
+                    values: list[Any] = []
+                    for j, joint in enumerate(JOINTS):
+                        msg = self._ctrl[joint].outgoing(float(theta[j]))
+                        values += [msg.theta, msg.tau_e]
+                    epoch = self._peer_pk.epoch if self._peer_pk is not None else 0
+                    self.transport.send(self.tx.pack_data(k, values, epoch=epoch))
+                elif k % 5 == 0:
+                    self.transport.send(self.tx.pack_heartbeat(
+                        k, state=_STATE_CODE[state], epoch=self._epoch()))
+                if simulated:
+                    self.arm.advance(T)
+                if miss:
+                    self.counters["deadline_misses"] += 1
+                if saturated:
+                    self.counters["saturation_steps"] += 1
+                sat = applied != cmd
+                row = (k - pre, (k - pre) * T, theta[0], theta[1], omega[0], omega[1], applied[0],
+                       applied[1], cmd[0], cmd[1], tau_e[0], tau_e[1], tau_d[0], tau_d[1],
+                       delta[0], delta[1], f_hat[0], f_hat[1], compute * 1e3, int(sat[0]),
+                       int(sat[1]), jitter * 1e3, int(miss), int(stale), state.code,
+                       self._epoch())
+                if k >= pre:
+                    self.record.append_row(row)
+                    batch.append(row)
+                # ---- between periods: everything that does not need the newest reading
+                self._receive()
+                if (state == SafetyState.RUNNING and self._last_peer_rx_k >= 0
+                        and k - self._last_peer_rx_k > cfg.watchdog_periods):
+                    self._fault(f"peer silent for more than {cfg.watchdog_periods} periods")
+                elif state == SafetyState.RUNNING and self._last_peer_rx_k < 0 and \
+                        k > cfg.watchdog_periods:
+                    self._fault("no data from the peer since the start")
+                self._rotation_tick()
+                if self._apply_commands():
+                    stop_reason = "stop command"
+                    break
+                if self._peer_stopped:
+                    stop_reason = "peer stopped"
+                    break
+                for ctrl in self._ctrl.values():
+                    refill = getattr(ctrl, "refill", None)
+                    if refill is not None:
+                        refill()
+                if (k - last_tele) * T >= cfg.telemetry_period_s:
+                    self._send_channel({"type": "samples", "columns": columns, "rows": batch},
+                                       droppable=True)
+                    self._send_channel({"type": "heartbeat", "step": k,
+                                        "state": self.monitor.state.value,
+                                        "link": self.rx.stats()}, droppable=True)
+                    batch = []
+                    last_tele = k
+                if self.channel is not None and self.channel.lost.is_set():
+                    if supervisor_lost_at is None:
+                        supervisor_lost_at = k
+                        self._fault("supervisor lost (pipe closed)")
+                    elif (k - supervisor_lost_at) * T > 0.5:
+                        stop_reason = "supervisor lost"
+                        break
+                self._k += 1
+        finally:
+            self.arm.write_currents(0.0, 0.0)
+            self.arm.disable()
+            self.monitor.stop(self._k, stop_reason)
+            try:
+                self.transport.send(self.tx.pack_stop(self._k, epoch=self._epoch()))
+            except (OSError, EncbilatError):
+                pass
+        if batch:
+            self._send_channel({"type": "samples", "columns": columns, "rows": batch},
+                               droppable=True)
+        return NodeResult(role=self.role, record=self.record.build(),
+                          events=[e.to_dict() for e in self.monitor.events],
+                          link=self.rx.stats(), counters=dict(self.counters),
+                          keys=self.keys_log, extra={"stop_reason": stop_reason})
+
+    def _epoch(self) -> int:
+        return int(self._keypair.epoch) if self._keypair is not None else 0
+
+
+_STATE_CODE = {SafetyState.RUNNING: 2, SafetyState.SAFE_HOLD: 3, SafetyState.ESTOP: 3,
+               SafetyState.STOPPED: 4}

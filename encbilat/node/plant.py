@@ -1,0 +1,154 @@
+"""A node's plant-side set-up: controller matrices, signal bounds, f̂, limits, the arm.
+
+Mirrors what the lock-step runner uses (:mod:`encbilat.trial.runner`) so a real-time
+node and a lock-step trial of the same scenario run the same controllers on the same
+simulated arms.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from encbilat.errors import ConfigError
+
+__all__ = ["SideLimits", "SideSetup", "make_driver", "make_side_setup", "make_sim_arm"]
+
+JOINTS = ("yaw", "pitch")
+
+
+@dataclass(frozen=True)
+class SideLimits:
+    """Plant-side limits enforced whatever the controller outputs (arrays: yaw, pitch)."""
+
+    current_max: np.ndarray
+    angle_min: np.ndarray
+    angle_max: np.ndarray
+
+
+@dataclass(frozen=True)
+class SideSetup:
+    """Everything the node loop needs besides keys, link and arm."""
+
+    phis: dict[str, np.ndarray]
+    xi_bounds: dict[str, np.ndarray]
+    f_models: dict[str, Any]
+    g_p: tuple[float, float]
+    limits: SideLimits
+    torque_constant: np.ndarray
+    nominal_inertia: np.ndarray
+    hold_gains: tuple[float, float]
+    preroll_steps: int
+
+    def f_hat(self, theta: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """f̂(θ, ω) per joint (Nm)."""
+        fy, fp = self.f_models["yaw"], self.f_models["pitch"]
+        return np.array([fy(float(theta[0]), float(omega[0])),
+                         fp(float(theta[1]), float(omega[1]))])
+
+
+def _trial_config(config: Any) -> Any:
+    from encbilat.trial import TrialConfig
+
+    # The group is irrelevant here (the node resolves it itself); validate the rest.
+    return TrialConfig(scenario=config.scenario, mode="plain", period_s=config.period_s,
+                       duration_s=config.duration_s, seed=config.seed,
+                       overrides=dict(config.overrides), f_model=config.f_model)
+
+
+def make_side_setup(config: Any) -> SideSetup:
+    """Build the :class:`SideSetup` for a :class:`~encbilat.node.config.NodeConfig`."""
+    from encbilat.control.bilateral import controller_matrix, signal_bounds
+    from encbilat.plant.arm import DEFAULT_ARM
+    from encbilat.trial.fhat import resolve_f_models
+    from encbilat.trial.runner import CONTROLLER_PARAMS, PREROLL_S
+
+    tc = _trial_config(config)
+    T = config.period_s
+    params = CONTROLLER_PARAMS
+    limits = DEFAULT_ARM.limits
+    phis = {j: controller_matrix(params[j], T) for j in JOINTS}
+    bounds = {j: signal_bounds(params[j], T, **limits[j].signal_bound_kwargs(f_max=2.0))
+              for j in JOINTS}
+    if config.mode == "encrypted":
+        from encbilat.crypto import Group, check_overflow, get_group
+
+        # The overflow margin depends only on q: check it against the group named or
+        # given, before anything is enabled.
+        group = (get_group(config.group) if isinstance(config.group, str)
+                 else Group.from_json(config.group["json"]))
+        for j in JOINTS:
+            check_overflow(phis[j], config.gamma_c, config.gamma_p, bounds[j],
+                           group).raise_if_unsafe()
+    tc.resolved_scenario()  # validates the scenario and its overrides
+    return SideSetup(
+        phis=phis, xi_bounds=bounds, f_models=resolve_f_models(config.f_model),
+        g_p=(params["yaw"].g_p, params["pitch"].g_p),
+        limits=SideLimits(
+            current_max=np.array([limits.yaw.current_max, limits.pitch.current_max]),
+            angle_min=np.array([limits.yaw.theta_min, limits.pitch.theta_min]),
+            angle_max=np.array([limits.yaw.theta_max, limits.pitch.theta_max])),
+        torque_constant=np.array([params["yaw"].K_nom, params["pitch"].K_nom]),
+        nominal_inertia=np.array([params["yaw"].J_nom, params["pitch"].J_nom]),
+        # Safe hold of the follower: a stiff local PD on the nominal model (per joint
+        # acceleration gains, 1/s² and 1/s), about 30 rad/s bandwidth.
+        hold_gains=(900.0, 60.0),
+        preroll_steps=max(1, round(PREROLL_S / T)),
+    )
+
+
+class _SimArm:
+    """A simulated arm as the node's driver, plus the interactive-target hook."""
+
+    simulated = True
+
+    def __init__(self, arm: Any, hands: dict[str, Any] | None) -> None:
+        self._arm = arm
+        self._hands = hands or {}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._arm, name)
+
+    def set_brake(self, engaged: bool) -> None:
+        """Holding brake; releasing it starts the scenario's clock at t = 0."""
+        self._arm.set_brake(engaged)
+        if not engaged:
+            self._arm.t = 0.0
+
+    def set_operator_target(self, yaw: float, pitch: float) -> None:
+        """Move the hand targets (rad) if the scenario's trajectory is interactive."""
+        from encbilat.plant.operator import InteractiveTarget
+
+        for axis, value in (("yaw", yaw), ("pitch", pitch)):
+            hand = self._hands.get(axis)
+            if hand is not None and isinstance(hand.trajectory, InteractiveTarget):
+                if not math.isfinite(value):
+                    raise ConfigError(f"target {axis} must be finite")
+                hand.trajectory.set(value)
+
+
+def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
+    """The simulated arm of one side of a scenario (hand on the leader, block on the follower)."""
+    from encbilat.trial import TrialConfig
+    from encbilat.trial.runner import build_scene
+
+    sc = TrialConfig(scenario=scenario, mode="plain", overrides=dict(overrides)
+                     ).resolved_scenario()
+    scene = build_scene(sc, seed=seed)
+    if role == "leader":
+        return _SimArm(scene.leader_arm, scene.hands)
+    return _SimArm(scene.follower_arm, None)
+
+
+def make_driver(config: Any) -> Any:
+    """The arm driver a node config asks for (in-process simulation or remote bridge)."""
+    if config.driver.get("kind") == "remote":
+        from encbilat.node.config import parse_address
+        from encbilat.plant.remote import RemoteArmDriver
+
+        host, port = parse_address(config.driver["address"], "driver.address")
+        return RemoteArmDriver(host, port)
+    return make_sim_arm(config.role, config.scenario, config.overrides, config.seed)

@@ -1,0 +1,487 @@
+"""The real-time backend: spawn, configure, watch and collect the two node processes.
+
+The server is never in the control path. For a real-time trial this module
+
+1. draws a fresh session id and 32-byte link secret (``secrets``), and for a ``safe-N``
+   group one fresh prime shared by both nodes;
+2. writes each node's JSON config (no secret in it) and spawns
+   ``encbilat node ROLE --config FILE --supervised``; the link secret goes over the
+   node's stdin pipe, never to disk;
+3. reads each node's JSON-lines messages (:mod:`encbilat.node.channel`): telemetry
+   batches are merged by step into the trial record's columns and stored in order,
+   the latest merged row feeds the live WebSocket, events and public-key fingerprints
+   go to the run's events and keys tables;
+4. forwards operator commands (stop, e-stop, resume, rotate, interactive target);
+5. when both nodes exit, loads their complete records (the hand-over), stores every
+   step not streamed yet, computes the metrics and finishes the run.
+
+If the server dies, the nodes see their stdin close, go to SAFE_HOLD, stop after
+0.5 s and write ``run-<id>-<role>.npz`` recovery files; :func:`merge_node_recovery`
+(called at the next start, before the generic importer) merges each pair into
+``run-<id>.npz`` in the trial record's columns.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.realtime import RealtimeSink, RealtimeUnavailable
+
+__all__ = ["NodeBackend", "merge_node_recovery"]
+
+log = logging.getLogger("encbilat.server.nodes")
+
+ROLES = ("leader", "follower")
+_LIVE_PERIOD_S = 1 / 30
+
+
+def _free_udp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _records_to_trial(leader: Any, follower: Any) -> Any:
+    from encbilat.trial.record import TrialRecord
+
+    return TrialRecord.from_nodes(leader, follower)
+
+
+def _node_record(role: str, columns: list[str], rows: list[list[float]]) -> Any:
+    from encbilat.trial.record import NodeRecord
+
+    arr = np.array(rows, dtype=np.float64) if rows else np.zeros((0, len(columns)))
+    return NodeRecord(role, {c: arr[:, i] for i, c in enumerate(columns)})
+
+
+def _trial_array(rec: Any) -> tuple[list[str], np.ndarray]:
+    cols = list(rec.columns)
+    data = np.column_stack([np.asarray(rec[c], dtype=np.float64) for c in cols]) \
+        if len(rec) else np.zeros((0, len(cols)))
+    return cols, data
+
+
+class _Node:
+    """One spawned node process and what it reported."""
+
+    def __init__(self, role: str, proc: subprocess.Popen, log_path: Path) -> None:
+        self.role = role
+        self.proc = proc
+        self.log_path = log_path
+        self.rows: dict[int, list[float]] = {}
+        self.columns: list[str] | None = None
+        self.record_path: str | None = None
+        self.key: dict[str, Any] | None = None
+        self.state = "starting"
+        self.link: dict[str, int] = {}
+        self.bye: str | None = None
+        self.lock = threading.Lock()
+
+    def send(self, cmd: dict[str, Any]) -> bool:
+        try:
+            assert self.proc.stdin is not None
+            self.proc.stdin.write(json.dumps(cmd) + "\n")
+            self.proc.stdin.flush()
+            return True
+        except (OSError, ValueError, AssertionError):
+            return False
+
+
+class NodeBackend:
+    """:class:`~server.realtime.RealtimeBackend` running ``encbilat node`` processes.
+
+    Args:
+        work_dir: per-run configs, logs and hand-over records go to ``work_dir/run-<id>``.
+        recovery_dir: where nodes write recovery files if the server is gone.
+        python: the interpreter that runs the nodes (default: this one).
+        host: loopback address the two nodes use for their UDP link.
+    """
+
+    def __init__(self, work_dir: Path, recovery_dir: Path, *, python: str | None = None,
+                 host: str = "127.0.0.1") -> None:
+        self.work_dir = Path(work_dir)
+        self.recovery_dir = Path(recovery_dir)
+        self.python = python or sys.executable
+        self.host = host
+        self._lock = threading.Lock()
+        self._run_id: int | None = None
+        self._nodes: dict[str, _Node] = {}
+        self._sink: RealtimeSink | None = None
+        self._stored_steps = 0
+        self._store_lock = threading.Lock()
+        self._keys: dict[str, dict[str, Any]] = {}
+        self._stop_reason: str | None = None
+        self._config: dict[str, Any] = {}
+        self._last_live = 0.0
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self, run_id: int, config: dict[str, Any], sink: RealtimeSink) -> None:
+        """Spawn both nodes and hand them their configs and the link secret."""
+        from encbilat.link import new_link_secret, new_session_id
+
+        with self._lock:
+            if self._run_id is not None:
+                raise RealtimeUnavailable(f"real-time run {self._run_id} is still active")
+            self._run_id = run_id
+        try:
+            self._spawn(run_id, config, sink, new_session_id(), new_link_secret())
+        except BaseException:
+            with self._lock:
+                self._run_id = None
+            self._kill_all()
+            raise
+
+    def _spawn(self, run_id: int, config: dict[str, Any], sink: RealtimeSink,
+               session_id: bytes, secret: bytes) -> None:
+        from encbilat.crypto import generate_group
+
+        run_dir = self.work_dir / f"run-{run_id}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        mode = config.get("mode", "encrypted")
+        group: Any = config.get("group", "ffdhe2048")
+        if mode == "encrypted" and isinstance(group, str) and group.startswith("safe-"):
+            group = {"json": generate_group(int(group.split("-", 1)[1])).to_json()}
+        period = float(config.get("period_s") or 0.01)
+        duration = config.get("duration_s")
+        ports = {r: _free_udp_port(self.host) for r in ROLES}
+        self._sink = sink
+        self._config = dict(config)
+        self._stored_steps = 0
+        self._stop_reason = None
+        self._keys = {}
+        nodes: dict[str, _Node] = {}
+        for role in ROLES:
+            peer = "follower" if role == "leader" else "leader"
+            node_cfg = {
+                "role": role, "session_id": session_id.hex(), "mode": mode, "group": group,
+                "period_s": period, "duration_s": duration,
+                "local": f"{self.host}:{ports[role]}", "peer": f"{self.host}:{ports[peer]}",
+                "link_secret": "pipe", "driver": {"kind": "sim"},
+                "scenario": config.get("scenario", "free-motion"),
+                "overrides": config.get("overrides") or {}, "seed": int(config.get("seed", 0)),
+                "gamma_c": float(config.get("gamma_c") or 1e16),
+                "gamma_p": float(config.get("gamma_p") or 1e16),
+                "f_model": config.get("f_model") or "identified",
+                "record_path": str(run_dir / f"{role}.npz"),
+                "recovery_dir": str(self.recovery_dir), "run_id": run_id,
+            }
+            if config.get("rotate_every_s"):
+                node_cfg["rotate_every_s"] = float(config["rotate_every_s"])
+            path = run_dir / f"{role}.json"
+            path.write_text(json.dumps(node_cfg, indent=2))
+            log_path = run_dir / f"{role}.log"
+            with open(log_path, "w") as err:
+                proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
+                    [self.python, "-m", "encbilat.cli", "node", role, "--config", str(path),
+                     "--supervised"],
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
+                    bufsize=1, start_new_session=True,
+                )
+            node = _Node(role, proc, log_path)
+            node.send({"cmd": "link_secret", "hex": secret.hex()})
+            nodes[role] = node
+        self._nodes = nodes
+        for node in nodes.values():
+            threading.Thread(target=self._reader, args=(node,), daemon=True,
+                             name=f"node-{node.role}-reader").start()
+        threading.Thread(target=self._watch, args=(run_id,), daemon=True,
+                         name="node-watch").start()
+
+    def _kill_all(self) -> None:
+        for node in self._nodes.values():
+            with contextlib.suppress(OSError):
+                node.proc.kill()
+
+    # ---------------------------------------------------------------- node output
+    def _reader(self, node: _Node) -> None:
+        assert node.proc.stdout is not None
+        for line in node.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if not isinstance(msg, dict):
+                continue
+            try:
+                self._handle(node, msg)
+            except Exception:  # a bad message must not kill the reader
+                log.exception("node %s: message %s failed", node.role, msg.get("type"))
+
+    def _handle(self, node: _Node, msg: dict[str, Any]) -> None:
+        sink = self._sink
+        kind = msg.get("type")
+        if kind == "samples":
+            cols = msg.get("columns") or []
+            with node.lock:
+                node.columns = list(cols)
+                for row in msg.get("rows") or []:
+                    node.rows[int(row[0])] = row
+            self._store_contiguous(final=False)
+        elif kind == "event" and sink is not None:
+            sink.event({k: msg.get(k) for k in ("step", "kind", "detail", "node", "wall_time")})
+        elif kind == "keys" and sink is not None:
+            info = {"node": node.role, "epoch": int(msg["epoch"]), "group": str(msg["group"]),
+                    "fingerprint": str(msg["fingerprint"]), "created": time.time()}
+            self._keys[node.role] = info
+            sink.key(node=node.role, epoch=info["epoch"], group=info["group"],
+                     fingerprint=info["fingerprint"])
+        elif kind == "heartbeat":
+            node.state = str(msg.get("state", node.state))
+            node.link = dict(msg.get("link") or {})
+        elif kind == "record":
+            node.record_path = str(msg.get("path"))
+        elif kind == "bye":
+            node.bye = str(msg.get("reason"))
+
+    def _store_contiguous(self, *, final: bool) -> None:
+        """Store merged rows in step order, as far as both sides are contiguous."""
+        sink = self._sink
+        if sink is None:
+            return
+        with self._store_lock:
+            lead, foll = self._nodes.get("leader"), self._nodes.get("follower")
+            if lead is None or foll is None or lead.columns is None or foll.columns is None:
+                return
+            with lead.lock, foll.lock:
+                k = self._stored_steps
+                steps = []
+                while k in lead.rows and k in foll.rows:
+                    steps.append(k)
+                    k += 1
+                lrows = [lead.rows[s] for s in steps]
+                frows = [foll.rows[s] for s in steps]
+                latest = (max(lead.rows) if lead.rows else None,
+                          max(foll.rows) if foll.rows else None)
+                live_rows = None
+                if latest[0] is not None and latest[1] is not None:
+                    s = min(latest)
+                    if s in lead.rows and s in foll.rows:
+                        live_rows = (lead.rows[s], foll.rows[s])
+                lcols, fcols = list(lead.columns), list(foll.columns)
+            if steps:
+                rec = _records_to_trial(_node_record("leader", lcols, lrows),
+                                        _node_record("follower", fcols, frows))
+                cols, data = _trial_array(rec)
+                sink.samples(cols, data)
+                self._stored_steps = k
+            now = time.monotonic()
+            if live_rows is not None and now - self._last_live >= _LIVE_PERIOD_S:
+                self._last_live = now
+                sink.state(self._live_state(lcols, live_rows[0], live_rows[1]))
+
+    def _live_state(self, cols: list[str], lrow: list[float], frow: list[float]
+                    ) -> dict[str, Any]:
+        ix = {c: i for i, c in enumerate(cols)}
+
+        def get(row: list[float], c: str) -> float | None:
+            v = row[ix[c]] if c in ix else None
+            return None if v is None or (isinstance(v, float) and not np.isfinite(v)) else v
+
+        state = {"t": get(lrow, "t"), "step": get(lrow, "step")}
+        for side, row in (("l", lrow), ("f", frow)):
+            for ax in ("yaw", "pitch"):
+                state[f"theta_{side}_{ax}"] = get(row, f"theta_{ax}")
+                state[f"tau_{side}_{ax}"] = get(row, f"tau_e_{ax}")
+                state[f"i_{side}_{ax}"] = get(row, f"i_{ax}")
+            state[f"compute_ms_{side}"] = get(row, "compute_ms")
+        for ax in ("yaw", "pitch"):
+            tl, tf = state[f"theta_l_{ax}"], state[f"theta_f_{ax}"]
+            state[f"error_{ax}"] = None if tl is None or tf is None else tl - tf
+        from encbilat.node.safety import SafetyState
+
+        states = list(SafetyState)
+        for side, role in (("l", "leader"), ("f", "follower")):
+            node = self._nodes[role]
+            code = (lrow if side == "l" else frow)[ix["safety_state"]] \
+                if "safety_state" in ix else None
+            state[f"safety_{side}"] = states[int(code)].value if code is not None else node.state
+            state[f"link_{side}"] = node.link
+            key = self._keys.get(role)
+            state[f"epoch_{side}"] = key["epoch"] if key else None
+            state[f"fingerprint_{side}"] = key["fingerprint"] if key else None
+            state[f"deadline_misses_{side}"] = int(sum(
+                r[ix["deadline_miss"]] for r in node.rows.values())) if "deadline_miss" in ix \
+                else 0
+        worst = "running"
+        for s in (state["safety_l"], state["safety_f"]):
+            if s in ("estop", "safe_hold"):
+                worst = s if worst != "estop" else worst
+        state["safety"] = worst
+        return state
+
+    # ---------------------------------------------------------------- the end
+    def _watch(self, run_id: int) -> None:
+        nodes = dict(self._nodes)
+        for node in nodes.values():
+            node.proc.wait()
+        sink = self._sink
+        status, reason, metrics = "completed", None, {}
+        try:
+            records = {}
+            from encbilat.trial.record import NodeRecord
+
+            for role, node in nodes.items():
+                path = node.record_path
+                if path and Path(path).exists():
+                    records[role] = NodeRecord.from_npz(path)
+            if len(records) == 2:
+                with self._store_lock:
+                    rec = _records_to_trial(records["leader"], records["follower"])
+                    cols, data = _trial_array(rec)
+                    rest = data[self._stored_steps:]
+                    if rest.shape[0] and sink is not None:
+                        sink.samples(cols, rest)
+                    self._stored_steps = data.shape[0]
+                metrics = self._metrics(rec, records)
+                if self._stop_reason:
+                    status, reason = "stopped", self._stop_reason
+            else:
+                self._store_contiguous(final=True)
+                missing = [r for r in ROLES if r not in records]
+                codes = {r: nodes[r].proc.returncode for r in ROLES}
+                errors = {r: _tail(nodes[r].log_path) for r in missing}
+                status = "failed"
+                reason = f"no record from {missing} (exit codes {codes}): {errors}"
+        except Exception as exc:  # never leave a run open
+            log.exception("run %d: collecting the node records failed", run_id)
+            status, reason = "failed", f"collecting the node records failed: {exc}"
+        with self._lock:
+            self._run_id = None
+        if sink is not None:
+            sink.finished(status=status, reason=reason, metrics=metrics)
+
+    def _metrics(self, rec: Any, records: dict[str, Any]) -> dict[str, Any]:
+        from encbilat.trial.metrics import compute_metrics
+
+        try:
+            metrics = compute_metrics(rec)
+        except TypeError:
+            metrics = compute_metrics(rec, None)
+        for role, r in records.items():
+            meta = r.meta
+            metrics.setdefault("link", {})[role] = meta.get("link", {})
+            metrics.setdefault("counters", {})[role] = meta.get("counters", {})
+        metrics["deadline_misses"] = int(sum(
+            int(np.sum(r["deadline_miss"])) for r in records.values()))
+        return metrics
+
+    # ---------------------------------------------------------------- commands
+    def _broadcast(self, cmd: dict[str, Any], roles: tuple[str, ...] = ROLES) -> None:
+        if self._run_id is None:
+            raise RealtimeUnavailable("no real-time trial is active")
+        for role in roles:
+            node = self._nodes.get(role)
+            if node is not None:
+                node.send(cmd)
+
+    def stop(self, reason: str) -> None:
+        """Ask both nodes to stop (they zero the current and hand over their records)."""
+        self._stop_reason = reason
+        self._broadcast({"cmd": "stop"})
+
+    def estop(self) -> None:
+        """E-stop both nodes now (zero current within one period); no-op when idle."""
+        if self._run_id is None:
+            return
+        self._broadcast({"cmd": "estop"})
+
+    def resume(self) -> None:
+        """Leave safe hold / e-stop on both nodes."""
+        self._broadcast({"cmd": "resume"})
+
+    def rotate_keys(self, node: str) -> list[dict[str, Any]]:
+        """Ask one node or both to rotate; the new fingerprints arrive as key events."""
+        roles = ROLES if node == "both" else (node,)
+        if self._config.get("mode") == "plain":
+            raise RealtimeUnavailable("this real-time trial runs in plain mode: no keys")
+        self._broadcast({"cmd": "rotate"}, roles)
+        return [{**self._keys.get(r, {"node": r}), "rotation": "requested"} for r in roles]
+
+    def set_target(self, yaw: float, pitch: float) -> None:
+        """Interactive operator: move the leader's hand target (rad)."""
+        if self._run_id is None:
+            return
+        self._broadcast({"cmd": "target", "yaw": float(yaw), "pitch": float(pitch)},
+                        ("leader",))
+
+    def key_status(self) -> list[dict[str, Any]]:
+        """Per node: group, epoch, public-key fingerprint, creation time."""
+        return [dict(v) for v in self._keys.values()]
+
+    def active_run(self) -> int | None:
+        """The active real-time run id, if any."""
+        return self._run_id
+
+    def shutdown(self, timeout: float = 5.0) -> None:
+        """Stop an active trial and wait for the nodes (server shutdown)."""
+        if self._run_id is None:
+            return
+        with contextlib.suppress(RealtimeUnavailable):
+            self.stop("server shut down")
+        deadline = time.monotonic() + timeout
+        for node in list(self._nodes.values()):
+            try:
+                node.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                node.proc.kill()
+
+
+def _tail(path: Path, n: int = 400) -> str:
+    try:
+        return path.read_text(errors="replace")[-n:].strip()
+    except OSError:
+        return ""
+
+
+def merge_node_recovery(recovery_dir: Path) -> list[Path]:
+    """Merge ``run-<id>-leader.npz`` + ``run-<id>-follower.npz`` into ``run-<id>.npz``.
+
+    Runs before the generic recovery importer, which then appends the merged rows the
+    database does not have yet. A lone side is merged against an empty peer (its own
+    columns are kept; the peer's are NaN). The node files move to ``imported/``.
+    """
+    import re
+
+    from encbilat.trial.record import NodeRecord, TrialRecord
+
+    recovery_dir = Path(recovery_dir)
+    if not recovery_dir.is_dir():
+        return []
+    pairs: dict[str, dict[str, Path]] = {}
+    for path in recovery_dir.iterdir():
+        m = re.fullmatch(r"run-(\d+)-(leader|follower)\.npz", path.name)
+        if m:
+            pairs.setdefault(m.group(1), {})[m.group(2)] = path
+    written = []
+    done = recovery_dir / "imported"
+    for run, sides in sorted(pairs.items()):
+        try:
+            recs = {r: NodeRecord.from_npz(p) for r, p in sides.items()}
+        except (OSError, ValueError, KeyError) as exc:
+            log.error("recovery: cannot read node records of run %s: %s", run, exc)
+            continue
+        for role in ROLES:
+            if role not in recs:
+                other = next(iter(recs.values()))
+                recs[role] = NodeRecord(role, {"step": other["step"], "t": other["t"]})
+        trial = TrialRecord.from_nodes(recs["leader"], recs["follower"],
+                                       meta={"recovered_from": sorted(sides)})
+        out = recovery_dir / f"run-{run}.npz"
+        trial.to_npz(out)
+        written.append(out)
+        done.mkdir(exist_ok=True)
+        for p in sides.values():
+            os.replace(p, done / p.name)
+    return written
