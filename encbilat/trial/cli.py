@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamma-p", type=float, default=None, help="signal scaling γ_p")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field (repeatable), e.g. --set block_stiffness=200")
+    p.add_argument("--f-model", default=None, metavar="SOURCE",
+                   help="f̂ used by the controllers: identified (default; fitted on the "
+                   "simulated arm), seed (the paper's table), true, zero, or a JSON file "
+                   "written by 'encbilat ident --out'")
     p.add_argument("--no-shadow", action="store_true",
                    help="skip the shadow plaintext controller (no δ)")
     p.add_argument("--out", type=Path, help="write one CSV row per step to this file")
@@ -126,6 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         kwargs["gamma_c"] = args.gamma_c
     if args.gamma_p is not None:
         kwargs["gamma_p"] = args.gamma_p
+    if args.f_model is not None:
+        kwargs["f_model"] = args.f_model
     config = TrialConfig(**kwargs)
     if args.mode == "encrypted" and not args.group.startswith("ffdhe"):
         print(f"warning: group {args.group!r} is a demonstration group and NOT secure; "
