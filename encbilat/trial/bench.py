@@ -3,8 +3,10 @@
 ``python bench/trial.py --json`` (or ``encbilat bench trial --json``) prints one JSON
 object ``{"results": [{"mode", "group", "period_ms", "realtime_factor", ...}, ...]}``
 for ``free-motion`` plain and encrypted (safe-128, ffdhe2048) at T = 20 ms and 1 ms.
-``realtime_factor`` is simulated seconds per wall second, with both sides and the
-plant simulation on one core. Compare numbers of one run only (shared machine).
+``realtime_factor`` is simulated seconds per wall second of the recorded control loop,
+with both sides (including their randomizer refills) and the plant simulation on one
+core; ``end_to_end_factor`` also counts the set-up (keys, Enc(Φ), tables) and the 0.5 s
+brake pre-roll. Compare numbers of one run only (shared machine).
 """
 
 from __future__ import annotations
@@ -39,14 +41,23 @@ def run_case(mode: str, group: str | None, period_ms: float, duration_s: float) 
     result = run_trial(config)
     wall = time.perf_counter() - t0
     m = result.metrics
+    loop_s = float(result.record.meta.get("wall_s") or wall)
+    steps = len(result.record)
     return {
         "mode": mode,
         "group": group,
         "period_ms": period_ms,
         "simulated_s": duration_s,
+        "steps": steps,
+        # the recorded control loop only (both sides + plant simulation, one core)
+        "realtime_factor": round(duration_s / loop_s, 3),
+        "step_ms": round(1e3 * loop_s / max(steps, 1), 4),
+        # everything: keys, Enc(Φ), tables, f̂, the 0.5 s brake pre-roll, the loop
         "wall_s": round(wall, 4),
-        "realtime_factor": round(duration_s / wall, 3),
+        "setup_and_preroll_s": round(wall - loop_s, 4),
+        "end_to_end_factor": round(duration_s / wall, 3),
         "tracking_error_max_deg": m.get("tracking_error_max_deg"),
+        # online controller time per step and side (randomizer refill excluded)
         "compute_ms_mean": m.get("compute_ms_mean"),
     }
 

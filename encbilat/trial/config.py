@@ -44,6 +44,8 @@ class TrialConfig:
         shadow: encrypted mode: run a plaintext shadow to report δ.
         f_model: f̂ source: "identified", "seed", "true", "zero" or a JSON path.
         overrides: scenario fields to change, e.g. ``{"block_stiffness": 500}``.
+        rotate_every_steps: encrypted mode: both sides rotate their own key every this
+            many steps, in lock-step (:mod:`~encbilat.trial.rotation`); None = never.
     """
 
     scenario: str = "free-motion"
@@ -57,6 +59,7 @@ class TrialConfig:
     shadow: bool = True
     f_model: str = "identified"
     overrides: dict[str, Any] = field(default_factory=dict)
+    rotate_every_steps: int | None = None
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)  # unknown scenario -> ConfigError listing names
@@ -110,6 +113,15 @@ class TrialConfig:
             raise ConfigError(
                 f"TrialConfig.overrides: expected a dict of scenario fields, got {self.overrides!r}"
             )
+        if self.rotate_every_steps is not None:
+            from encbilat.trial.rotation import validate_rotation_steps
+
+            validate_rotation_steps(self.rotate_every_steps)
+            if self.mode != "encrypted":
+                raise ConfigError(
+                    f"TrialConfig.rotate_every_steps: key rotation needs mode 'encrypted', "
+                    f"got mode {self.mode!r}; fix: mode='encrypted' or rotate_every_steps=None"
+                )
         self.resolved_scenario()  # validates the overrides now, before anything runs
 
     def resolved_scenario(self) -> Scenario:
@@ -117,6 +129,7 @@ class TrialConfig:
         return get_scenario(self.scenario).with_overrides(self.overrides)
 
     def resolved_duration_s(self) -> float:
+        """The trial length in s: :attr:`duration_s` or the scenario's default."""
         return float(self.duration_s if self.duration_s is not None else
                      self.resolved_scenario().duration_s)  # fmt: skip
 
@@ -158,6 +171,7 @@ class TrialConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrialConfig:
+        """Build from :meth:`to_dict` output; unknown fields are a ConfigError."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:

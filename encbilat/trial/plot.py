@@ -49,22 +49,40 @@ FOLLOWER = "tab:blue"
 
 
 def load_csv(path: Path) -> dict[str, np.ndarray]:
-    """Read a trial CSV (header row, one row per step) into column arrays."""
+    """Read a trial CSV (header row, one row per step) into column arrays.
+
+    Raises:
+        ConfigError: unreadable file, no header, missing columns, no data rows or
+            non-numeric values (the message names the file and what to do).
+    """
+    import warnings
+
     try:
         with open(path, encoding="utf-8") as fh:
-            header = fh.readline().strip().split(",")
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+            header = [h.strip() for h in fh.readline().strip().split(",")]
+            has_rows = any(line.strip() for line in fh)
     except OSError as exc:
         raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
-    except ValueError as exc:
-        raise ConfigError(f"{path} is not a numeric trial CSV: {exc}") from exc
-    header = [h.strip() for h in header]
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path} is not a text CSV ({exc.reason}); expected a trial CSV "
+                          "written by 'encbilat trial --out FILE.csv'") from exc
     missing = [c for c in REQUIRED if c not in header]
     if missing:
         raise ConfigError(f"{path} lacks columns {missing}; write it with "
                           "'encbilat trial --out FILE.csv'")
+    if not has_rows:
+        raise ConfigError(f"{path} has a header but no data rows; expected one row per step")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except ValueError as exc:
+        raise ConfigError(f"{path} is not a numeric trial CSV: {exc}") from exc
     if data.shape[1] != len(header):
-        raise ConfigError(f"{path}: {len(header)} header columns but {data.shape[1]} values")
+        raise ConfigError(f"{path}: {len(header)} header columns but {data.shape[1]} values "
+                          "per row")
     return {name: data[:, i] for i, name in enumerate(header)}
 
 

@@ -59,7 +59,8 @@ NODE_COLUMNS: tuple[str, ...] = (
 INT_COLUMNS: frozenset[str] = frozenset(
     {"step", "sat_yaw", "sat_pitch", "deadline_miss", "stale_input", "safety_state",
      "key_epoch", "contact", "sat_l_yaw", "sat_l_pitch", "sat_f_yaw", "sat_f_pitch",
-     "deadline_miss_l", "deadline_miss_f", "stale_input_l", "stale_input_f"}
+     "deadline_miss_l", "deadline_miss_f", "stale_input_l", "stale_input_f",
+     "key_epoch_l", "key_epoch_f"}
 )  # fmt: skip
 #: The trial CSV's leading columns, exactly in this order.
 TRIAL_COLUMNS: tuple[str, ...] = (
@@ -88,7 +89,7 @@ _TRIAL_EXTRA_FROM_NODE: tuple[tuple[str, str, str], ...] = tuple(
     for ax in ("yaw", "pitch")
 ) + tuple(
     (f"{name}_{s}", s, name)
-    for name in ("deadline_miss", "stale_input", "jitter_ms")
+    for name in ("deadline_miss", "stale_input", "jitter_ms", "key_epoch")
     for s in ("l", "f")
 )
 
@@ -241,6 +242,7 @@ class NodeRecord(_Columnar):
 
     @classmethod
     def from_npz(cls, path: str | Path) -> NodeRecord:
+        """Read a record written by :meth:`to_npz` (role and meta restored)."""
         data, meta = cls._load_npz(path)
         return cls(str(meta.get("role", "leader")), data, meta)
 
@@ -283,9 +285,11 @@ class NodeRecordBuilder:
         return len(self._rows)
 
     def append_row(self, row: tuple[Any, ...]) -> None:
+        """Append one step as a tuple in column order (the fast path of the runner)."""
         self._rows.append(row)
 
     def append(self, values: Mapping[str, Any]) -> None:
+        """Append one step given as ``{column: value}``; absent columns get defaults."""
         row = list(self._defaults)
         idx = self._index
         for k, v in values.items():
@@ -295,6 +299,7 @@ class NodeRecordBuilder:
         self._rows.append(tuple(row))
 
     def build(self) -> NodeRecord:
+        """The :class:`NodeRecord` of every step appended so far."""
         if self._rows:
             cols = list(zip(*self._rows))
             data = {c: cols[i] for i, c in enumerate(self.columns)}
@@ -359,6 +364,7 @@ class TrialRecord(_Columnar):
 
     @classmethod
     def from_npz(cls, path: str | Path) -> TrialRecord:
+        """Read a record written by :meth:`to_npz` (meta restored)."""
         data, meta = cls._load_npz(path)
         return cls(data, meta)
 

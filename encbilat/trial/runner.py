@@ -124,6 +124,14 @@ class SideCore:
         self.T = period_s
         self._sense: tuple[float, ...] = (0.0,) * 6
         self._last_peer: dict[str, PeerMessage] | None = None
+        # encrypted controllers: randomizer pools refilled between steps (off the clock)
+        self._refills = [c.refill for c in (self.ctrl_yaw, self.ctrl_pitch)  # type: ignore[attr-defined]
+                         if callable(getattr(c, "refill", None))]  # fmt: skip
+
+    def refill(self) -> None:
+        """Between steps: top up the encrypted controllers' randomizer pools (no-op in plain)."""
+        for fn in self._refills:
+            fn()
 
     def sense(self) -> dict[str, PeerMessage]:
         """Steps 1–2: read θ_k, compute ω_k and f̂_k, return the outgoing messages."""
@@ -173,7 +181,7 @@ class SideCore:
                 f"{self.role}: controller produced a non-finite current at step {step}"
             )
         self.arm.write_currents(iy, ip)
-        epoch = getattr(peer["yaw"], "epoch", 0)
+        epoch = getattr(cy, "epoch", 0)  # this side's own key epoch (0 in plaintext)
         return (
             step, step * self.T, th_y, th_p, w_y, w_p, iy, ip, oy.current, op.current,
             oy.tau_e, op.tau_e, oy.tau_d, op.tau_d, oy.delta, op.delta, f_y, f_p,
@@ -291,14 +299,20 @@ def _recv_step(ep: Endpoint, step: int) -> dict[str, PeerMessage] | None:
             return msgs
 
 
-def _make_keys(config: TrialConfig) -> tuple[SideKeys, SideKeys]:
+def _make_keys(config: TrialConfig, group: Any = None) -> tuple[SideKeys, SideKeys]:
     import importlib
 
     try:
         crypto = importlib.import_module("encbilat.crypto")
     except ImportError as exc:
         raise ConfigError(f"mode 'encrypted' needs encbilat.crypto ({exc})") from exc
-    group = crypto.get_group(config.group)
+    if group is None:
+        group = crypto.get_group(config.group)
+    elif not isinstance(group, crypto.Group) or group.name != config.group:
+        raise ConfigError(
+            f"run_trial: group: expected a Group named {config.group!r} (config.group), "
+            f"got {getattr(group, 'name', type(group).__name__)!r}"
+        )
     kl = crypto.KeyPair.generate(group, epoch=0)
     kf = crypto.KeyPair.generate(group, epoch=0)
     return SideKeys(kl, kf.public), SideKeys(kf, kl.public)
@@ -311,6 +325,7 @@ def run_trial(
     stop: threading.Event | None = None,
     endpoints: EndpointPairFactory | tuple[Endpoint, Endpoint] | None = None,
     arm: ArmParams = DEFAULT_ARM,
+    group: Any = None,
 ) -> TrialResult:
     """Run one trial to completion (or until ``stop`` is set).
 
@@ -321,6 +336,9 @@ def run_trial(
         endpoints: factory (or ready pair) of (leader, follower) endpoints; default
             in-memory.
         arm: the simulated arms' true physics (both arms alike).
+        group: encrypted mode: an existing :class:`~encbilat.crypto.Group` named
+            ``config.group`` to use instead of resolving the name (``safe-N`` names give
+            a fresh prime each time; pass one group to compare runs bit for bit).
 
     Returns:
         :class:`TrialResult` with the merged record, metrics and events.
@@ -340,10 +358,11 @@ def run_trial(
     n = config.n_steps()
     f_hat = resolve_f_models(config.f_model)
     phis = {j: controller_matrix(CONTROLLER_PARAMS[j], T) for j in JOINTS}
+    rotation: Any = None
     g_p = {j: CONTROLLER_PARAMS[j].g_p for j in JOINTS}
     if config.mode == "encrypted":
         config.check_overflow()  # refuse unsafe γ's before generating keys or stepping
-        keys_l, keys_f = _make_keys(config)
+        keys_l, keys_f = _make_keys(config, group)
         bounds = {
             j: signal_bounds(CONTROLLER_PARAMS[j], T,
                              **arm.limits[j].signal_bound_kwargs(f_max=2.0))  # type: ignore[arg-type]
@@ -353,7 +372,15 @@ def run_trial(
                                   xi_bounds=bounds, shadow=config.shadow)  # fmt: skip
         ctrl_l = build_side_controllers("encrypted", "leader", phis, keys=keys_l, **kw)
         ctrl_f = build_side_controllers("encrypted", "follower", phis, keys=keys_f, **kw)
+        if config.rotate_every_steps is not None:
+            from encbilat.trial.rotation import LockStepRotation
+
+            rotation = LockStepRotation(keys_l.own.group, config.rotate_every_steps,
+                                        {"leader": ctrl_l, "follower": ctrl_f})  # fmt: skip
+        del keys_l, keys_f  # the plant sides hold the secrets from here on
     else:
+        if group is not None:
+            raise ConfigError("run_trial: group is only meaningful in mode 'encrypted'")
         ctrl_l = build_side_controllers("plain", "leader", phis)
         ctrl_f = build_side_controllers("plain", "follower", phis)
     scene = build_scene(sc, arm=arm, seed=config.seed)
@@ -386,6 +413,8 @@ def run_trial(
         follower.actuate(k, _recv_step(ep_f, k))
         arm_l.advance(T)
         arm_f.advance(T)
+        leader.refill()
+        follower.refill()
     for arm_ in (arm_l, arm_f):
         arm_.set_brake(False)
         arm_.t = 0.0
@@ -399,6 +428,10 @@ def run_trial(
             if stop is not None and k % 16 == 0 and stop.is_set():
                 events.append({"step": k, "t": k * T, "event": "stopped"})
                 break
+            if rotation is not None:
+                for ev in rotation.before_step(k):
+                    ev["t"] = k * T
+                    events.append(ev)
             ml = leader.sense()
             mf = follower.sense()
             ep_l.send(k, ml)
@@ -434,6 +467,8 @@ def run_trial(
                 sat_prev = sat
             if progress is not None and k % every == 0:
                 progress(k / n)
+            leader.refill()
+            follower.refill()
     finally:
         arm_l.disable()
         arm_f.disable()

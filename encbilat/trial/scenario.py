@@ -134,9 +134,11 @@ class Scenario:
 
     @property
     def is_ident(self) -> bool:
+        """True for the identification experiments (``ident-static``/``ident-velocity``)."""
         return self.kind != "teleop"
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-able form: every field by name."""
         return asdict(self)
 
     def with_overrides(self, overrides: dict[str, Any] | None) -> Scenario:

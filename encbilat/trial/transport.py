@@ -53,11 +53,13 @@ class MemoryEndpoint:
         self._peer: MemoryEndpoint | None = None
 
     def send(self, step: int, msgs: dict[str, PeerMessage]) -> None:
+        """Deliver ``(step, msgs)`` to the connected peer's inbox (zero delay)."""
         if self._peer is None:
             raise RuntimeError("MemoryEndpoint: not connected; build endpoints with memory_pair()")
         self._peer._inbox.append((step, msgs))
 
     def recv(self) -> tuple[int, dict[str, PeerMessage]] | None:
+        """The oldest undelivered ``(step, msgs)``, or None when the inbox is empty."""
         inbox = self._inbox
         return inbox.popleft() if inbox else None
 
