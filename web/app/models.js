@@ -1,0 +1,98 @@
+// Models page: plant models (identified f̂ coefficients), the default for new trials,
+// identification runs, fitted curves over the measured points.
+import * as api from "./api.js";
+import { fitWidth, paletteColor, timePlot, uPlot } from "./plots.js";
+import { clear, fmt, fmtTime, h, pill, toast } from "./util.js";
+
+/** f(θ, ω) of one joint's coefficient dict (yaw: cable+friction, pitch: gravity+friction). */
+export function fOf(c) {
+  const at = (x) => Math.atan(x);
+  if ("a_g" in c || "e_f" in c) {
+    return (th, w) => (c.a_g ?? 0) * Math.sin((c.b_g ?? 1) * th + (c.c_g ?? 0)) + (c.a_f ?? 0) * at((c.b_f ?? 1) * w + (c.c_f ?? 0)) + (c.d_f ?? 0) * w + (c.e_f ?? 0);
+  }
+  return (th, w) => (c.a_c ?? 0) * th + (c.b_c ?? 0) + (c.a_f ?? 0) * at((c.b_f ?? 1) * w + (c.c_f ?? 0)) + (c.d_f ?? 0);
+}
+
+/** Measured points of an identification run, if its metrics carry them. */
+function measured(run, joint, axis) {
+  const m = run && run.metrics;
+  const src = m && (m.points || m.measured || m.ident_points);
+  const j = src && src[joint];
+  if (!j) return null;
+  const x = j[axis] || j[axis === "omega" ? "velocity" : "angle"];
+  const y = j.f || j.tau || j.torque;
+  return Array.isArray(x) && Array.isArray(y) ? { x, y } : null;
+}
+
+export async function render(main) {
+  const listEl = h("div#models-list");
+  const identEl = h("div#ident-runs");
+  const curvesEl = h("div.plots#model-curves");
+  main.append(h("div.page-head", h("h1", "Plant models")),
+    h("div.detail-grid",
+      h("section.card.span2", h("h2", "Models (f̂ coefficients)"), listEl),
+      h("section.card", h("h2", "Identification runs"), identEl)),
+    h("section.card", h("h2", "Fitted curves ", h("small.muted#curves-title", "choose a model")), curvesEl));
+
+  let plots = [];
+  async function showCurves(model) {
+    for (const u of plots) u.destroy();
+    plots = [];
+    clear(curvesEl);
+    document.getElementById("curves-title").textContent = `model ${model.id} · ${model.name}`;
+    let run = null;
+    if (model.ident_run_id) run = await api.getRun(model.ident_run_id).catch(() => null);
+    for (const [joint, coeffs] of Object.entries(model.coefficients || {})) {
+      const f = fOf(coeffs);
+      const th0 = joint === "pitch" ? Math.PI / 4 : 0;
+      for (const axis of ["omega", "theta"]) {
+        const xs = [];
+        const lo = axis === "omega" ? -1 : joint === "pitch" ? 0.17 : -2.1, hi = axis === "omega" ? 1 : joint === "pitch" ? 1.4 : 2.1;
+        for (let i = 0; i <= 200; i++) xs.push(lo + ((hi - lo) * i) / 200);
+        const fit = [xs, xs.map((x) => (axis === "omega" ? f(th0, x) : f(x, 0)))];
+        const pts = measured(run, joint, axis);
+        const series = [{ label: "fitted f̂", color: paletteColor(0), spanGaps: true }];
+        let data = fit;
+        if (pts) {
+          const order = pts.x.map((_, i) => i).sort((a, b) => pts.x[a] - pts.x[b]);
+          data = uPlot.join([fit, [order.map((i) => pts.x[i]), order.map((i) => pts.y[i])]]);
+          series.push({ label: "measured", color: paletteColor(1), pointsOnly: true });
+        }
+        const box = h("div.plot-box", { dataset: { plot: `${joint}-${axis}` } });
+        curvesEl.append(box);
+        const u = timePlot(box, { title: `${joint}: f̂ vs ${axis === "omega" ? "ω (rad/s)" : "θ (rad)"}`, height: 170, xLabel: axis === "omega" ? "ω (rad/s)" : "θ (rad)", yLabel: "Nm", series, data });
+        plots.push(u);
+      }
+    }
+    if (!plots.length) curvesEl.append(h("p.muted", "This model has no coefficients."));
+    requestAnimationFrame(() => fitWidth(plots));
+  }
+
+  async function load() {
+    const [models, ident] = await Promise.all([api.models(), api.identRuns().catch(() => [])]);
+    const items = api.listOf(models).items;
+    clear(listEl).append(h("table.data.compact#models-table",
+      h("thead", h("tr", h("th.num", "id"), h("th", "name"), h("th", "created"), h("th", "ident run"), h("th", "coefficients"), h("th", "default"), h("th", ""))),
+      h("tbody", items.length ? items.map((m) => h("tr", { dataset: { modelId: m.id } },
+        h("td.num", String(m.id)), h("td", m.name), h("td", fmtTime(m.created)),
+        h("td", m.ident_run_id ? h("a", { href: `#/runs/${m.ident_run_id}` }, String(m.ident_run_id)) : "—"),
+        h("td.mono.small", Object.entries(m.coefficients || {}).map(([j, c]) => h("div", `${j}: `, Object.entries(c).map(([k, v]) => `${k}=${fmt(v, 3)}`).join(" ")))),
+        h("td", m.is_default ? pill("normal", "default") : ""),
+        h("td", h("div.actions",
+          h("button.btn.btn-small", { type: "button", on: { click: () => showCurves(m) } }, "Curves"),
+          m.is_default ? null : h("button.btn.btn-small", { type: "button", on: { click: async () => {
+            try { await api.setDefaultModel(m.id); toast(`model ${m.id} is the default`, "ok"); load(); } catch (e) { toast(e.message, "error"); }
+          } } }, "Make default")))))
+        : h("tr", h("td.muted", { colspan: 7 }, "No models yet. Run an identification trial (ident-static, ident-velocity) and store its fit.")))),
+    h("div.actions", h("button.btn", { type: "button", on: { click: async () => {
+      try { await api.clearDefaultModel(); toast("no default model: trials use their built-in f̂", "ok"); load(); } catch (e) { toast(e.message, "error"); }
+    } } }, "Use built-in f̂ (clear default)")));
+    const runs = api.listOf(ident).items;
+    clear(identEl).append(runs.length ? h("ul.plain", runs.map((r) => h("li", h("a", { href: `#/runs/${r.id}` }, `run ${r.id}`), ` ${r.scenario} `, pill(r.status))))
+      : h("p.muted", "No identification runs yet (scenarios ident-static / ident-velocity)."));
+    const def = items.find((m) => m.is_default) || items[0];
+    if (def && !plots.length) showCurves(def);
+  }
+  await load();
+  return () => { for (const u of plots) u.destroy(); };
+}
