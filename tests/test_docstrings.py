@@ -16,7 +16,7 @@ from types import ModuleType
 import pytest
 
 PACKAGES = ("encbilat.crypto", "encbilat.control", "encbilat.plant", "encbilat.link",
-            "encbilat.trial")  # fmt: skip
+            "encbilat.trial", "encbilat.node")  # fmt: skip
 
 
 def _module_names() -> list[str]:
@@ -93,8 +93,8 @@ def _public_members(cls: type) -> list[tuple[str, object]]:
     return out
 
 
-@pytest.mark.parametrize("name", [n for n in PUBLIC_MODULES if n.startswith("encbilat.trial")])
-def test_trial_public_methods_are_documented(name):
+@pytest.mark.parametrize("name", PUBLIC_MODULES)
+def test_public_methods_are_documented(name):
     mod = importlib.import_module(name)
     missing = []
     for attr in _all_names(mod):

@@ -124,6 +124,7 @@ class JointPhysics:
 
     @property
     def limits(self) -> JointLimits:
+        """This joint's :class:`~encbilat.plant.JointLimits`."""
         return JointLimits(self.theta_min, self.theta_max, self.current_max, self.omega_max,
                            self.tau_max)  # fmt: skip
 
@@ -151,6 +152,7 @@ class ArmParams:
             raise ConfigError(f"ArmParams.max_substep_s: expected > 0, got {self.max_substep_s!r}")
 
     def joint(self, axis: str) -> JointPhysics:
+        """The true physics of one joint (``"yaw"`` or ``"pitch"``)."""
         if axis == "yaw":
             return self.yaw
         if axis == "pitch":
@@ -163,6 +165,7 @@ class ArmParams:
 
     @property
     def limits(self) -> ArmLimits:
+        """The arm's :class:`~encbilat.plant.ArmLimits` (range, rated current)."""
         return ArmLimits(self.yaw.limits, self.pitch.limits)
 
 
@@ -240,34 +243,42 @@ class SimulatedArm:
     # -- ArmDriver -------------------------------------------------------------------
     @property
     def limits(self) -> ArmLimits:
+        """Joint range, rated current and expected speed/torque per joint."""
         return self.params.limits
 
     @property
     def enabled(self) -> bool:
+        """Whether the (simulated) amplifiers are on."""
         return self._enabled
 
     @property
     def saturated(self) -> tuple[bool, bool]:
+        """Whether the last write was clamped at the rated current, per joint."""
         return self._joints[0].saturated, self._joints[1].saturated
 
     def enable(self) -> None:
+        """Servo on: currents written from now on drive the joints."""
         self._enabled = True
 
     def disable(self) -> None:
+        """Zero current and servo off (idempotent, safe in any state)."""
         self._enabled = False
         for j in self._joints:
             j.current = 0.0
             j.saturated = False
 
     def close(self) -> None:
+        """Disable the arm (idempotent)."""
         self.disable()
 
     def read_angles(self) -> tuple[float, float]:
+        """Encoder angles (yaw, pitch) in rad, quantized to 131072 counts/rev."""
         q = self._q
         j0, j1 = self._joints
         return (math.floor(j0.theta / q + 0.5) * q, math.floor(j1.theta / q + 0.5) * q)
 
     def write_currents(self, i_yaw: float, i_pitch: float) -> None:
+        """Command currents in A (clamped at the rated current), held until the next write."""
         if not self._enabled:
             raise DriverError("write_currents: the arm is disabled; fix: call enable() first")
         for j, i in zip(self._joints, (i_yaw, i_pitch)):
@@ -285,6 +296,7 @@ class SimulatedArm:
                 j.current, j.saturated = i, False
 
     def advance(self, dt: float) -> None:
+        """Integrate the joint dynamics over dt seconds in fixed sub-steps (ZOH current)."""
         if not (dt > 0 and math.isfinite(dt)):
             raise DriverError(f"advance: expected dt > 0 s, got {dt!r}")
         p = self.params

@@ -29,9 +29,11 @@ class FreeSpace:
     """No contact."""
 
     def terms(self, t: float) -> None:
+        """No external torque (free space)."""
         return None
 
     def penetration(self, theta: float) -> float:
+        """Always 0: there is nothing to press into."""
         return 0.0
 
 
@@ -71,6 +73,7 @@ class Block:
             raise ConfigError(f"Block.direction: expected +1 or -1, got {self.direction!r}")
 
     def terms(self, t: float) -> WallTerm:
+        """The wall torque term acting on the joint at time t (one-sided spring-damper)."""
         return WallTerm(self.theta_contact, self.stiffness, self.damping, self.direction)
 
     def penetration(self, theta: float) -> float:
@@ -78,6 +81,7 @@ class Block:
         return max(0.0, self.direction * (theta - self.theta_contact))
 
     def in_contact(self, theta: float) -> bool:
+        """Whether the joint angle theta presses into the block."""
         return self.direction * (theta - self.theta_contact) > 0.0
 
     def reaction(self, theta: float, omega: float = 0.0) -> float:

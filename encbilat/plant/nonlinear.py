@@ -109,6 +109,7 @@ class CableFrictionModel(_Base):
         )
 
     def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """f(θ, ω) = a_c θ + b_c + a_f atan(b_f ω + c_f) + d_f, element-wise."""
         th, w = np.asarray(theta, float), np.asarray(omega, float)
         return self.a_c * th + self.b_c + self.a_f * np.arctan(self.b_f * w + self.c_f) + self.d_f
 
@@ -136,6 +137,7 @@ class GravityFrictionModel(_Base):
         )
 
     def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """f(θ, ω) = a_g sin(b_g θ + c_g) + a_f atan(b_f ω + c_f) + d_f ω + e_f."""
         th, w = np.asarray(theta, float), np.asarray(omega, float)
         return (
             self.a_g * np.sin(self.b_g * th + self.c_g)
@@ -155,6 +157,7 @@ class ZeroModel(_Base):
         return 0.0
 
     def evaluate(self, theta: npt.ArrayLike, omega: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """f(θ, ω) = 0, element-wise."""
         return np.zeros(np.broadcast(np.asarray(theta), np.asarray(omega)).shape)
 
 

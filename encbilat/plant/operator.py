@@ -66,7 +66,9 @@ def _nonneg(owner: str, name: str, v: float) -> float:
 class Trajectory(Protocol):
     """A hand target: ``sample(t) -> (θ_t [rad], ω_t [rad/s], τ_push [Nm])``."""
 
-    def sample(self, t: float) -> tuple[float, float, float]: ...
+    def sample(self, t: float) -> tuple[float, float, float]:
+        """Target angle θ_t (rad), its speed ω_t (rad/s) and a push (Nm) at time t."""
+        ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +79,7 @@ class Constant:
     push: float = 0.0
 
     def sample(self, t: float) -> tuple[float, float, float]:
+        """The constant target (θ, 0, push)."""
         return self.theta, 0.0, self.push
 
 
@@ -95,6 +98,7 @@ class Sine:
         _nonneg("Sine", "freq_hz", self.freq_hz)
 
     def sample(self, t: float) -> tuple[float, float, float]:
+        """Target (θ, ω, push) of the sine at time t."""
         w = 2.0 * math.pi * self.freq_hz
         arg = w * t + self.phase
         return self.center + self.amplitude * math.sin(arg), self.amplitude * w * math.cos(arg), 0.0
@@ -117,6 +121,7 @@ class Chirp:
             raise ConfigError(f"Chirp.duration: expected > 0 s, got {self.duration!r}")
 
     def sample(self, t: float) -> tuple[float, float, float]:
+        """Target (θ, ω, push) at time t of the frequency sweep."""
         k = (self.f1_hz - self.f0_hz) / self.duration
         if t <= self.duration:
             phase = 2.0 * math.pi * (self.f0_hz * t + 0.5 * k * t * t)
@@ -190,6 +195,7 @@ class HoldAndPush:
         return self.push * (up - down)
 
     def sample(self, t: float) -> tuple[float, float, float]:
+        """Target (θ, ω, push) at time t: move to the block, hold, push, release."""
         d = self.hold - self.start
         s, ds = _smooth((t - self.t_start) / self.t_move)
         theta, omega = self.start + d * s, d * ds / self.t_move
@@ -242,6 +248,7 @@ class CsvTrajectory:
         return cls(t, th, push)
 
     def sample(self, t: float) -> tuple[float, float, float]:
+        """Target (θ, ω, push) at time t, linearly interpolated from the file."""
         ts = self.t
         if t <= ts[0]:
             return float(self.theta[0]), 0.0, float(self.push[0])
@@ -292,6 +299,7 @@ class InteractiveTarget:
             return self._goal, self._push
 
     def sample(self, t: float) -> tuple[float, float, float]:
+        """Target (θ, ω, push) at t, moving toward the last set goal at max_speed."""
         with self._lock:
             goal, push = self._goal, self._push
         dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
@@ -332,6 +340,7 @@ class Hand:
         return self._last
 
     def terms(self, t: float) -> SpringTerm:
+        """The hand's spring-damper term toward the trajectory's target at time t."""
         th, w, push = self.trajectory.sample(t)
         self._last = (th, w, push)
         return SpringTerm(self.stiffness, self.damping, th, w, push)
