@@ -1,9 +1,11 @@
 """``create_app(settings) -> FastAPI``: the lab server (nothing is built at import).
 
-Start-up (the lifespan): open the database (WAL, migrations), import recovery files
-and mark interrupted runs ``aborted``, create and print the first admin token if there
-is none, start the trial supervisor. Shut-down: stop running trials safely, store
-their records, close the database.
+Start-up (the lifespan): open the database (WAL, migrations), merge the real-time
+nodes' recovery files pairwise (:func:`server.nodes.merge_node_recovery`), import
+recovery files and mark interrupted runs ``aborted``, create and print the first admin
+token if there is none, start the trial supervisor and the Viser scene (loopback,
+relayed under ``/viser/``). Shut-down: stop running trials safely (real-time: both
+nodes stop, their records are stored), close the scene and the database.
 
 Example::
 
@@ -33,6 +35,7 @@ from encbilat import __version__
 from server import auth, crud
 from server.deps import AppContext
 from server.live import LiveHub
+from server.nodes import NodeBackend, merge_node_recovery
 from server.realtime import RealtimeBackend, RealtimeUnavailable
 from server.recovery import import_recovery_files
 from server.settings import Settings, get_settings
@@ -100,6 +103,8 @@ class _TooLarge(Exception):
 def _startup(ctx: AppContext) -> None:
     s = ctx.settings
     ctx.storage.open()
+    for merged in merge_node_recovery(s.recovery_dir):
+        log.warning("recovery: merged the real-time nodes' records into %s", merged)
     reports = import_recovery_files(ctx.storage, s.recovery_dir)
     for r in reports:
         log.warning("recovery file %s: run %d, %d rows, %d added%s", r.path, r.run_id,
@@ -126,6 +131,11 @@ def _startup(ctx: AppContext) -> None:
               "(shown only now, store it safely):", flush=True)
         print(f"encbilat serve: admin token: {token}", flush=True)
     ctx.supervisor.start()
+    bridge = ctx.extra.get("scene_bridge")
+    if bridge is not None:
+        bridge.start()
+        print(f"encbilat serve: 3D scene on 127.0.0.1:{bridge.port} (loopback only), "
+              f"relayed at /viser/", flush=True)
     host = "127.0.0.1" if s.host in ("0.0.0.0", "::") else s.host  # noqa: S104
     print(f"encbilat serve: console at http://{host}:{s.port}/  "
           f"(API docs at http://{host}:{s.port}/docs, database {s.db_path})", flush=True)
@@ -147,6 +157,15 @@ def mount_console(app: FastAPI, settings: Settings) -> Path | None:
         return None
     from fastapi.staticfiles import StaticFiles
 
+    # uPlot comes from npm (web/package-lock.json), served by us: no CDN.
+    uplot = web / "node_modules" / "uplot" / "dist"
+    if not uplot.is_dir():
+        uplot = web.parent / "node_modules" / "uplot" / "dist"  # web/dist build layout
+    if uplot.is_dir():
+        app.mount("/vendor/uplot", StaticFiles(directory=uplot), name="uplot")
+    else:
+        log.warning("uPlot not found under %s: run 'npm ci' in web/ (scripts/serve.sh "
+                    "does) or the console's plots will not load", web / "node_modules")
     app.mount("/", StaticFiles(directory=web, html=True), name="console")
     return web
 
@@ -160,6 +179,9 @@ def create_app(settings: Settings | None = None, *,
     storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s)
     hub = LiveHub()
     backend = load_backend(s.trial_backend)
+    if realtime is None and s.realtime_enabled:
+        realtime = NodeBackend(s.resolved_node_work_dir(), s.recovery_dir,
+                               realtime_priority=s.node_realtime_priority)
     supervisor = Supervisor(storage, hub, backend_spec=s.trial_backend,
                             workers=s.batch_workers, recovery_dir=s.recovery_dir,
                             realtime=realtime, shutdown_timeout_s=s.shutdown_timeout_s,
@@ -167,6 +189,12 @@ def create_app(settings: Settings | None = None, *,
     ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
                      backend=backend, limiter=auth.LoginLimiter(
                          max_failures=s.login_max_failures, window_s=s.login_window_s))
+    bridge = None
+    if s.viser_enabled:
+        from server.scene_feed import SceneBridge
+
+        bridge = SceneBridge(hub, supervisor, port=s.viser_port, rate_hz=min(s.live_hz, 60.0))
+        ctx.extra["scene_bridge"] = bridge
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -177,6 +205,11 @@ def create_app(settings: Settings | None = None, *,
             print("encbilat serve: shutting down; stopping trials and storing records",
                   file=sys.stderr, flush=True)
             supervisor.shutdown()
+            if bridge is not None:
+                try:
+                    bridge.close()
+                except Exception:  # the scene must not keep the records from closing
+                    log.exception("closing the 3D scene failed")
             storage.close()
 
     app = FastAPI(title="encbilat lab server", version=__version__, lifespan=lifespan,
@@ -205,8 +238,27 @@ def create_app(settings: Settings | None = None, *,
 
     for router in ROUTERS:
         app.include_router(router, prefix=API_PREFIX)
-    mount_console(app, s)
+    if bridge is not None:
+        _mount_scene(app, ctx, bridge)
+    mount_console(app, s)  # last: it catches every other path
     return app
+
+
+def _mount_scene(app: FastAPI, ctx: AppContext, bridge: Any) -> None:
+    """The ``/viser/`` relay: any viewer watches; drags/clicks need ``viser_control_role``."""
+    from server.deps import get_principal, require_role
+    from server.viser_proxy import mount_viser
+
+    control_role = ctx.settings.viser_control_role
+
+    def can_control(conn: Any) -> bool:
+        try:
+            principal = get_principal(conn, ctx)
+        except Exception:  # unauthenticated: already refused by the route
+            return False
+        return auth.role_allows(principal.role, control_role)
+
+    mount_viser(app, lambda: bridge.port, require_role("viewer"), can_control=can_control)
 
 
 def schema_version(ctx: AppContext) -> str | None:

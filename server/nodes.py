@@ -87,6 +87,11 @@ class _Node:
         self.state = "starting"
         self.link: dict[str, int] = {}
         self.bye: str | None = None
+        self.misses = 0
+        self.telemetry_wall: float | None = None  # node's clock when it sent its last batch
+        self.ready = threading.Event()
+        self.reader: threading.Thread | None = None
+        self.expected_record: Path | None = None
         self.lock = threading.Lock()
 
     def send(self, cmd: dict[str, Any]) -> bool:
@@ -107,13 +112,16 @@ class NodeBackend:
         recovery_dir: where nodes write recovery files if the server is gone.
         python: the interpreter that runs the nodes (default: this one).
         host: loopback address the two nodes use for their UDP link.
+        realtime_priority: SCHED_FIFO priority of the nodes' step loops (None: normal).
     """
 
     def __init__(self, work_dir: Path, recovery_dir: Path, *, python: str | None = None,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", realtime_priority: int | None = None) -> None:
+        self.realtime_priority = realtime_priority
         self.work_dir = Path(work_dir)
         self.recovery_dir = Path(recovery_dir)
         self.python = python or sys.executable
+        self.ready_timeout_s = 30.0
         self.host = host
         self._lock = threading.Lock()
         self._run_id: int | None = None
@@ -125,6 +133,8 @@ class NodeBackend:
         self._stop_reason: str | None = None
         self._config: dict[str, Any] = {}
         self._last_live = 0.0
+        self._idle = threading.Event()
+        self._idle.set()
 
     # ---------------------------------------------------------------- lifecycle
     def start(self, run_id: int, config: dict[str, Any], sink: RealtimeSink) -> None:
@@ -135,13 +145,32 @@ class NodeBackend:
             if self._run_id is not None:
                 raise RealtimeUnavailable(f"real-time run {self._run_id} is still active")
             self._run_id = run_id
+            self._idle.clear()
         try:
             self._spawn(run_id, config, sink, new_session_id(), new_link_secret())
         except BaseException:
             with self._lock:
                 self._run_id = None
             self._kill_all()
+            self._idle.set()
             raise
+        self._wait_ready(self.ready_timeout_s)
+
+    def _wait_ready(self, timeout: float) -> bool:
+        """Wait until both nodes take commands (their handshake began) or one exited.
+
+        A node acts on supervisor commands (stop, e-stop, rotate, target) only once it
+        is built, so :meth:`start` returns after that; a node that dies meanwhile is
+        reported by the watcher (the run fails with the node's log tail).
+        """
+        deadline = time.monotonic() + timeout
+        for node in list(self._nodes.values()):
+            while not node.ready.wait(0.05):
+                if node.proc.poll() is not None or time.monotonic() > deadline:
+                    log.warning("node %s not ready (exit code %s)", node.role,
+                                node.proc.returncode)
+                    return False
+        return True
 
     def _spawn(self, run_id: int, config: dict[str, Any], sink: RealtimeSink,
                session_id: bytes, secret: bytes) -> None:
@@ -176,6 +205,9 @@ class NodeBackend:
                 "f_model": config.get("f_model") or "identified",
                 "record_path": str(run_dir / f"{role}.npz"),
                 "recovery_dir": str(self.recovery_dir), "run_id": run_id,
+                # SCHED_FIFO where permitted (the node falls back and says so otherwise):
+                # the API's own work must not delay a control period.
+                "realtime_priority": self.realtime_priority,
             }
             if config.get("rotate_every_s"):
                 node_cfg["rotate_every_s"] = float(config["rotate_every_s"])
@@ -194,8 +226,10 @@ class NodeBackend:
             nodes[role] = node
         self._nodes = nodes
         for node in nodes.values():
-            threading.Thread(target=self._reader, args=(node,), daemon=True,
-                             name=f"node-{node.role}-reader").start()
+            node.expected_record = run_dir / f"{node.role}.npz"
+            node.reader = threading.Thread(target=self._reader, args=(node,), daemon=True,
+                                           name=f"node-{node.role}-reader")
+            node.reader.start()
         threading.Thread(target=self._watch, args=(run_id,), daemon=True,
                          name="node-watch").start()
 
@@ -222,12 +256,24 @@ class NodeBackend:
     def _handle(self, node: _Node, msg: dict[str, Any]) -> None:
         sink = self._sink
         kind = msg.get("type")
+        if kind in ("keys", "event", "heartbeat", "samples"):
+            node.ready.set()  # sent only once the node is built and takes commands
         if kind == "samples":
             cols = msg.get("columns") or []
             with node.lock:
                 node.columns = list(cols)
+                wall = msg.get("wall_time")
+                if isinstance(wall, int | float):
+                    node.telemetry_wall = float(wall)
+                miss_ix = node.columns.index("deadline_miss") \
+                    if "deadline_miss" in node.columns else None
                 for row in msg.get("rows") or []:
-                    node.rows[int(row[0])] = row
+                    step = int(row[0])
+                    if step < self._stored_steps - 1 or step in node.rows:
+                        continue  # already stored (and pruned) or a duplicate
+                    node.rows[step] = row
+                    if miss_ix is not None and row[miss_ix]:
+                        node.misses += 1
             self._store_contiguous(final=False)
         elif kind == "event" and sink is not None:
             sink.event({k: msg.get(k) for k in ("step", "kind", "detail", "node", "wall_time")})
@@ -270,6 +316,11 @@ class NodeBackend:
                     if s in lead.rows and s in foll.rows:
                         live_rows = (lead.rows[s], foll.rows[s])
                 lcols, fcols = list(lead.columns), list(foll.columns)
+                # Stored rows are not needed again (the final hand-over is the node's
+                # own complete record); keep the newest stored one for the live feed.
+                for node in (lead, foll):
+                    for s_old in [s for s in node.rows if s < k - 1]:
+                        del node.rows[s_old]
             if steps:
                 rec = _records_to_trial(_node_record("leader", lcols, lrows),
                                         _node_record("follower", fcols, frows))
@@ -290,6 +341,10 @@ class NodeBackend:
             return None if v is None or (isinstance(v, float) and not np.isfinite(v)) else v
 
         state = {"t": get(lrow, "t"), "step": get(lrow, "step")}
+        # When the older of the two sides sent this step's telemetry (node wall clock):
+        # clients measure the live feed's end-to-end latency against it.
+        walls = [n.telemetry_wall for n in self._nodes.values() if n.telemetry_wall]
+        state["telemetry_wall_time"] = min(walls) if walls else None
         for side, row in (("l", lrow), ("f", frow)):
             for ax in ("yaw", "pitch"):
                 state[f"theta_{side}_{ax}"] = get(row, f"theta_{ax}")
@@ -311,9 +366,7 @@ class NodeBackend:
             key = self._keys.get(role)
             state[f"epoch_{side}"] = key["epoch"] if key else None
             state[f"fingerprint_{side}"] = key["fingerprint"] if key else None
-            state[f"deadline_misses_{side}"] = int(sum(
-                r[ix["deadline_miss"]] for r in node.rows.values())) if "deadline_miss" in ix \
-                else 0
+            state[f"deadline_misses_{side}"] = node.misses
         worst = "running"
         for s in (state["safety_l"], state["safety_f"]):
             if s in ("estop", "safe_hold"):
@@ -326,6 +379,10 @@ class NodeBackend:
         nodes = dict(self._nodes)
         for node in nodes.values():
             node.proc.wait()
+        for node in nodes.values():
+            # The reader may still be behind on the node's last lines ("record", "bye").
+            if node.reader is not None:
+                node.reader.join(30.0)
         sink = self._sink
         status, reason, metrics = "completed", None, {}
         try:
@@ -334,6 +391,11 @@ class NodeBackend:
 
             for role, node in nodes.items():
                 path = node.record_path
+                if not path and node.proc.returncode == 0 and node.expected_record is not None \
+                        and node.expected_record.exists():
+                    # Exit 0 writes the record before exiting (atomic rename); its
+                    # "record" message can be lost when the node's outgoing queue is full.
+                    path = str(node.expected_record)
                 if path and Path(path).exists():
                     records[role] = NodeRecord.from_npz(path)
             if len(records) == 2:
@@ -357,10 +419,13 @@ class NodeBackend:
         except Exception as exc:  # never leave a run open
             log.exception("run %d: collecting the node records failed", run_id)
             status, reason = "failed", f"collecting the node records failed: {exc}"
-        with self._lock:
-            self._run_id = None
-        if sink is not None:
-            sink.finished(status=status, reason=reason, metrics=metrics)
+        try:
+            if sink is not None:
+                sink.finished(status=status, reason=reason, metrics=metrics)
+        finally:
+            with self._lock:
+                self._run_id = None
+            self._idle.set()
 
     def _metrics(self, rec: Any, records: dict[str, Any]) -> dict[str, Any]:
         from encbilat.trial.metrics import compute_metrics
@@ -424,18 +489,28 @@ class NodeBackend:
         """The active real-time run id, if any."""
         return self._run_id
 
-    def shutdown(self, timeout: float = 5.0) -> None:
-        """Stop an active trial and wait for the nodes (server shutdown)."""
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Wait until no trial is active (its record stored); True if idle in time."""
+        return self._idle.wait(timeout)
+
+    def shutdown(self, timeout: float = 10.0, reason: str = "server shut down") -> None:
+        """Stop an active trial, wait for the nodes and for its record to be stored.
+
+        Nodes that do not stop within ``timeout`` are killed (their arms lose current
+        with the process); the run is then finished as ``failed`` by the watcher.
+        """
         if self._run_id is None:
             return
         with contextlib.suppress(RealtimeUnavailable):
-            self.stop("server shut down")
+            self.stop(reason)
         deadline = time.monotonic() + timeout
         for node in list(self._nodes.values()):
             try:
                 node.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                log.error("node %s did not stop in %.1f s; killing it", node.role, timeout)
                 node.proc.kill()
+        self._idle.wait(max(1.0, deadline - time.monotonic()) + 10.0)
 
 
 def _tail(path: Path, n: int = 400) -> str:

@@ -399,6 +399,9 @@ class Scene:
 
         self._server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
         self._server.scene.set_up_direction("+z")
+        # Frame both arms (viser's default camera at (3, 3, 3) shows them tiny).
+        self._server.initial_camera.position = (0.9, 0.12, 0.5)
+        self._server.initial_camera.look_at = (0.0, 0.12, 0.12)
         self._server.scene.add_grid("/floor", width=2.0, height=2.0, cell_size=0.1)
         self._build_gui()
         self._build_environment()

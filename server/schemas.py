@@ -4,10 +4,16 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+from fastapi import Path as FastPath
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-__all__ = ["LoginBody", "ModelCreate", "RotateBody", "RunCreate", "RunPatch",
-           "ScheduleBody", "TokenCreate"]
+__all__ = ["MAX_DB_ID", "DbId", "LoginBody", "ModelCreate", "RotateBody", "RunCreate",
+           "RunPatch", "ScheduleBody", "TokenCreate"]
+
+MAX_DB_ID = 2**63 - 1
+"""Largest id SQLite can store (64-bit signed INTEGER)."""
+DbId = Annotated[int, FastPath(ge=0, le=MAX_DB_ID, description="database id")]
+"""A path id (run, model, token): out-of-range values get a 422, never reach SQLite."""
 
 Tag = Annotated[str, StringConstraints(min_length=1, max_length=64,
                                        pattern=r"^[A-Za-z0-9_.:+-]+$")]
@@ -34,8 +40,8 @@ class RunCreate(_Body):
     gamma_p: float | None = Field(None, ge=1.0, le=1e40, description="signal scaling γ_p")
     overrides: dict[Annotated[str, StringConstraints(min_length=1, max_length=64)],
                     OverrideValue] = Field(default_factory=dict, max_length=64)
-    model_id: int | None = Field(None, description="stored plant model for f̂ (default: the "
-                                 "server's default model, if any)")
+    model_id: int | None = Field(None, ge=0, le=MAX_DB_ID, description="stored plant model "
+                                 "for f̂ (default: the server's default model, if any)")
     f_model: Literal["identified", "seed", "true", "zero"] | None = Field(
         None, description="built-in f̂ source; overrides any stored model")
     shadow: bool | None = Field(None, description="encrypted: run a plaintext shadow for δ")
@@ -86,7 +92,7 @@ class ModelCreate(_Body):
                             float]] = Field(max_length=8, examples=[{
                                 "yaw": {"a_c": 0.01, "b_c": 0.0, "a_f": 0.02, "b_f": 50.0,
                                         "c_f": 0.0, "d_f": 0.0}}])
-    ident_run_id: int | None = None
+    ident_run_id: int | None = Field(None, ge=0, le=MAX_DB_ID)
     notes: str = Field("", max_length=10_000)
     make_default: bool = False
 

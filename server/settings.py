@@ -88,6 +88,35 @@ class Settings(BaseSettings):
     )
     shutdown_timeout_s: float = Field(20.0, gt=0, description="wait for trials on shutdown")
     live_hz: float = Field(30.0, gt=0, le=100, description="WebSocket live feed rate")
+    realtime_enabled: bool = Field(
+        True, description="run real-time trials as two node processes (kind='realtime')"
+    )
+    node_work_dir: Path | None = Field(
+        None, description="node configs, logs and hand-over records; default: a 'nodes' "
+        "directory next to the database"
+    )
+    realtime_max_duration_s: float = Field(
+        600.0, gt=0, description="longest real-time trial accepted (there is one pair of arms)"
+    )
+    realtime_min_period_s: float = Field(
+        0.001, gt=0, description="shortest control period accepted for real-time trials"
+    )
+    realtime_default_period_s: float = Field(
+        0.01, gt=0, le=0.5, description="control period of a real-time trial if not given"
+    )
+    node_realtime_priority: int | None = Field(
+        20, ge=1, le=99, description="SCHED_FIFO priority of the real-time nodes' step loops "
+        "(Linux; needs root or CAP_SYS_NICE, else the nodes run at normal priority); null: "
+        "normal priority")
+    viser_enabled: bool = Field(True, description="serve the 3D scene under /viser/")
+    viser_port: int = Field(
+        0, ge=0, le=65535, description="loopback port of the Viser scene (0 = a free one)"
+    )
+    viser_control_role: str = Field(
+        "operator", pattern=r"^(viewer|operator|admin)$",
+        description="least role whose scene drags/clicks (target, E-STOP) reach the arm; "
+        "lower roles only watch",
+    )
     log_level: str = Field("info", description="uvicorn log level")
 
     @field_validator("host")
@@ -119,6 +148,12 @@ class Settings(BaseSettings):
             if cand.is_dir() and (cand / "index.html").is_file():
                 return cand
         return None
+
+    def resolved_node_work_dir(self) -> Path:
+        """Where real-time node runs keep their files: the setting or ``<db dir>/nodes``."""
+        if self.node_work_dir is not None:
+            return self.node_work_dir
+        return self.db_path.resolve().parent / "nodes"
 
 
 def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:

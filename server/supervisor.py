@@ -149,8 +149,13 @@ class Supervisor:
         for act in active:
             self._request_stop(act, "server shut down during the trial")
         if rt is not None:
+            reason = "server shut down during the trial"
+            stopper = getattr(self.realtime, "shutdown", None)
             try:
-                self.realtime.stop("server shut down during the trial")
+                if callable(stopper):  # stops the nodes and waits until the record is stored
+                    stopper(timeout=self.shutdown_timeout_s, reason=reason)
+                else:
+                    self.realtime.stop(reason)
             except RealtimeUnavailable:
                 pass
         deadline = time.monotonic() + self.shutdown_timeout_s
@@ -260,6 +265,21 @@ class Supervisor:
         self.hub.publish({"safety": "normal"})
         return {"safety": "normal"}
 
+    def set_target(self, yaw: float, pitch: float) -> bool:
+        """Move the interactive operator's hand target of the active real-time trial.
+
+        Ignored (returns False) when no real-time trial runs, the safety state is not
+        normal, or the backend has no interactive operator.
+        """
+        with self._cv:
+            if self._realtime_run is None or self._safety != "normal":
+                return False
+        setter = getattr(self.realtime, "set_target", None)
+        if not callable(setter):
+            return False
+        setter(float(yaw), float(pitch))
+        return True
+
     def rotate_keys(self, node: str, *, actor: str) -> list[dict[str, Any]]:
         """Rotate keys of the active real-time trial (raises ``RealtimeUnavailable``)."""
         with self._cv:
@@ -270,6 +290,8 @@ class Supervisor:
                 "— start a real-time trial first (batch trials use fresh keys per run)")
         infos = self.realtime.rotate_keys(node)  # type: ignore[arg-type]
         for info in infos:
+            if info.get("rotation") == "requested" or "epoch" not in info:
+                continue  # the new key is recorded when the node reports it (sink.key)
             self.storage.write(lambda db, i=info: crud.record_key(
                 db, node=str(i["node"]), epoch=int(i["epoch"]), group=str(i["group"]),
                 fingerprint=str(i["fingerprint"]), run_id=rt))

@@ -35,6 +35,13 @@ handshake with the same HTTP status (Starlette's denial response, before accept)
 :func:`ws_guard` adapts a plain ``conn -> bool`` check (refused WebSockets are closed
 with 1008 before accept, which uvicorn sends as HTTP 403).
 
+Read-only viewers: with ``can_control`` (a ``conn -> bool`` check, may be async), a
+WebSocket whose caller may not command the arms still sees the whole scene, but the
+relay forwards only its camera messages (:data:`VIEW_ONLY_CLIENT_MESSAGES`) upstream;
+gizmo drags, button clicks (E-STOP), GUI edits, uploads and share requests are dropped
+(and counted in :data:`DROPPED_VIEW_ONLY`). The lab server mounts the relay for the
+``viewer`` role and lets only ``operator`` and above drive the arm this way.
+
 Examples:
     >>> from fastapi import FastAPI
     >>> app = FastAPI()
@@ -61,7 +68,8 @@ from starlette.websockets import WebSocketDisconnect
 if TYPE_CHECKING:
     from server.scene import Scene
 
-__all__ = ["build_viser_router", "mount_viser", "ws_guard"]
+__all__ = ["DROPPED_VIEW_ONLY", "VIEW_ONLY_CLIENT_MESSAGES", "build_viser_router",
+           "mount_viser", "ws_guard"]
 
 _log = logging.getLogger(__name__)
 
@@ -69,6 +77,29 @@ _PASS_HEADERS = ("content-type", "content-encoding", "cache-control", "last-modi
 _UPSTREAM_HOST = "127.0.0.1"
 _WS_POLICY_VIOLATION = 1008
 _WS_UPSTREAM_DOWN = 1011
+
+VIEW_ONLY_CLIENT_MESSAGES: frozenset[str] = frozenset(
+    {"ViewerCameraMessage", "GetRenderResponseMessage"}
+)
+"""Client → server message types a read-only (viewer) connection may send upstream."""
+
+DROPPED_VIEW_ONLY: dict[str, int] = {}
+"""Per message type: how many client → server messages of read-only connections were
+dropped (process-wide counters, for tests and diagnostics)."""
+
+
+def _client_message_type(frame: bytes | str) -> str | None:
+    """The ``type`` of a client → server viser frame (msgpack), or None if unreadable."""
+    if isinstance(frame, str):
+        return None
+    try:
+        import msgspec.msgpack
+
+        msg = msgspec.msgpack.decode(frame)
+    except Exception:
+        return None
+    kind = msg.get("type") if isinstance(msg, dict) else None
+    return kind if isinstance(kind, str) else None
 
 
 def _port_getter(target: Any) -> Callable[[], int]:
@@ -135,6 +166,7 @@ def build_viser_router(
     *,
     prefix: str = "/viser",
     allowed_origins: tuple[str, ...] = (),
+    can_control: Callable[[HTTPConnection], Any] | None = None,
 ) -> APIRouter:
     """The relay's routes (see the module docstring) as an ``APIRouter``.
 
@@ -147,6 +179,10 @@ def build_viser_router(
         allowed_origins: extra browser origins (``"https://lab.example"``) allowed to
             open the WebSocket; the server's own origin (``Origin`` host equal to the
             ``Host`` header) and clients without an ``Origin`` header are always allowed.
+        can_control: ``conn -> bool`` (may be async): may this WebSocket command the
+            arms (drag, click)? If it returns False the connection is read-only (only
+            :data:`VIEW_ONLY_CLIENT_MESSAGES` go upstream). None: every authenticated
+            connection may.
     """
     if not prefix.startswith("/") or prefix.endswith("/"):
         raise ValueError(f"prefix must start and not end with '/'; got {prefix!r}")
@@ -192,7 +228,14 @@ def build_viser_router(
             # on cross-origin handshakes, so a foreign page must not get the scene.
             await websocket.close(code=_WS_POLICY_VIOLATION, reason="origin not allowed")
             return
-        await _relay_ws(websocket, f"ws://{_UPSTREAM_HOST}:{get_port()}/{path}")
+        read_only = False
+        if can_control is not None:
+            allowed_ctl = can_control(websocket)
+            if inspect.isawaitable(allowed_ctl):
+                allowed_ctl = await allowed_ctl
+            read_only = not allowed_ctl
+        await _relay_ws(websocket, f"ws://{_UPSTREAM_HOST}:{get_port()}/{path}",
+                        read_only=read_only)
 
     router.add_api_websocket_route(prefix, viser_ws)
     router.add_api_websocket_route(prefix + "/{path:path}", viser_ws)
@@ -206,6 +249,7 @@ def mount_viser(
     *,
     prefix: str = "/viser",
     allowed_origins: tuple[str, ...] = (),
+    can_control: Callable[[HTTPConnection], Any] | None = None,
 ) -> None:
     """Add the authenticated ``/viser/`` relay to ``app``.
 
@@ -218,6 +262,8 @@ def mount_viser(
         prefix: URL prefix (default ``/viser``).
         allowed_origins: extra browser origins allowed to open the WebSocket (the
             server's own origin always is); others are closed with 1008.
+        can_control: ``conn -> bool``: may this WebSocket drag/click (command the
+            arms)? False makes it read-only (see the module docstring).
 
     Examples:
         >>> from fastapi import FastAPI
@@ -227,7 +273,8 @@ def mount_viser(
         []
     """
     app.include_router(
-        build_viser_router(target, auth_dependency, prefix=prefix, allowed_origins=allowed_origins)
+        build_viser_router(target, auth_dependency, prefix=prefix,
+                           allowed_origins=allowed_origins, can_control=can_control)
     )
 
 
@@ -243,7 +290,7 @@ def _same_origin(websocket: WebSocket, allowed: frozenset[str]) -> bool:
     return bool(sep) and bool(host) and netloc == host
 
 
-async def _relay_ws(websocket: WebSocket, upstream_url: str) -> None:
+async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool = False) -> None:
     offered = [p for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
     try:
         upstream = await websockets.connect(
@@ -267,10 +314,16 @@ async def _relay_ws(websocket: WebSocket, upstream_url: str) -> None:
             if msg["type"] == "websocket.disconnect":
                 close_code.append((1000, ""))
                 return
-            if msg.get("bytes") is not None:
-                await upstream.send(msg["bytes"])
-            elif msg.get("text") is not None:
-                await upstream.send(msg["text"])
+            data = msg.get("bytes") if msg.get("bytes") is not None else msg.get("text")
+            if data is None:
+                continue
+            if read_only:
+                kind = _client_message_type(data)
+                if kind not in VIEW_ONLY_CLIENT_MESSAGES:
+                    key = kind or "<unreadable>"
+                    DROPPED_VIEW_ONLY[key] = DROPPED_VIEW_ONLY.get(key, 0) + 1
+                    continue
+            await upstream.send(data)
 
     async def upstream_to_client() -> None:
         try:

@@ -82,7 +82,9 @@ def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
                  xi_bound: np.ndarray) -> _KeyedSides:
     from encbilat.crypto import ControllerSide, EncryptedMatrix, PlantSide
 
-    plant = PlantSide(keypair, phi, gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound)
+    # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
+    plant = PlantSide(keypair, phi, gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound,
+                      foreign_columns=_FOREIGN)
     # The controller side only ever sees bytes a remote party could have received.
     public_bytes = plant.encrypted_matrix().to_bytes()
     controller = ControllerSide(EncryptedMatrix.from_bytes(public_bytes))
@@ -228,21 +230,27 @@ class EncryptedJointController:
         epoch = int(msg.epoch)
         current = self._sides
         if epoch == current.epoch:
-            prepared = {XI_THETA_PEER: current.plant.prepare_foreign(msg.theta),
-                        XI_TAU_PEER: current.plant.prepare_foreign(msg.tau_e)}
-            values = [current.plant.decrypt_foreign_real(prepared[j]) for j in _FOREIGN]
-        elif self._old is not None and epoch == self._old.epoch:
-            old = self._old
+            # both unmasked in one GIL-free call; the column masks are ready for step()
+            plant = current.plant
+            fis = plant.prepare_foreign_many((msg.theta, msg.tau_e), _FOREIGN)
+            prepared = dict(zip(_FOREIGN, fis))
+            values = [plant.decrypt_foreign_real(fi) for fi in fis]
+        else:
+            # Under the previous key (in flight during the grace window) or under the
+            # announced next key (the peer switched before we did): decrypt with that
+            # key and re-encrypt the same integer under the current one.
+            other = next((sides for sides in (self._old, self._next)
+                          if sides is not None and sides.epoch == epoch), None)
+            if other is None:
+                accepted = [current.epoch] + [s_.epoch for s_ in (self._old, self._next)
+                                              if s_ is not None]
+                raise KeyEpochError(
+                    f"peer message under key epoch {epoch}; this side accepts {accepted}")
             prepared, values = {}, []
             for j, ct in ((XI_THETA_PEER, msg.theta), (XI_TAU_PEER, msg.tau_e)):
-                fi = old.plant.prepare_foreign(ct)
-                prepared[j] = self._reencrypt_from(old, fi)
-                values.append(old.plant.decrypt_foreign_real(fi))
-        else:
-            raise KeyEpochError(
-                f"peer message under key epoch {epoch}; this side accepts "
-                f"{current.epoch}" + (f" and {self._old.epoch}" if self._old else "")
-            )
+                fi = other.plant.prepare_foreign(ct)
+                prepared[j] = self._reencrypt_from(other, fi)
+                values.append(other.plant.decrypt_foreign_real(fi))
         self._foreign = prepared
         self._peer_values[:] = values
 
@@ -274,6 +282,27 @@ class EncryptedJointController:
         self._tau_e_own = float(psi[PSI_TAU_E])
         return JointOutput(current=float(psi[PSI_CURRENT]), tau_d=float(psi[PSI_TAU_D]),
                            tau_e=float(psi[PSI_TAU_E]), delta=delta, compute_s=compute_s)
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        """x_k = [e, ė, q, z, i] as the plant side knows it (decrypted at the last step)."""
+        return tuple(float(v) for v in self._x)
+
+    @property
+    def tau_e_own(self) -> float:
+        """τ̂_e,own of the last step (what :meth:`outgoing` sends next)."""
+        return self._tau_e_own
+
+    def restart(self, theta_own: float, observers: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                ) -> None:
+        """Bumpless restart after a hold: e = θ_peer − θ_own, ė = 0, (q, z, i) given.
+
+        Needs a peer message (:meth:`incoming`) first; the state is plant-side data.
+        """
+        if not self._foreign:
+            raise KeyEpochError("restart() needs the peer's message first (call incoming())")
+        q, z, i = (float(v) for v in observers)
+        self._x = np.array([self._peer_values[0] - float(theta_own), 0.0, q, z, i])
 
     def refill(self) -> None:
         """Refill randomizer pools between periods (off the critical path)."""

@@ -90,6 +90,18 @@ class PlainJointController:
         """The current controller state x_k = [e, ė, q, z, i]."""
         return tuple(self._x)
 
+    def restart(self, theta_own: float, observers: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                ) -> None:
+        """Bumpless restart after a hold: e = θ_peer − θ_own, ė = 0, (q, z, i) given.
+
+        Needs a peer message (:meth:`incoming`) first. Without it the whole gap between
+        the arms would look like a one-step jump of the error to the pseudo-derivative.
+        """
+        if not self._have_peer:
+            raise ConfigError("restart() needs the peer's message first (call incoming())")
+        q, z, i = (float(v) for v in observers)
+        self._x = [self._theta_peer - float(theta_own), 0.0, q, z, i]
+
     @property
     def tau_e_own(self) -> float:
         """τ̂_e,own of the last step (what :meth:`outgoing` sends next)."""

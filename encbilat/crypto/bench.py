@@ -9,6 +9,10 @@ Prints one JSON object::
 *online* = encrypt ξ (11) + 77 products + decrypt/sum (the time inside a control
 period); *offline* = :meth:`PlantSide.refill` per step (between periods);
 *reference* = textbook Enc (2 powmods) / Dec (1 powmod) with the same exponent lengths.
+Each row also has ``primitives``: one fixed-base exponentiation from the window table
+(fresh exponents), the table's width / size / build time, and the peer unmasking
+``c1^s`` (one :meth:`PlantSide.prepare_foreign`, and per value in a batch of 4 with
+:meth:`PlantSide.prepare_foreign_many`).
 
 Run: ``encbilat bench crypto --json`` or ``python bench/crypto.py --json``.
 """
@@ -26,8 +30,10 @@ import numpy as np
 
 from encbilat.crypto import reference
 from encbilat.crypto.encoding import signed_decode
+from encbilat.crypto.encryptor import Encryptor
+from encbilat.crypto.fastexp import FixedBaseTable
 from encbilat.crypto.group import get_group
-from encbilat.crypto.keys import KeyPair
+from encbilat.crypto.keys import KeyPair, random_exponents
 from encbilat.crypto.matrix import ControllerSide, EncryptedMatrix
 from encbilat.crypto.overflow import check_overflow
 from encbilat.crypto.plant import PlantSide
@@ -108,6 +114,7 @@ def bench_group(name: str, *, steps: int | None = None, ref_steps: int | None = 
         t0 = time.perf_counter()
         phi @ xi
         plain.append((time.perf_counter() - t0) * 1e6)
+    prim = _primitives(grp, kp, plant, ebits)
     on_med = statistics.median(online)
     ref_med = statistics.median(ref)
     return {
@@ -127,6 +134,39 @@ def bench_group(name: str, *, steps: int | None = None, ref_steps: int | None = 
         "reference_bit_exact": bool(ref_exact),
         "setup_ms": round(setup_ms, 2),
         "pool_misses": plant.pool_misses,
+        "primitives": prim,
+    }
+
+
+def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str, Any]:
+    """Micro-timings of the fast path's building blocks (µs; medians)."""
+    t0 = time.perf_counter()
+    table = FixedBaseTable(kp.public.h, grp.p, ebits)
+    build_ms = (time.perf_counter() - t0) * 1e3
+    fb: list[float] = []
+    for _ in range(30):
+        rs = random_exponents(grp, ebits, 9)
+        t0 = time.perf_counter()
+        table.pow_many(rs)
+        fb.append((time.perf_counter() - t0) * 1e6 / 9)
+    peer = Encryptor(kp.public, plant.encoder_p.gamma)
+    single: list[float] = []
+    batch: list[float] = []
+    for _ in range(10):
+        cts = [peer.encrypt(0.5) for _ in range(4)]
+        t0 = time.perf_counter()
+        plant.prepare_foreign(cts[0])
+        single.append((time.perf_counter() - t0) * 1e6)
+        t0 = time.perf_counter()
+        plant.prepare_foreign_many(cts)
+        batch.append((time.perf_counter() - t0) * 1e6 / 4)
+    return {
+        "fixed_base_exp_us": round(statistics.median(fb), 2),
+        "table_width": table.width,
+        "table_mb": round(table.memory_bytes / 1e6, 2),
+        "table_build_ms": round(build_ms, 1),
+        "unmask_us": round(statistics.median(single), 1),
+        "unmask_batched_us_per_value": round(statistics.median(batch), 1),
     }
 
 

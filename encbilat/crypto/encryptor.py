@@ -4,7 +4,9 @@ An :class:`Encryptor` serves one public key — the plant side's own key or a *p
 (the leader encrypts θ and τ̂_e for the follower under the follower's key). Per
 encryption the online cost is one encoding and one modular multiplication,
 ``(g^r, m·h^r)``, with ``(g^r, h^r)`` taken from a pool that :meth:`Encryptor.refill`
-fills between control periods using fixed-base tables for ``g`` and ``h``. An empty
+fills between control periods using fixed-base tables for ``g`` and ``h`` (the ``h``
+table is shared with every other user of the same public key; a refill draws all its
+exponents from one ``secrets`` call). An empty
 pool never fails: the pair is then computed on the spot (slower; counted in
 ``pool_misses``).
 
@@ -34,8 +36,8 @@ from gmpy2 import mpz
 
 from encbilat.crypto.ciphertext import Ciphertext
 from encbilat.crypto.encoding import Encoder
-from encbilat.crypto.fastexp import FixedBaseTable, table_for
-from encbilat.crypto.keys import PublicKey, _resolve_bits, random_exponent
+from encbilat.crypto.fastexp import key_table, table_for
+from encbilat.crypto.keys import PublicKey, _resolve_bits, random_exponent, random_exponents
 
 __all__ = ["Encryptor"]
 
@@ -60,7 +62,7 @@ class Encryptor:
         self.exponent_bits = _resolve_bits(grp, exponent_bits)
         self.pool_capacity = int(pool_capacity)
         self._g_table = table_for(grp.g, grp.p, self.exponent_bits)
-        self._h_table = FixedBaseTable(public_key.h, grp.p, self.exponent_bits)
+        self._h_table = key_table(public_key.h, grp.p, self.exponent_bits)
         self._pool: deque[tuple[Any, Any]] = deque()
         self.pool_misses = 0
 
@@ -84,11 +86,11 @@ class Encryptor:
         Call between control periods (off the critical path).
         """
         target = self.pool_capacity if n is None else int(n)
-        added = 0
         pool = self._pool
-        while len(pool) < target:
-            pool.append(self._fresh())
-            added += 1
+        added = max(0, target - len(pool))
+        if added:
+            rs = random_exponents(self.group, self.exponent_bits, added)
+            pool.extend(zip(self._g_table.pow_many(rs), self._h_table.pow_many(rs)))
         return added
 
     def encrypt_plaintext(self, m: Any) -> Ciphertext:

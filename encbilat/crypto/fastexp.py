@@ -8,8 +8,29 @@ For a fixed base ``b`` and exponents of at most ``E`` bits, the table holds
 
     b^e = \\prod_i T[i][e_i], \\qquad e = \\sum_i e_i 2^{w i},
 
-i.e. ``ceil(E / w)`` modular multiplications and no squarings. ``w = 8`` (one byte per
-window) for exponents up to 512 bits, ``w = 4`` above (keeps tables at ≲ 8k entries).
+i.e. ``ceil(E / w)`` modular multiplications and no squarings. The time per
+exponentiation is proportional to the number of windows (measured ≈ 1.7 µs per
+multiplication at 2048 bit for every width 8…12), so the default window is the widest
+``w ≤ 12`` whose table stays within :data:`TABLE_BUDGET_BYTES` (exponents up to 512
+bits; ``w = 4`` above, for full-length exponents). Measured on ffdhe2048 with 256-bit
+exponents (one table; build time on the shared 2-core machine):
+
+=====  ==========  ========  =======  ========
+``w``  mults/exp   µs/exp    MB       build
+=====  ==========  ========  =======  ========
+8      32          53        2.5      0.03 s
+10     26          45        7.8      0.07 s
+11     24          42        14.3     0.15 s
+12     22          39        26.2     0.24 s
+=====  ==========  ========  =======  ========
+
+Defaults: ffdhe2048/256-bit w = 12 (26 MB), ffdhe3072/320-bit w = 11 (≈ 27 MB),
+ffdhe4096/384-bit w = 10 (≈ 22 MB); w = 8 for the small fresh groups. The last window
+only holds the digits the exponent length can reach.
+
+Tables for a public key ``h`` are shared between every object that encrypts under that
+key (:func:`key_table`, a weak cache: a retired key's table is freed with its last
+user). :func:`batch_invert` is Montgomery's trick (one inversion for many elements).
 
 Example:
     >>> from encbilat.crypto.group import get_group
@@ -17,16 +38,64 @@ Example:
     >>> t = FixedBaseTable(grp.g, grp.p, 256)
     >>> t.pow(12345) == pow(grp.g, 12345, grp.p)
     True
+    >>> t.pow_many([1, 2]) == [grp.g, grp.g * grp.g % grp.p]
+    True
 """
 
 from __future__ import annotations
 
 import threading
+import weakref
+from collections.abc import Sequence
 from typing import Any
 
+import gmpy2
 from gmpy2 import mpz
 
-__all__ = ["FixedBaseTable", "table_for"]
+__all__ = [
+    "TABLE_BUDGET_BYTES",
+    "FixedBaseTable",
+    "batch_invert",
+    "default_width",
+    "key_table",
+    "table_for",
+]
+
+#: Python object overhead per table entry on top of the limbs (measured: ≈ 56 bytes).
+_ENTRY_OVERHEAD_BYTES = 56
+#: Memory a default-width table may use (a node holds three: g, own h, peer h).
+TABLE_BUDGET_BYTES = 32 * 1024 * 1024
+
+
+def _table_bytes(max_bits: int, modulus_bits: int, w: int) -> int:
+    full, rest = divmod(max_bits, w)
+    entries = full * (1 << w) + ((1 << rest) if rest else 0)
+    return entries * ((modulus_bits + 7) // 8 + _ENTRY_OVERHEAD_BYTES)
+
+
+def default_width(max_bits: int, modulus_bits: int = 2048) -> int:
+    """Window width used when none is given.
+
+    Exponents above 512 bits (full length): 4. Moduli below 1536 bits (the fresh,
+    insecure demonstration groups): 8 — a multiplication is so cheap there that cache
+    misses dominate and wider tables are measured slower (safe-128: 3.7 µs per
+    exponentiation at ``w = 8``, 7.1 µs at ``w = 10``). Otherwise the widest ``w`` in
+    8…12 whose table fits :data:`TABLE_BUDGET_BYTES`.
+
+    Example:
+        >>> default_width(256, 2048), default_width(320, 3072), default_width(2047, 2048)
+        (12, 11, 4)
+        >>> default_width(127, 128)
+        8
+    """
+    if max_bits > 512:
+        return 4
+    if modulus_bits < 1536:
+        return 8
+    for w in (12, 11, 10, 9):
+        if _table_bytes(max_bits, modulus_bits, w) <= TABLE_BUDGET_BYTES:
+            return w
+    return 8
 
 
 class FixedBaseTable:
@@ -36,77 +105,176 @@ class FixedBaseTable:
         base: the fixed base (a group element).
         p: the modulus.
         max_bits: the largest exponent length this table serves.
+        width: window width in bits (1…16); None = :func:`default_width`.
 
-    Building costs about ``ceil(max_bits/w) * 2^w`` multiplications (≈ 8k for 256 bit).
-    Instances are immutable after construction and safe to share between threads.
+    Building costs about ``ceil(max_bits/w) * 2^w`` multiplications (≈ 86k for 256 bit
+    at ``w = 12``, ≈ 0.24 s at 2048 bit). Instances are immutable after construction
+    and safe to share between threads.
+
+    Example:
+        >>> from encbilat.crypto.group import get_group
+        >>> grp = get_group("ffdhe2048")
+        >>> FixedBaseTable(grp.g, grp.p, 256, width=8).pow(3) == grp.g ** 3 % grp.p
+        True
     """
 
-    __slots__ = ("_rows", "_width", "max_bits", "p")
+    __slots__ = ("__weakref__", "_rows", "_width", "max_bits", "p")
 
-    def __init__(self, base: Any, p: Any, max_bits: int) -> None:
+    def __init__(self, base: Any, p: Any, max_bits: int, width: int | None = None) -> None:
         if max_bits < 1:
             raise ValueError(f"max_bits: expected >= 1, got {max_bits}")
-        self.p = mpz(p)
+        pm = mpz(p)
+        w = default_width(int(max_bits), int(pm.bit_length())) if width is None else int(width)
+        if not 1 <= w <= 16:
+            raise ValueError(f"width: expected 1..16 bits, got {width}")
+        self.p = pm
         self.max_bits = int(max_bits)
-        self._width = 8 if max_bits <= 512 else 4
-        w = self._width
+        self._width = w
         nrows = -(-self.max_bits // w)
         rows: list[list[Any]] = []
-        b = mpz(base) % self.p
-        pm = self.p
-        for _ in range(nrows):
+        b = mpz(base) % pm
+        for i in range(nrows):
+            # the last window only needs the digits a max_bits exponent can reach
+            size = 1 << min(w, self.max_bits - w * i)
             row = [mpz(1), b]
             acc = b
-            for _d in range(2, 1 << w):
+            for _d in range(2, size):
                 acc = acc * b % pm
                 row.append(acc)
-            rows.append(row)
-            b = acc * b % pm  # b^(2^w) relative to the previous row's base
+            rows.append(row[:size])
+            if i + 1 < nrows:
+                b = acc * b % pm  # b^(2^w) relative to this row's base
         self._rows = rows
 
-    def pow(self, e: int) -> Any:
-        """Return ``base^e mod p`` (``0 ≤ e < 2^max_bits``)."""
+    @property
+    def width(self) -> int:
+        """Window width in bits."""
+        return self._width
+
+    @property
+    def entries(self) -> int:
+        """Number of stored group elements."""
+        return sum(len(r) for r in self._rows)
+
+    @property
+    def memory_bytes(self) -> int:
+        """Approximate memory of the table (limbs plus per-object overhead)."""
+        return self.entries * ((int(self.p.bit_length()) + 7) // 8 + _ENTRY_OVERHEAD_BYTES)
+
+    @property
+    def multiplications(self) -> int:
+        """Modular multiplications per exponentiation (at most; zero digits are skipped)."""
+        return len(self._rows)
+
+    def _check(self, e: int) -> int:
         e = int(e)
         if e < 0 or e.bit_length() > self.max_bits:
             raise ValueError(
                 f"exponent: expected 0 <= e < 2^{self.max_bits}, got {e.bit_length()} bits"
             )
+        return e
+
+    def pow(self, e: int) -> Any:
+        """Return ``base^e mod p`` (``0 ≤ e < 2^max_bits``)."""
+        return self.pow_many((e,))[0]
+
+    def pow_many(self, exponents: Sequence[int]) -> list[Any]:
+        """``[base^e mod p for e in exponents]`` (one call, less interpreter overhead)."""
         p = self.p
         rows = self._rows
-        acc = mpz(1)
-        if self._width == 8:
-            digits = e.to_bytes(len(rows), "little")
-            for row, d in zip(rows, digits):
-                if d:
-                    acc = acc * row[d] % p
-        else:
-            raw = e.to_bytes((len(rows) + 1) // 2, "little")
-            i = 0
-            for byte in raw:
-                lo, hi = byte & 15, byte >> 4
-                if lo:
-                    acc = acc * rows[i][lo] % p
-                if hi and i + 1 < len(rows):
-                    acc = acc * rows[i + 1][hi] % p
-                i += 2
-        return acc
+        first, rest = rows[0], rows[1:]
+        w = self._width
+        mask = (1 << w) - 1
+        out: list[Any] = []
+        append = out.append
+        for e in exponents:
+            e = self._check(e)
+            if w == 8:
+                digits = e.to_bytes(len(rows), "little")
+                acc = first[digits[0]]  # no multiplication by 1 for the first window
+                for row, d in zip(rest, digits[1:]):
+                    if d:
+                        acc = acc * row[d] % p
+            else:
+                acc = first[e & mask]
+                e >>= w
+                for row in rest:
+                    d = e & mask
+                    if d:
+                        acc = acc * row[d] % p
+                    e >>= w
+            append(acc)
+        return out
 
 
-_tables: dict[tuple[int, int, int], FixedBaseTable] = {}
-_tables_lock = threading.Lock()
+def batch_invert(values: Sequence[Any], p: Any) -> list[Any]:
+    """Inverses mod ``p`` of all ``values`` with one ``invert`` (Montgomery's trick).
 
+    ``3(n − 1)`` multiplications plus one inversion instead of ``n`` inversions.
 
-def table_for(base: Any, p: Any, max_bits: int) -> FixedBaseTable:
-    """Shared (cached, thread-safe) table for a *public* base such as the generator ``g``.
+    Raises:
+        ZeroDivisionError: some value is not invertible mod ``p``.
 
-    Only public bases may be cached here; per-key tables (for ``h``) are owned by
-    their key's objects so retired keys are freed with them.
+    Example:
+        >>> batch_invert([2, 3], 7) == [4, 5]
+        True
     """
-    key = (int(base), int(p), int(max_bits))
+    n = len(values)
+    if n == 0:
+        return []
+    pm = mpz(p)
+    prefix = [mpz(values[0]) % pm]
+    for v in values[1:]:
+        prefix.append(prefix[-1] * v % pm)
+    inv = gmpy2.invert(prefix[-1], pm)
+    if inv == 0:  # gmpy2 returns 0 for modulus 1; keep the contract explicit
+        raise ZeroDivisionError("batch_invert: a value is not invertible")
+    out: list[Any] = [None] * n
+    for i in range(n - 1, 0, -1):
+        out[i] = inv * prefix[i - 1] % pm
+        inv = inv * values[i] % pm
+    out[0] = inv
+    return out
+
+
+_tables: dict[tuple[int, int, int, int], FixedBaseTable] = {}
+_tables_lock = threading.Lock()
+_key_tables: weakref.WeakValueDictionary[tuple[int, int, int, int], FixedBaseTable] = \
+    weakref.WeakValueDictionary()
+
+
+def _cached(cache: Any, base: Any, p: Any, max_bits: int,
+            width: int | None) -> FixedBaseTable:
+    pm = mpz(p)
+    w = default_width(int(max_bits), int(pm.bit_length())) if width is None else int(width)
+    key = (int(base), int(pm), int(max_bits), w)
     with _tables_lock:
-        t = _tables.get(key)
+        t = cache.get(key)
     if t is None:
-        t = FixedBaseTable(base, p, max_bits)
+        built = FixedBaseTable(base, p, max_bits, w)  # outside the lock (≈ 0.1 s)
         with _tables_lock:
-            t = _tables.setdefault(key, t)
+            t = cache.get(key)
+            if t is None:
+                cache[key] = t = built
     return t
+
+
+def table_for(base: Any, p: Any, max_bits: int, width: int | None = None) -> FixedBaseTable:
+    """Shared (cached for the process lifetime, thread-safe) table for a group generator.
+
+    Only long-lived public bases such as ``g`` belong here; for public keys use
+    :func:`key_table`, whose entries are freed with their last user.
+    """
+    return _cached(_tables, base, p, max_bits, width)
+
+
+def key_table(h: Any, p: Any, max_bits: int, width: int | None = None) -> FixedBaseTable:
+    """Table for a public key ``h``, shared by every holder while one is alive (weak cache).
+
+    The yaw and pitch controllers of one side (same key pair) and their peer's
+    encryptors share one table per key instead of building one each. The table holds
+    public data only (powers of ``h``); a retired key's table goes away with the last
+    :class:`~encbilat.crypto.plant.PlantSide` or
+    :class:`~encbilat.crypto.encryptor.Encryptor` that used it.
+    """
+    return _cached(_key_tables, h, p, max_bits, width)

@@ -31,7 +31,7 @@ from gmpy2 import mpz
 from encbilat.crypto.group import Group
 from encbilat.errors import CiphertextError, ConfigError
 
-__all__ = ["MIN_EXPONENT_BITS", "KeyPair", "PublicKey", "random_exponent"]
+__all__ = ["MIN_EXPONENT_BITS", "KeyPair", "PublicKey", "random_exponent", "random_exponents"]
 
 #: Shortest exponent accepted (anything shorter is trivially brute-forced).
 MIN_EXPONENT_BITS = 64
@@ -45,6 +45,36 @@ def random_exponent(group: Group, exponent_bits: int) -> Any:
     while r == 0:
         r = secrets.randbits(exponent_bits)
     return mpz(r)
+
+
+def random_exponents(group: Group, exponent_bits: int, n: int) -> list[int]:
+    """``n`` independent exponents distributed exactly as :func:`random_exponent`.
+
+    Short exponents come from one ``secrets.token_bytes`` call (``n`` disjoint slices,
+    each masked to ``exponent_bits`` and redrawn if zero); full-length ones use
+    ``secrets.randbelow`` per exponent. Returns Python ints (what the window tables
+    consume fastest).
+
+    Example:
+        >>> from encbilat.crypto.group import get_group
+        >>> rs = random_exponents(get_group("ffdhe2048"), 256, 3)
+        >>> len(rs), all(0 < r < 2**256 for r in rs)
+        (3, True)
+    """
+    if n <= 0:
+        return []
+    if exponent_bits >= group.full_exponent_bits:
+        qm1 = int(group.q) - 1
+        return [secrets.randbelow(qm1) + 1 for _ in range(n)]
+    nb = (exponent_bits + 7) // 8
+    mask = (1 << exponent_bits) - 1
+    buf = secrets.token_bytes(n * nb)
+    out = [int.from_bytes(buf[i:i + nb], "little") & mask for i in range(0, n * nb, nb)]
+    for k, r in enumerate(out):
+        while r == 0:  # probability 2^-bits per draw
+            r = secrets.randbits(exponent_bits)
+        out[k] = r
+    return out
 
 
 def _resolve_bits(group: Group, exponent_bits: int | None) -> int:

@@ -18,6 +18,13 @@ with fixed-base tables. For a *foreign* input (encrypted by the peer under our k
 :math:`N_j` costs one powmod in :meth:`PlantSide.prepare_foreign`, when its packet
 arrives. Online, the product decrypts as :math:`c_2 D_{ij}`.
 
+Columns that are always foreign (θ_peer and τ̂_e,peer in the bilateral controller) can
+be declared with ``foreign_columns``: step sets then carry no randomizers for them
+(two fewer encryptions' worth of exponentiations per step). A step set's exponents come
+from one ``secrets`` call, its inverses :math:`h^{-r_j}` from one inversion
+(Montgomery's trick), and :meth:`PlantSide.prepare_foreign_many` unmasks several
+foreign values in one GIL-free ``gmpy2.powmod_base_list`` call.
+
 The fast path uses the plant's own record of ``c1`` instead of the ``c1`` the
 controller returns; this equals the textbook decryption whenever the controller is
 honest (``c1_prod = c1(Φ) c1(ξ)``). A dishonest controller can alter ``c2`` anyway;
@@ -47,7 +54,7 @@ Example:
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -59,8 +66,14 @@ from gmpy2 import mpz
 from encbilat.crypto import reference
 from encbilat.crypto.ciphertext import Ciphertext
 from encbilat.crypto.encoding import Encoder, int_to_real, signed_decode
-from encbilat.crypto.fastexp import FixedBaseTable, table_for
-from encbilat.crypto.keys import KeyPair, PublicKey, _resolve_bits, random_exponent
+from encbilat.crypto.fastexp import batch_invert, key_table, table_for
+from encbilat.crypto.keys import (
+    KeyPair,
+    PublicKey,
+    _resolve_bits,
+    random_exponent,
+    random_exponents,
+)
 from encbilat.crypto.matrix import EncryptedMatrix, Products
 from encbilat.crypto.overflow import check_overflow, product_bounds
 from encbilat.errors import (
@@ -102,6 +115,10 @@ class PlantSide:
         encrypted_phi: an existing Enc(Φ) under ``keypair`` (e.g. moved there with
             :func:`encbilat.crypto.dynamic.update_encrypted_matrix`) to adopt instead
             of encrypting Φ afresh; it is checked by decryption.
+        foreign_columns: ξ columns that are always supplied as :class:`ForeignInput`
+            (default none). Pooled step sets skip them; if such a column is
+            nevertheless encrypted here (no foreign input given), its randomizer is
+            drawn on the spot (counted in ``foreign_fallbacks``).
 
     Raises:
         OverflowRiskError: the configuration can overflow (see :func:`check_overflow`).
@@ -110,7 +127,8 @@ class PlantSide:
 
     def __init__(self, keypair: KeyPair, phi: npt.ArrayLike, *, gamma_c: float,
                  gamma_p: float, xi_bound: npt.ArrayLike, exponent_bits: int | None = None,
-                 pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None) -> None:
+                 pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None,
+                 foreign_columns: Collection[int] = ()) -> None:
         if not isinstance(keypair, KeyPair):
             raise ConfigError(f"keypair: expected a KeyPair, got {type(keypair).__name__}")
         grp = keypair.group
@@ -124,6 +142,7 @@ class PlantSide:
         self.phi = phi_a
         self.phi.setflags(write=False)
         self.xi_bound = bound
+        self._bound_list = [float(b) for b in bound.ravel()]
         self.encoder_c = Encoder(grp, gamma_c)
         self.encoder_p = Encoder(grp, gamma_p)
         self.scale = self.encoder_c.gamma * self.encoder_p.gamma
@@ -141,24 +160,29 @@ class PlantSide:
             np.zeros(self.shape[0], dtype=int)
         ends = np.cumsum(counts)
         self._row_slices = [(int(e - c), int(e)) for c, e in zip(counts, ends)]
+        self.foreign_columns: frozenset[int] = self._foreign_set(foreign_columns)
+        self._own_cols = [j for j in range(self.shape[1]) if j not in self.foreign_columns]
         phi_bar = {(i, j): self.encoder_c.quantize(float(phi_a[i, j])) for i, j in self._entries}
         bounds = product_bounds(phi_bar, self.encoder_p.gamma, bound)
         self._bounds = [bounds[e] for e in self._entries]
         p = grp.p
         self._g_table = table_for(grp.g, p, self.exponent_bits)
-        self._h_table = FixedBaseTable(keypair.public.h, p, self.exponent_bits)
+        self._h_table = key_table(keypair.public.h, p, self.exponent_bits)
         plain = [mpz(phi_bar[e]) % p for e in self._entries]
         if encrypted_phi is None:
-            cts: list[Ciphertext] = []
-            masks: list[Any] = []
-            for m in plain:
-                r = random_exponent(grp, self.exponent_bits)
-                hr = self._h_table.pow(r)
-                cts.append(Ciphertext(self._g_table.pow(r), m * hr % p))
-                masks.append(gmpy2.invert(hr, p))
+            rs = random_exponents(grp, self.exponent_bits, len(plain))
+            hrs = self._h_table.pow_many(rs)
+            cts = [Ciphertext(c1, m * hr % p)
+                   for c1, m, hr in zip(self._g_table.pow_many(rs), plain, hrs)]
+            masks = batch_invert(hrs, p)
         else:
             cts, masks = self._adopt(encrypted_phi, mask, plain)
         self._M = masks
+        # own-column entries k, the position of their column in _own_cols, and M_k
+        pos = {j: t for t, j in enumerate(self._own_cols)}
+        own_k = [k for k, j in enumerate(self._cols) if j in pos]
+        self._own_entries = [(k, pos[self._cols[k]], masks[k]) for k in own_k]
+        self.foreign_fallbacks = 0
         self._enc_matrix = EncryptedMatrix(keypair.public, mask, cts)
         self._pool: deque[tuple[list[Any], list[Any], list[Any]]] = deque()
         self._pending: list[Any] | None = None
@@ -180,7 +204,7 @@ class PlantSide:
         p = self.group.p
         c1s = [ct.c1 for ct in em.ciphertexts]
         pw = gmpy2.powmod_base_list(c1s, self._kp._s, p) if c1s else []
-        masks = [gmpy2.invert(x, p) for x in pw]
+        masks = batch_invert(pw, p)
         for k, (ct, mk, m) in enumerate(zip(em.ciphertexts, masks, plain)):
             if ct.c2 * mk % p != m:
                 i, j = self._entries[k]
@@ -223,23 +247,57 @@ class PlantSide:
     def __reduce_ex__(self, protocol: Any) -> Any:
         raise TypeError("PlantSide holds a secret key and cannot be pickled or copied")
 
+    def _foreign_set(self, cols: Collection[int]) -> frozenset[int]:
+        ncols = self.shape[1]
+        out: set[int] = set()
+        for j in cols:
+            if isinstance(j, bool) or not isinstance(j, (int, np.integer)) \
+                    or not 0 <= int(j) < ncols:
+                raise ConfigError(
+                    f"foreign_columns: expected column indices 0..{ncols - 1}, got {j!r}; "
+                    "pass the ξ positions the peer supplies, e.g. {5, 8}"
+                )
+            out.add(int(j))
+        return frozenset(out)
+
     # -- offline work ------------------------------------------------------------------
 
     def _step_set(self) -> tuple[list[Any], list[Any], list[Any]]:
+        """Fresh randomizers for the own columns and the combined masks D of their entries.
+
+        Returns column-indexed ``g^r`` and ``h^r`` lists (None at declared foreign
+        columns) and the nnz-long mask list (None at foreign-column entries).
+        """
+        p = self.group.p
+        cols = self._own_cols
+        rs = random_exponents(self.group, self.exponent_bits, len(cols))
+        g_r = self._g_table.pow_many(rs)
+        h_r = self._h_table.pow_many(rs)
+        ninv = batch_invert(h_r, p)
+        ncols = self.shape[1]
+        grs: list[Any] = [None] * ncols
+        hrs: list[Any] = [None] * ncols
+        for t, j in enumerate(cols):
+            grs[j] = g_r[t]
+            hrs[j] = h_r[t]
+        d: list[Any] = [None] * len(self._entries)
+        for k, t, mk in self._own_entries:
+            d[k] = mk * ninv[t] % p
+        return grs, hrs, d
+
+    def _fallback_column(self, j: int, grs: list[Any], hrs: list[Any],
+                         d: list[Any]) -> None:
+        """Randomizer for a declared foreign column that is encrypted here after all."""
         grp = self.group
         p = grp.p
-        gt, ht = self._g_table, self._h_table
-        grs: list[Any] = []
-        hrs: list[Any] = []
-        ninv: list[Any] = []
-        for _ in range(self.shape[1]):
-            r = random_exponent(grp, self.exponent_bits)
-            hr = ht.pow(r)
-            grs.append(gt.pow(r))
-            hrs.append(hr)
-            ninv.append(gmpy2.invert(hr, p))
-        d = [mk * ninv[j] % p for mk, j in zip(self._M, self._cols)]
-        return grs, hrs, d
+        r = random_exponent(grp, self.exponent_bits)
+        hr = self._h_table.pow(r)
+        grs[j] = self._g_table.pow(r)
+        hrs[j] = hr
+        ninv = gmpy2.invert(hr, p)
+        for k in self._col_entries[j]:
+            d[k] = self._M[k] * ninv % p
+        self.foreign_fallbacks += 1
 
     def refill(self, n: int | None = None) -> int:
         """Top the pool up to ``n`` step sets (default ``pool_steps``); returns sets added.
@@ -269,11 +327,67 @@ class PlantSide:
         ct = ct.validated(grp)
         p = grp.p
         n_inv = gmpy2.invert(gmpy2.powmod(ct.c1, self._kp._s, p), p)
+        return self._foreign(ct, n_inv, column)
+
+    def _foreign(self, ct: Ciphertext, n_inv: Any, column: int | None) -> ForeignInput:
         d_col = None
         if column is not None:
             self._check_column(column)
+            p = self.group.p
             d_col = tuple(self._M[k] * n_inv % p for k in self._col_entries[column])
         return ForeignInput(ct, self.epoch, n_inv, id(self), column, d_col)
+
+    def prepare_foreign_many(self, cts: Sequence[Ciphertext],
+                             columns: Sequence[int | None] | None = None
+                             ) -> list[ForeignInput]:
+        """:meth:`prepare_foreign` for several ciphertexts at once (same results).
+
+        All ``c1^s`` are computed in one ``gmpy2.powmod_base_list`` call (which releases
+        the GIL) and inverted together with one inversion.
+
+        Args:
+            cts: the peer's ciphertexts under our key.
+            columns: per ciphertext the ξ column (or None), as ``column`` of
+                :meth:`prepare_foreign`; default all None.
+
+        Raises:
+            CiphertextError: a component is not in the group (nothing is prepared).
+            ConfigError: ``columns`` has another length or a bad column.
+
+        Example:
+            >>> import numpy as np
+            >>> from encbilat.crypto.group import generate_group
+            >>> from encbilat.crypto.keys import KeyPair
+            >>> from encbilat.crypto.encryptor import Encryptor
+            >>> kp = KeyPair.generate(generate_group(128))
+            >>> plant = PlantSide(kp, [[1.0, 2.0]], gamma_c=1e6, gamma_p=1e6,
+            ...                   xi_bound=[10.0, 10.0])
+            >>> peer = Encryptor(kp.public, 1e6)
+            >>> fa, fb = plant.prepare_foreign_many([peer.encrypt(1.5), peer.encrypt(-2.0)])
+            >>> [round(plant.decrypt_foreign_real(f), 3) for f in (fa, fb)]  # QR rounding
+            [1.5, -2.0]
+        """
+        cts = list(cts)
+        cols: list[int | None] = [None] * len(cts) if columns is None else list(columns)
+        if len(cols) != len(cts):
+            raise ConfigError(
+                f"prepare_foreign_many: expected one column per ciphertext ({len(cts)}), "
+                f"got {len(cols)}"
+            )
+        grp = self.group
+        checked = []
+        for ct in cts:
+            if not isinstance(ct, Ciphertext):
+                raise CiphertextError(
+                    f"prepare_foreign_many: expected Ciphertexts, got {type(ct)!r}"
+                )
+            checked.append(ct.validated(grp))
+        if not checked:
+            return []
+        p = grp.p
+        pw = gmpy2.powmod_base_list([ct.c1 for ct in checked], self._kp._s, p)
+        return [self._foreign(ct, n_inv, col)
+                for ct, n_inv, col in zip(checked, batch_invert(pw, p), cols)]
 
     def decrypt_foreign(self, fi: ForeignInput) -> Any:
         """Plaintext ``m`` (QR in ``[1, p)``) of a prepared foreign input (one mulmod)."""
@@ -334,7 +448,9 @@ class PlantSide:
             raise ConfigError(f"xi: expected shape ({ncols},), got {x.shape}")
         fmap = foreign or {}
         own = [j for j in range(ncols) if j not in fmap]
-        over = [j for j in own if not abs(x[j]) <= self.xi_bound[j]]
+        xl = x.tolist()
+        bound = self._bound_list
+        over = [j for j in own if not abs(xl[j]) <= bound[j]]
         if over:
             j = over[0]
             raise DecodeBoundError(
@@ -347,10 +463,12 @@ class PlantSide:
             self.pool_misses += 1
             grs, hrs, d = self._step_set()
         p = self.group.p
-        enc = self.encoder_p
+        encode = self.encoder_p.encode
         out: list[Ciphertext | None] = [None] * ncols
         for j in own:
-            out[j] = Ciphertext(grs[j], enc.encode(x[j]) * hrs[j] % p)
+            if grs[j] is None:
+                self._fallback_column(j, grs, hrs, d)
+            out[j] = Ciphertext(grs[j], encode(xl[j]) * hrs[j] % p)
         for j, fi in fmap.items():
             self._check_owner(fi, f"foreign[{j}]")
             self._check_column(j)

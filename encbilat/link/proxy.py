@@ -8,7 +8,10 @@ with second-based delays on the real monotonic clock. Both nodes simply use the
 proxy's address as their peer.
 
 Setting :attr:`ImpairmentProxy.cut` cuts the link (both directions) until it is
-cleared, as a pulled cable would.
+cleared, as a pulled cable would. For tests, :meth:`ImpairmentProxy.reconfigure`
+swaps the impairment mid-run, :attr:`ImpairmentProxy.taps` keeps the last datagrams
+received per direction, and :meth:`ImpairmentProxy.inject` sends a datagram from the
+proxy's own socket (so the receiving node sees it coming from its peer address).
 
 It runs in a daemon thread and is bounded: it stops by itself after
 ``max_packets`` datagrams or ``max_seconds``, or when :meth:`ImpairmentProxy.close`
@@ -29,11 +32,13 @@ Example:
 
 from __future__ import annotations
 
+import queue
 import select
 import socket
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Callable
 from typing import Literal
 
 from encbilat.errors import ConfigError
@@ -104,6 +109,12 @@ class ImpairmentProxy:
         self._stop = threading.Event()
         self.cut = threading.Event()
         """Set to cut the link: every datagram is dropped (counted "cut") until cleared."""
+        self._directions = directions
+        self._ops: queue.SimpleQueue[tuple[Callable[[], object], list, threading.Event]] = \
+            queue.SimpleQueue()
+        self.taps: dict[str, deque[bytes]] = {"forward": deque(maxlen=64),
+                                              "backward": deque(maxlen=64)}
+        """The last 64 datagrams received per direction (before impairment)."""
         self._thread = threading.Thread(target=self._run, name="encbilat-impair-proxy",
                                         daemon=True)
         self._thread.start()
@@ -131,6 +142,7 @@ class ImpairmentProxy:
         received = 0
         try:
             while not self._stop.is_set():
+                self._run_ops()
                 now = time.monotonic()
                 if now >= deadline or received >= self.max_packets:
                     break
@@ -159,9 +171,11 @@ class ImpairmentProxy:
                                 self._client = source
                             continue
                         if (source[0], source[1]) == self._forward_key:
+                            self.taps["backward"].append(data)
                             self.backward.push(data, now)
                         else:
                             self._client = source
+                            self.taps["forward"].append(data)
                             self.forward.push(data, now)
                         if received >= self.max_packets:
                             break
@@ -172,6 +186,81 @@ class ImpairmentProxy:
                         self._send(d, self._client)
         finally:
             self._sock.close()
+
+    def _run_ops(self) -> None:
+        while True:
+            try:
+                fn, out, done = self._ops.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                out.append(fn())
+            except Exception as exc:  # handed back to the caller
+                out.append(exc)
+            done.set()
+
+    def _call(self, fn: Callable[[], object], timeout: float) -> object:
+        if not self.running:
+            raise ConfigError("the impairment proxy is not running (closed or expired)")
+        out: list = []
+        done = threading.Event()
+        self._ops.put((fn, out, done))
+        if not done.wait(timeout):
+            raise TimeoutError("the impairment proxy thread did not answer")
+        if isinstance(out[0], Exception):
+            raise out[0]
+        return out[0]
+
+    def reconfigure(self, config: ImpairmentConfig, *, timeout: float = 2.0
+                    ) -> tuple[ImpairmentPipeline, ImpairmentPipeline]:
+        """Swap the impairment (same ``directions``) from now on.
+
+        Whatever the old pipelines still hold (delayed or held back for reordering)
+        is delivered at once. Returns the old ``(forward, backward)`` pipelines, whose
+        :attr:`~ImpairmentPipeline.events` count what they did.
+
+        Example:
+            >>> # old_fwd, old_bwd = proxy.reconfigure(ImpairmentConfig(seed=1, replay=0.2))
+        """
+        if config.delay_steps or config.jitter_steps:
+            raise ConfigError(
+                "the UDP proxy runs on wall time; use delay_s/jitter_s, not step delays"
+            )
+
+        def swap() -> tuple[ImpairmentPipeline, ImpairmentPipeline]:
+            old = (self.forward, self.backward)
+            for d in self.forward.flush():
+                self._send(d, self._forward_to)
+            for d in self.backward.flush():
+                if self._client is not None:
+                    self._send(d, self._client)
+            plain = ImpairmentConfig(seed=config.seed)
+            self.forward = ImpairmentPipeline(
+                config if self._directions in ("both", "forward") else plain)
+            self.backward = ImpairmentPipeline(
+                _reseed(config, 1) if self._directions in ("both", "backward") else plain)
+            return old
+
+        return self._call(swap, timeout)  # type: ignore[return-value]
+
+    def inject(self, data: bytes, *, to: Literal["server", "client"],
+               timeout: float = 2.0) -> None:
+        """Send ``data`` from the proxy's socket to the server side or the client.
+
+        Raises:
+            ConfigError: ``to="client"`` before any client datagram was seen.
+        """
+        if to not in ("server", "client"):
+            raise ConfigError(f"inject: to must be 'server' or 'client', got {to!r}")
+
+        def send() -> None:
+            target = self._forward_to if to == "server" else self._client
+            if target is None:
+                raise ConfigError("inject: no client has sent a datagram yet")
+            self._sock.sendto(bytes(data), target)
+            self.counts["injected"] += 1
+
+        self._call(send, timeout)
 
     def close(self, timeout: float = 2.0) -> None:
         """Stop the thread and close the socket (idempotent)."""

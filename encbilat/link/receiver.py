@@ -9,8 +9,10 @@
 3. ``role`` — (authenticated) sender role is not the peer's role.
 4. ``replay`` — sequence number already seen or older than the 64-packet window
    (the window only records authenticated packets).
-5. ``stale`` — step more than ``max_age_steps`` behind the newest step seen or the
-   receiver's own step (:attr:`LinkReceiver.current_step`).
+5. ``stale`` — a data packet whose step is more than ``max_age_steps`` behind the
+   newest data step seen or the receiver's own step (:attr:`LinkReceiver.current_step`);
+   control packets (hello, key announce/ack, heartbeat, stop) carry an informational
+   step and are protected by the replay window alone.
 6. ``ciphertext`` — a ciphertext component or public key outside 1 ≤ c < p or not
    in the QR subgroup (or a non-finite plain value); ``session`` also for a hello
    naming another group.
@@ -92,7 +94,7 @@ class LinkReceiver:
     Attributes:
         rejections: count per reason (see :data:`REJECTION_REASONS`).
         accepted: number of accepted packets.
-        highest_step: newest step among accepted packets (-1 before the first).
+        highest_step: newest step among accepted data packets (-1 before the first).
         current_step: this side's own step, set by the node (None: use only
             ``highest_step`` for staleness).
     """
@@ -171,7 +173,7 @@ class LinkReceiver:
             self._reject(exc.reason)
             return None
         self.accepted += 1
-        if packet.step > self.highest_step:
+        if packet.type == PacketType.DATA and packet.step > self.highest_step:
             self.highest_step = packet.step
         return packet
 
@@ -202,7 +204,9 @@ class LinkReceiver:
         reference = self.highest_step
         if self.current_step is not None and self.current_step > reference:
             reference = self.current_step
-        if step + self.config.max_age_steps < reference:
+        # Staleness concerns the data stream only: a control packet's step is
+        # informational (the replay window already refuses old control packets).
+        if ptype == PacketType.DATA and step + self.config.max_age_steps < reference:
             raise PacketError("stale", f"step {step} is older than {reference} - "
                                        f"{self.config.max_age_steps}")
         t = PacketType(ptype)

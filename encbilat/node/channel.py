@@ -75,7 +75,8 @@ class SupervisorChannel:
         if self._out is None or self.lost.is_set():
             return
         try:
-            self._q.put(message, block=not droppable, timeout=None if droppable else 0.5)
+            # Telemetry may be dropped; events and the record hand-over wait for room.
+            self._q.put(message, block=not droppable, timeout=None if droppable else 10.0)
         except queue.Full:
             self.dropped += 1
 

@@ -16,6 +16,7 @@ import json
 import os
 import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -44,10 +45,9 @@ def prepare_node(config: Any, *, link_secret: bytes, channel: Any = None,
     group, so pass it as ``{"json": ...}``), opens the UDP transport and the arm
     driver. Raises ConfigError/DriverError before anything is enabled.
     """
-    from encbilat.node.plant import make_driver, make_side_setup
-
     from encbilat.link import UdpTransport
     from encbilat.node.loop import RealtimeNode
+    from encbilat.node.plant import make_driver, make_side_setup
 
     group = None
     if config.mode == "encrypted":
@@ -102,17 +102,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         secret = load_link_secret(config.link_secret_file)
 
     node_ref: list[Any] = []
+    early: list[dict] = []
+    lock = threading.Lock()
 
     def on_command(cmd: dict) -> None:
-        if node_ref:
-            node_ref[0].command(cmd)
+        # Commands can arrive before the node exists (an e-stop right at start-up):
+        # keep them and hand them over once it does, never drop them.
+        with lock:
+            if not node_ref:
+                early.append(cmd)
+                return
+        node_ref[0].command(cmd)
 
     channel = None
     if args.supervised:
         channel = SupervisorChannel(sys.stdin, sys.stdout, on_command)
         channel.send({"type": "hello", "role": config.role, "pid": os.getpid()})
     node = prepare_node(config, link_secret=secret, channel=channel)
-    node_ref.append(node)
+    with lock:
+        node_ref.append(node)
+        queued, early[:] = list(early), []
+    for cmd in queued:
+        node.command(cmd)
 
     def on_signal(signum: int, _frame: Any) -> None:
         node.command({"cmd": "stop"})
@@ -131,7 +142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     meta = {"role": result.role, "events": result.events, "link": result.link,
             "counters": result.counters, "keys": result.keys, "config": {
                 "mode": config.mode, "period_s": config.period_s, "scenario": config.scenario,
-                "session_id": config.session_id.hex()}, **result.extra}
+                "session_id": config.session_id.hex(),
+                "local": list(config.local), "peer": list(config.peer)}, **result.extra}
     lost = channel is not None and channel.lost.is_set()
     if config.record_path is not None and not lost:
         path = config.record_path

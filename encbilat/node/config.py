@@ -20,7 +20,8 @@ the fix. Example (leader of a two-process run on loopback)::
       "f_model": "identified",        # f̂ source: identified | seed | true | zero
       "record_path": "out/leader.npz",
       "recovery_dir": "recovery",     # recovery file: run-<run_id>-<role>.npz
-      "run_id": 17                    # optional, set by the lab server
+      "run_id": 17,                   # optional, set by the lab server
+      "realtime_priority": null       # e.g. 10: run the step loop SCHED_FIFO (Linux, root)
     }
 """
 
@@ -86,6 +87,7 @@ class NodeConfig:
     telemetry_period_s: float = 0.02
     f_model: str = "identified"
     run_id: int | None = None
+    realtime_priority: int | None = None
 
     @classmethod
     def load(cls, path: str | Path) -> NodeConfig:
@@ -173,6 +175,11 @@ class NodeConfig:
         run_id = data.get("run_id")
         if run_id is not None and (not isinstance(run_id, int) or run_id < 0):
             raise ConfigError(f"run_id must be a non-negative integer; got {run_id!r}")
+        prio = data.get("realtime_priority")
+        if prio is not None and (isinstance(prio, bool) or not isinstance(prio, int)
+                                 or not 1 <= prio <= 99):
+            raise ConfigError(f"realtime_priority must be null or an integer 1…99 (the "
+                              f"SCHED_FIFO priority of the step loop); got {prio!r}")
         seed = data.get("seed", 0)
         if not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer; got {seed!r}")
@@ -188,5 +195,5 @@ class NodeConfig:
             record_path=Path(data["record_path"]) if data.get("record_path") else None,
             recovery_dir=Path(data.get("recovery_dir", "recovery")),
             telemetry_period_s=float(data.get("telemetry_period_s", 0.02)),
-            f_model=f_model, run_id=run_id,
+            f_model=f_model, run_id=run_id, realtime_priority=prio,
         )

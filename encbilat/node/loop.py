@@ -30,6 +30,8 @@ under a retired epoch is then rejected by the link ("epoch").
 from __future__ import annotations
 
 import math
+import os
+import select
 import sys
 import threading
 import time
@@ -40,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from encbilat.control.interface import JointController, PeerMessage
+from encbilat.control.plain import PlainJointController
 from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
 from encbilat.node.config import NodeConfig
 from encbilat.node.safety import SafetyMonitor, SafetyState
@@ -112,14 +115,20 @@ class RealtimeNode:
         self._k = 0
         self._last_peer_data_step = -1
         self._last_peer_rx_k = -1
+        self._silent_steps = 0  # executed periods since the last authenticated packet
+        self._brake_released = False
         self._peer_used_step = -1
         self._peer_fresh = False
         self._hold_angles: np.ndarray | None = None
+        self._hold_ctrl: dict[str, PlainJointController] | None = None
+        self._observers: dict[str, tuple[float, float, float]] = {}
+        self._start_wall: float | None = None
         self._rotation: dict[str, Any] | None = None
         self._next_rotation_k: int | None = None
         self._retire_at: int | None = None
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
+        self._bumpless = False
 
     # ------------------------------------------------------------------ commands
     def command(self, cmd: dict) -> None:
@@ -156,8 +165,14 @@ class RealtimeNode:
         self._send_channel({"type": "event", **ev.to_dict()})
 
     # ------------------------------------------------------------------ handshake
-    def handshake(self, timeout_s: float = 15.0) -> None:
-        """Exchange hellos (public keys) with the peer; raises on timeout."""
+    def handshake(self, timeout_s: float = 15.0, *, start_delay_s: float = 0.3) -> None:
+        """Exchange hellos (public keys) and agree on the start; raises on timeout.
+
+        The leader picks the wall-clock start of step 0 and sends it in its key-ack
+        (the header's step field, in µs since the epoch); both nodes start their
+        periods then, so their steps line up in time (on two hosts, as well as their
+        clocks agree: run NTP/PTP).
+        """
         from encbilat.link import PacketType
 
         if self.cfg.mode == "encrypted":
@@ -172,11 +187,12 @@ class RealtimeNode:
                 pk = self._keypair.public if self._keypair is not None else None
                 self.transport.send(self.tx.pack_hello(0, public_key=pk))
                 if got_peer:
-                    self.transport.send(self.tx.pack_key_ack(0, epoch=0))
+                    self.transport.send(self.tx.pack_key_ack(self._ack_step(start_delay_s),
+                                                             epoch=0))
                 next_send = now + 0.05
             data = self.transport.recv()
             if data is None:
-                if got_peer and acked:
+                if got_peer and acked and self._start_wall is not None:
                     break
                 time.sleep(0.002)
                 continue
@@ -189,14 +205,25 @@ class RealtimeNode:
                 got_peer = True
             elif pkt.type == PacketType.KEY_ACK:
                 acked = True
+                if self.role == "follower" and self._start_wall is None and pkt.step > 10**15:
+                    self._start_wall = pkt.step / 1e6
             elif pkt.type == PacketType.DATA and got_peer:
                 acked = True  # the peer is already running: it has our key
+                if self._start_wall is None:
+                    self._start_wall = time.time()
         else:
             raise SafetyFault(f"{self.role}: no handshake with the peer within {timeout_s} s")
-        # Tell the peer once more that we have its key, then start.
-        self.transport.send(self.tx.pack_key_ack(0, epoch=0))
+        # Tell the peer once more that we have its key (and the start), then start.
+        self.transport.send(self.tx.pack_key_ack(self._ack_step(start_delay_s), epoch=0))
         self._event("handshake", "public keys exchanged" if self._peer_pk else "plain mode")
         self._build_controllers()
+
+    def _ack_step(self, start_delay_s: float) -> int:
+        if self.role != "leader":
+            return 0
+        if self._start_wall is None:
+            self._start_wall = time.time() + start_delay_s
+        return int(self._start_wall * 1e6)
 
     def _build_controllers(self) -> None:
         from encbilat.control.factory import build_side_controllers
@@ -219,6 +246,12 @@ class RealtimeNode:
         state: dict[str, Any] = {"keypair": kp, "ready": threading.Event(), "error": None}
 
         def prepare() -> None:
+            # Background work: below the loop's real-time priority (a thread inherits
+            # its creator's policy), but still above ordinary processes, so it is never
+            # preempted while it holds the GIL the loop is waiting for.
+            prio = self.cfg.realtime_priority
+            if prio is not None:
+                _set_scheduler(max(1, prio - 1))
             # Building Enc(Φ) is ~40 ms of pure Python holding the GIL; a short switch
             # interval keeps the control thread's start jitter small meanwhile.
             previous = sys.getswitchinterval()
@@ -295,6 +328,7 @@ class RealtimeNode:
             if pkt is None:
                 continue
             self._last_peer_rx_k = self._k
+            self._silent_steps = 0
             t = pkt.type
             if t == PacketType.DATA:
                 if pkt.step > self._last_peer_data_step and (
@@ -356,8 +390,14 @@ class RealtimeNode:
                     self._send_channel({"type": "event", "step": self._k, "kind": "resume",
                                         "detail": "resume command", "node": self.role})
                     self._hold_angles = None
+                    self._hold_ctrl = None
                     self._last_peer_rx_k = self._k  # give the peer a fresh watchdog window
+                    self._silent_steps = 0
                     self._build_controllers_keep_keys()
+                    # The rebuilt controllers have no peer input yet: hold still until the
+                    # peer's next data packet instead of stepping Φ on θ_peer = 0.
+                    self._last_peer_data_step = -1
+                    self._bumpless = True
             elif name == "rotate":
                 self._start_rotation()
             elif name == "stop":
@@ -394,13 +434,37 @@ class RealtimeNode:
     def _hold_currents(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
                        ) -> np.ndarray:
         comp = f_hat / self.setup.torque_constant  # gravity + spring + friction compensation
-        if self.role == "leader":
+        if self.role == "leader" or not self._ctrl:
             return comp  # force feedback dropped: the operator feels only the bare arm
-        if self._hold_angles is None:
+        if self._hold_ctrl is None:
+            # The follower holds its angle with a plaintext copy of the controller on the
+            # plant side (Φ of :func:`~encbilat.node.plant.hold_params`: same observers,
+            # stiffer position loop): its DOB absorbs the arm's true inertia, gravity and
+            # the block, which a bare PD on the nominal model cannot. The observers go on
+            # from the encrypted controller's decrypted state; the error starts at 0.
             self._hold_angles = theta.copy()
-        kp, kd = self.setup.hold_gains
-        acc = kp * (self._hold_angles - theta) - kd * omega
-        return comp + self.setup.nominal_inertia * acc / self.setup.torque_constant
+            self._hold_ctrl = {}
+            for j, joint in enumerate(JOINTS):
+                _, _, q, z, i = getattr(self._ctrl[joint], "state", (0.0,) * 5)
+                # Same estimates τ̂_d = q − J g_d ω, τ̂_e = z − J g_r ω under the hold's J.
+                dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
+                prm = self.setup.params[joint]
+                x0 = [0.0, 0.0, q + dj * prm.g_d * omega[j], z + dj * prm.g_r * omega[j], i]
+                self._hold_ctrl[joint] = PlainJointController(
+                    self.setup.hold_phis[joint], "follower", x0=x0)
+        out = np.zeros(2)
+        for j, joint in enumerate(JOINTS):
+            hc = self._hold_ctrl[joint]
+            # Peer = the held angle, and a peer reaction of −τ̂_e,own: the force channel
+            # sums to zero, so the loop only holds position (stiff, with the DOB).
+            hc.incoming(PeerMessage(float(self._hold_angles[j]), -hc.tau_e_own))
+            out[j] = hc.step(float(theta[j]), float(omega[j]), float(f_hat[j])).current
+            _, _, q, z, i = hc.state
+            dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
+            prm = self.setup.params[joint]
+            # Back to the bilateral controller's J̄ for a bumpless resume.
+            self._observers[joint] = (q - dj * prm.g_d * omega[j], z - dj * prm.g_r * omega[j], i)
+        return out
 
     # ------------------------------------------------------------------ loop
     def run(self) -> NodeResult:
@@ -417,31 +481,79 @@ class RealtimeNode:
         diff = [PseudoDerivative(self.setup.g_p[j], T) for j in range(2)]
         if cfg.rotate_every_s:
             self._next_rotation_k = max(1, round(cfg.rotate_every_s / T))
+        if cfg.realtime_priority is not None:
+            # Every thread of the process (channel reader/writer too): a thread at
+            # normal priority preempted while holding the GIL would stall the loop.
+            err = None
+            for th in threading.enumerate():
+                if th.native_id is not None:
+                    err = err or _set_scheduler(cfg.realtime_priority, th.native_id)
+            self._event("realtime_priority",
+                        f"SCHED_FIFO {cfg.realtime_priority}" if err is None
+                        else f"unavailable ({err}); running at normal priority")
         self.arm.enable()
         if brake is not None:
             brake(True)
         simulated = bool(getattr(self.arm, "simulated", True))
-        t0 = time.perf_counter() + 0.01
+        start_wall = self._start_wall if self._start_wall is not None else time.time() + 0.01
+        if self.role == "follower":
+            # Half a period out of phase with the leader: each side's packet then
+            # arrives mid-period at the other, T/2 before it is needed, instead of
+            # racing the other's period boundary.
+            start_wall += T / 2
+        t0 = time.perf_counter() + (start_wall - time.time())
+        t0_wall = start_wall
+        late = time.perf_counter() - t0
+        if late > 0:
+            # Started after the agreed time (slow handshake): skip the missed pre-roll
+            # steps so this node's step k still begins at t0 + k·T, like the peer's.
+            self._k = min(pre, math.ceil(late / T))
         last_tele = 0
         batch: list[list[float]] = []
         columns = list(NODE_COLUMNS)
         supervisor_lost_at: int | None = None
+        after_skip = False
+        gap_periods = 1  # periods since the previous executed step (1 without a skip)
+        last_theta: np.ndarray | None = None
         stop_reason = "duration reached"
         try:
             while n_steps is None or self._k < n_steps:
                 k = self._k
-                if k == pre and brake is not None:
+                late = time.perf_counter() - (t0 + k * T)
+                if late > T:
+                    # Stalled for more than a period (a VM or an overloaded host): drop the
+                    # missed periods rather than run them back to back. A simulated arm
+                    # lives through the lost time with the current held, as hardware would.
+                    skipped = int(late // T)
+                    gap_periods = skipped + 1
+                    self.counters["skipped_periods"] += skipped
+                    self.counters["deadline_misses"] += skipped
+                    after_skip = True  # this step is flagged: the periods before it were lost
+                    if simulated:
+                        self.arm.advance(skipped * T)
+                    self._k += skipped
+                    k = self._k
+                    if n_steps is not None and k >= n_steps:
+                        break
+                if k >= pre and not self._brake_released and brake is not None:
                     brake(False)
+                    self._brake_released = True
                 deadline = t0 + k * T
-                now = time.perf_counter()
-                if deadline - now > _SPIN_S:
-                    time.sleep(deadline - now - _SPIN_S)
-                while time.perf_counter() < deadline:
-                    pass
+                self._wait_until(deadline)
                 t_start = time.perf_counter()
                 jitter = t_start - deadline
                 theta = np.asarray(self.arm.read_angles(), dtype=float)
-                omega = np.array([diff[0].step(theta[0]), diff[1].step(theta[1])])
+                if gap_periods > 1 and last_theta is not None:
+                    # After skipped periods the derivative would see the whole gap as
+                    # one step (a spike past ω's declared bound): use the mean speed
+                    # over the real elapsed time and restart the filter there.
+                    omega = (theta - last_theta) / (gap_periods * T)
+                    for j in range(2):
+                        diff[j].reset(float(theta[j]), float(omega[j]))
+                else:
+                    omega = np.array([diff[0].step(theta[0]), diff[1].step(theta[1])])
+                last_theta = theta
+                gap_periods = 1
                 f_hat = self.setup.f_hat(theta, omega)
                 state = self.monitor.state
                 cmd = np.zeros(2)
@@ -457,6 +569,13 @@ class RealtimeNode:
                     # error states. Hold still (on the brake in the pre-roll) until it comes.
                     cmd = self._hold_currents(theta, omega, f_hat) if k >= pre else cmd
                 elif state == SafetyState.RUNNING:
+                    if self._bumpless:
+                        # First step after a resume: e = θ_peer − θ_own, ė = 0, and the
+                        # observers where the hold left them (a jump would be a fault).
+                        self._bumpless = False
+                        for j, joint in enumerate(JOINTS):
+                            self._ctrl[joint].restart(  # type: ignore[attr-defined]
+                                float(theta[j]), self._observers.get(joint, (0.0, 0.0, 0.0)))
                     try:
                         for j, joint in enumerate(JOINTS):
                             out = self._ctrl[joint].step(float(theta[j]), float(omega[j]),
@@ -474,8 +593,11 @@ class RealtimeNode:
                 self.arm.write_currents(float(applied[0]), float(applied[1]))
                 t_written = time.perf_counter()
                 compute = t_written - t_start
-                # A miss: the current of step k was not applied within period k.
-                miss = (t_written - deadline) > T
+                # A miss: the current of step k was not applied within period k, or
+                # periods right before it were skipped.
+                late_step = (t_written - deadline) > T
+                miss = late_step or after_skip
+                after_skip = False
                 if state == SafetyState.RUNNING and self._ctrl:
                     values: list[Any] = []
                     for j, joint in enumerate(JOINTS):
@@ -488,7 +610,7 @@ class RealtimeNode:
                         k, state=_STATE_CODE[state], epoch=self._epoch()))
                 if simulated:
                     self.arm.advance(T)
-                if miss:
+                if late_step:  # (skipped periods were counted when they were skipped)
                     self.counters["deadline_misses"] += 1
                 if saturated:
                     self.counters["saturation_steps"] += 1
@@ -502,13 +624,14 @@ class RealtimeNode:
                     self.record.append_row(row)
                     batch.append(row)
                 # ---- between periods: everything that does not need the newest reading
+                self._silent_steps += 1
                 self._receive()
-                if (state == SafetyState.RUNNING and self._last_peer_rx_k >= 0
-                        and k - self._last_peer_rx_k > cfg.watchdog_periods):
-                    self._fault(f"peer silent for more than {cfg.watchdog_periods} periods")
-                elif state == SafetyState.RUNNING and self._last_peer_rx_k < 0 and \
-                        k > cfg.watchdog_periods:
-                    self._fault("no data from the peer since the start")
+                # The watchdog counts periods this node actually ran: its own stall is
+                # no evidence that the peer went silent.
+                if state == SafetyState.RUNNING and self._silent_steps > cfg.watchdog_periods:
+                    self._fault(f"peer silent for more than {cfg.watchdog_periods} periods"
+                                if self._last_peer_rx_k >= 0 else
+                                "no data from the peer since the start")
                 self._rotation_tick()
                 if self._apply_commands():
                     stop_reason = "stop command"
@@ -521,11 +644,13 @@ class RealtimeNode:
                     if refill is not None:
                         refill()
                 if (k - last_tele) * T >= cfg.telemetry_period_s:
-                    self._send_channel({"type": "samples", "columns": columns, "rows": batch},
+                    self._send_channel({"type": "samples", "columns": columns, "rows": batch,
+                                        "wall_time": time.time()},
                                        droppable=True)
                     self._send_channel({"type": "heartbeat", "step": k,
                                         "state": self.monitor.state.value,
-                                        "link": self.rx.stats()}, droppable=True)
+                                        "link": self.rx.stats(),
+                                        "counters": dict(self.counters)}, droppable=True)
                     batch = []
                     last_tele = k
                 if self.channel is not None and self.channel.lost.is_set():
@@ -550,10 +675,62 @@ class RealtimeNode:
         return NodeResult(role=self.role, record=self.record.build(),
                           events=[e.to_dict() for e in self.monitor.events],
                           link=self.rx.stats(), counters=dict(self.counters),
-                          keys=self.keys_log, extra={"stop_reason": stop_reason})
+                          keys=self.keys_log,
+                          extra={"stop_reason": stop_reason, "preroll_steps": pre,
+                                 # Step k of this node started at t0_monotonic + k·T
+                                 # (time.perf_counter, CLOCK_MONOTONIC on Linux): lets
+                                 # two nodes' records be aligned in real time.
+                                 "t0_monotonic": t0, "t0_wall": t0_wall})
+
+    def _wait_until(self, deadline: float) -> None:
+        """Sleep on the socket until just before ``deadline``, then spin.
+
+        Packets that arrive meanwhile are checked and pre-decrypted at once (off the
+        critical path), so the step at ``deadline`` uses the peer's latest data.
+        """
+        fileno = getattr(self.transport, "fileno", None)
+        fd = None
+        if fileno is not None:
+            try:
+                fd = fileno()
+            except (OSError, ValueError, AttributeError):
+                fd = None
+        while True:
+            remaining = deadline - time.perf_counter() - _SPIN_S
+            if remaining <= 0:
+                break
+            if fd is not None:
+                try:
+                    readable, _, _ = select.select([fd], [], [], remaining)
+                except (OSError, ValueError):
+                    readable = []
+                    time.sleep(min(remaining, 0.001))
+            else:
+                time.sleep(min(remaining, 0.001))
+                readable = [True]
+            if readable:
+                self._receive()
+        while time.perf_counter() < deadline:
+            pass
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0
+
+
+def _set_scheduler(priority: int | None, tid: int = 0) -> str | None:
+    """SCHED_FIFO at ``priority`` for thread ``tid`` (0: the calling one; None: SCHED_OTHER).
+
+    Returns None on success, else the reason (no permission, not Linux).
+    """
+    try:
+        if priority is None:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        else:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return str(exc) or type(exc).__name__
+    return None
 
 
 _STATE_CODE = {SafetyState.RUNNING: 2, SafetyState.SAFE_HOLD: 3, SafetyState.ESTOP: 3,

@@ -15,7 +15,8 @@ import numpy as np
 
 from encbilat.errors import ConfigError
 
-__all__ = ["SideLimits", "SideSetup", "make_driver", "make_side_setup", "make_sim_arm"]
+__all__ = ["SideLimits", "SideSetup", "hold_params", "make_driver", "make_side_setup",
+           "make_sim_arm"]
 
 JOINTS = ("yaw", "pitch")
 
@@ -33,14 +34,16 @@ class SideLimits:
 class SideSetup:
     """Everything the node loop needs besides keys, link and arm."""
 
+    params: dict[str, Any]
     phis: dict[str, np.ndarray]
+    hold_phis: dict[str, np.ndarray]
+    hold_inertia: np.ndarray
     xi_bounds: dict[str, np.ndarray]
     f_models: dict[str, Any]
     g_p: tuple[float, float]
     limits: SideLimits
     torque_constant: np.ndarray
     nominal_inertia: np.ndarray
-    hold_gains: tuple[float, float]
     preroll_steps: int
 
     def f_hat(self, theta: np.ndarray, omega: np.ndarray) -> np.ndarray:
@@ -48,6 +51,19 @@ class SideSetup:
         fy, fp = self.f_models["yaw"], self.f_models["pitch"]
         return np.array([fy(float(theta[0]), float(omega[0])),
                          fp(float(theta[1]), float(omega[1]))])
+
+
+def hold_params(params: Any, T: float, inertia: float) -> Any:
+    """Controller parameters of the follower's SAFE_HOLD loop at period T.
+
+    The plant side knows its own arm: the hold runs on the arm's reflected inertia
+    (``inertia``, kg m²) instead of the motor's nominal J̄, so its DOB is not slowed
+    down by the mismatch (with J ≈ 10 J̄ the DOB's effective bandwidth is g_d J̄/J),
+    and a stiffer, critically damped position loop: ω_n = min(40 rad/s, 0.25/T).
+    Each side applies half of θ̈_ref (the seed's J̄/2K), hence the factor 2.
+    """
+    wn = min(40.0, 0.25 / T)
+    return params.replace(J_nom=float(inertia), K_p=2.0 * wn * wn, K_d=2.0 * 2.0 * wn)
 
 
 def _trial_config(config: Any) -> Any:
@@ -69,7 +85,10 @@ def make_side_setup(config: Any) -> SideSetup:
     tc = _trial_config(config)
     T = config.period_s
     params = CONTROLLER_PARAMS
-    limits = DEFAULT_ARM.limits
+    # The plant side's knowledge of its arm (the default simulated arm; a lab puts its
+    # identified reflected inertia here).
+    arm = DEFAULT_ARM
+    limits = arm.limits
     phis = {j: controller_matrix(params[j], T) for j in JOINTS}
     bounds = {j: signal_bounds(params[j], T, **limits[j].signal_bound_kwargs(f_max=2.0))
               for j in JOINTS}
@@ -85,7 +104,11 @@ def make_side_setup(config: Any) -> SideSetup:
                            group).raise_if_unsafe()
     tc.resolved_scenario()  # validates the scenario and its overrides
     return SideSetup(
-        phis=phis, xi_bounds=bounds, f_models=resolve_f_models(config.f_model),
+        params=dict(params), phis=phis,
+        hold_phis={j: controller_matrix(hold_params(params[j], T, arm.joint(j).inertia), T)
+                   for j in JOINTS},
+        hold_inertia=np.array([arm.joint(j).inertia for j in JOINTS]),
+        xi_bounds=bounds, f_models=resolve_f_models(config.f_model),
         g_p=(params["yaw"].g_p, params["pitch"].g_p),
         limits=SideLimits(
             current_max=np.array([limits.yaw.current_max, limits.pitch.current_max]),
@@ -93,9 +116,6 @@ def make_side_setup(config: Any) -> SideSetup:
             angle_max=np.array([limits.yaw.theta_max, limits.pitch.theta_max])),
         torque_constant=np.array([params["yaw"].K_nom, params["pitch"].K_nom]),
         nominal_inertia=np.array([params["yaw"].J_nom, params["pitch"].J_nom]),
-        # Safe hold of the follower: a stiff local PD on the nominal model (per joint
-        # acceleration gains, 1/s² and 1/s), about 30 rad/s bandwidth.
-        hold_gains=(900.0, 60.0),
         preroll_steps=max(1, round(PREROLL_S / T)),
     )
 

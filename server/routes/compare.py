@@ -8,6 +8,7 @@ from fastapi import APIRouter, HTTPException, Query, status
 
 from server import crud
 from server.deps import DbDep, ViewerDep
+from server.schemas import MAX_DB_ID
 
 router = APIRouter(tags=["compare"])
 
@@ -33,6 +34,9 @@ def compare(db: DbDep, _: ViewerDep,
     except ValueError:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
                             detail=f"ids must be comma-separated run ids; got {ids!r}") from None
+    if any(not 0 <= r <= MAX_DB_ID for r in run_ids):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+                            detail=f"run ids must be within 0..{MAX_DB_ID}; got {ids!r}")
     if not 2 <= len(run_ids) <= 4 or len(set(run_ids)) != len(run_ids):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
                             detail=f"compare needs 2 to 4 distinct run ids; got {run_ids}")

@@ -16,9 +16,11 @@ router = APIRouter(prefix="/keys", tags=["keys"])
 @router.get("")
 def key_status(ctx: CtxDep, db: DbDep, _: ViewerDep) -> dict[str, Any]:
     """Current public-key info per node (live from the nodes if a trial runs)."""
-    live = ctx.supervisor.realtime.key_status()
-    return {"active_run": ctx.supervisor.status()["active_realtime"],
-            "nodes": live or crud.list_keys(db, current_only=True),
+    active = ctx.supervisor.status()["active_realtime"]
+    # While a real-time trial runs, only its nodes' keys count (empty until they report).
+    nodes = ctx.supervisor.realtime.key_status() if active is not None else \
+        crud.list_keys(db, current_only=True)
+    return {"active_run": active, "nodes": nodes,
             "rotation_interval_s": ctx.supervisor.key_rotation_interval_s}
 
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, status
 
 from server import crud
 from server.deps import CtxDep, DbDep, OperatorDep, ViewerDep
-from server.schemas import ModelCreate
+from server.schemas import DbId, ModelCreate
 
 router = APIRouter(prefix="/models", tags=["models"])
 
@@ -32,7 +32,7 @@ def default_model(db: DbDep, _: ViewerDep) -> dict[str, Any]:
 
 
 @router.get("/{model_id}")
-def get_model(model_id: int, db: DbDep, _: ViewerDep) -> dict[str, Any]:
+def get_model(model_id: DbId, db: DbDep, _: ViewerDep) -> dict[str, Any]:
     """One plant model."""
     m = crud.get_model(db, model_id)
     if m is None:
@@ -62,7 +62,7 @@ def create_model(body: ModelCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, 
 
 
 @router.post("/{model_id}/default")
-def make_default(model_id: int, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
+def make_default(model_id: DbId, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Choose the default model for new trials."""
     def tx(db: Any) -> bool:
         if crud.get_model(db, model_id) is None:

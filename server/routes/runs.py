@@ -9,7 +9,8 @@ from fastapi import APIRouter, HTTPException, Query, status
 
 from server import crud
 from server.deps import AdminDep, CtxDep, DbDep, OperatorDep, ViewerDep
-from server.schemas import RunCreate, RunPatch
+from server.realtime import RealtimeUnavailable
+from server.schemas import MAX_DB_ID, DbId, RunCreate, RunPatch
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -23,6 +24,59 @@ def _not_found(run_id: int) -> HTTPException:
 
 def _unprocessable(msg: str) -> HTTPException:
     return HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, detail=msg)
+
+
+def _check_realtime_request(request: dict[str, Any], s: Any) -> None:
+    """Real-time defaults and limits that apply before the scenario is resolved."""
+    if not s.realtime_enabled:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=(
+            "real-time trials are disabled on this server (setting realtime_enabled); "
+            "use kind='batch'"))
+    request.setdefault("period_s", s.realtime_default_period_s)
+    period = float(request["period_s"])
+    if period < s.realtime_min_period_s:
+        raise _unprocessable(
+            f"period_s={period} is too short for a real-time trial: expected at least "
+            f"{s.realtime_min_period_s} s (setting realtime_min_period_s); the nodes run "
+            "one control step per period on this machine's clock")
+    duration = request.get("duration_s")
+    if duration is not None and duration > s.realtime_max_duration_s:
+        raise _unprocessable(
+            f"duration_s={duration} is too long for a real-time trial: expected at most "
+            f"{s.realtime_max_duration_s} s (setting realtime_max_duration_s)")
+
+
+def _scenario_duration(config: dict[str, Any]) -> float | None:
+    """The scenario's own duration (the real-time default when none is given)."""
+    try:
+        from encbilat.trial import TrialConfig
+
+        kwargs = {k: config[k] for k in ("scenario", "overrides") if k in config}
+        sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
+    except Exception:  # a backend may know scenarios encbilat.trial does not
+        return None
+    d = getattr(sc, "duration_s", None)
+    return float(d) if isinstance(d, int | float) and d > 0 else None
+
+
+def _complete_realtime_config(config: dict[str, Any], s: Any) -> None:
+    """Fill the real-time duration (scenario default) and enforce its limit."""
+    duration = config.get("duration_s") or _scenario_duration(config)
+    if duration is None:
+        raise _unprocessable(
+            f"scenario {config.get('scenario')!r} has no duration: pass duration_s "
+            f"(at most {s.realtime_max_duration_s} s) for a real-time trial")
+    if duration > s.realtime_max_duration_s:
+        raise _unprocessable(
+            f"the scenario's duration {duration} s exceeds the real-time limit "
+            f"{s.realtime_max_duration_s} s (setting realtime_max_duration_s); pass a "
+            "shorter duration_s")
+    config["duration_s"] = float(duration)
+    period = float(config.get("period_s") or s.realtime_default_period_s)
+    if period < s.realtime_min_period_s:
+        raise _unprocessable(f"period_s={period} is shorter than the real-time minimum "
+                             f"{s.realtime_min_period_s} s")
+    config["period_s"] = period
 
 
 @router.post("", status_code=status.HTTP_201_CREATED)
@@ -42,12 +96,16 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
             model = crud.get_default_model(db)
     request = body.model_dump(exclude={"tags", "notes", "kind", "model_id"})
     request = {k: v for k, v in request.items() if v is not None}
+    if body.kind == "realtime":
+        _check_realtime_request(request, s)
     if model is not None:
         request["plant_model"] = {"id": model["id"], "coefficients": model["coefficients"]}
     try:
         config = ctx.backend.validate(request)
     except (ValueError, TypeError) as exc:
         raise _unprocessable(f"invalid trial configuration: {exc}") from None
+    if body.kind == "realtime":
+        _complete_realtime_config(config, s)
     duration = config.get("duration_s")
     if isinstance(duration, int | float) and duration > s.max_duration_s:
         raise _unprocessable(f"the scenario's duration {duration} s exceeds the limit "
@@ -68,7 +126,13 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
     run_id = ctx.storage.write(tx)
     try:
         ctx.supervisor.submit(run_id, config, kind=body.kind)
-    except Exception:  # e.g. RealtimeUnavailable (409): nothing may stay stored
+    except RealtimeUnavailable:  # 409: nothing may stay stored
+        ctx.storage.write(lambda db: crud.delete_run(db, run_id))
+        raise
+    except (ValueError, TypeError) as exc:  # e.g. a node config the backend refused
+        ctx.storage.write(lambda db: crud.delete_run(db, run_id))
+        raise _unprocessable(f"invalid trial configuration: {exc}") from None
+    except Exception:
         ctx.storage.write(lambda db: crud.delete_run(db, run_id))
         raise
     with ctx.storage.reader() as db:
@@ -88,7 +152,7 @@ def list_runs(
     until: datetime | None = None,
     q: Annotated[str | None, Query(max_length=200, description="text in notes")] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_DB_ID)] = 0,
 ) -> dict[str, Any]:
     """Runs, newest first, filtered and paged."""
     items, total = crud.list_runs(
@@ -99,7 +163,7 @@ def list_runs(
 
 
 @router.get("/{run_id}")
-def get_run(run_id: int, db: DbDep, ctx: CtxDep, _: ViewerDep) -> dict[str, Any]:
+def get_run(run_id: DbId, db: DbDep, ctx: CtxDep, _: ViewerDep) -> dict[str, Any]:
     """One run: config, metrics, status, events."""
     run = crud.get_run(db, run_id)
     if run is None:
@@ -112,7 +176,7 @@ def get_run(run_id: int, db: DbDep, ctx: CtxDep, _: ViewerDep) -> dict[str, Any]
 
 
 @router.post("/{run_id}/stop")
-def stop_run(run_id: int, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
+def stop_run(run_id: DbId, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Stop a queued or running trial; its record so far is stored."""
     with ctx.storage.reader() as db:
         if crud.get_run(db, run_id) is None:
@@ -124,7 +188,7 @@ def stop_run(run_id: int, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
 
 
 @router.patch("/{run_id}")
-def patch_run(run_id: int, body: RunPatch, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
+def patch_run(run_id: DbId, body: RunPatch, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Set tags (replace, add, remove) and notes."""
     def tx(db: Any) -> dict[str, Any] | None:
         run = crud.get_run(db, run_id)
@@ -153,7 +217,7 @@ def patch_run(run_id: int, body: RunPatch, ctx: CtxDep, who: OperatorDep) -> dic
 
 
 @router.delete("/{run_id}")
-def delete_run(run_id: int, ctx: CtxDep, who: AdminDep) -> dict[str, Any]:
+def delete_run(run_id: DbId, ctx: CtxDep, who: AdminDep) -> dict[str, Any]:
     """Delete a finished run with its samples and events (admin)."""
     st = ctx.supervisor.status()
     if run_id in st["queued_runs"] or run_id == st["active_realtime"] or any(

@@ -21,6 +21,7 @@ from fastapi.responses import Response, StreamingResponse
 
 from server import crud
 from server.deps import CtxDep, ViewerDep
+from server.schemas import DbId
 from server.storage import Storage
 
 router = APIRouter(prefix="/runs", tags=["samples"])
@@ -97,7 +98,7 @@ def _fmt(v: float) -> str:
 
 @router.get("/{run_id}/samples", response_model=None)
 def get_samples(
-    run_id: int,
+    run_id: DbId,
     ctx: CtxDep,
     _: ViewerDep,
     format: Literal["json", "csv", "npz"] = "json",
@@ -132,7 +133,9 @@ def get_samples(
         def csv_gen() -> Iterator[bytes]:
             yield (",".join(cols) + "\n").encode()
             for arr in chunks:
-                yield "".join(",".join(_fmt(v) for v in row) + "\n"
+                # repr of a Python float is _fmt's output (shortest round-trip, nan, inf,
+                # -inf), without a Python call per value.
+                yield "".join(",".join(map(repr, row)) + "\n"
                               for row in arr.tolist()).encode()
         return StreamingResponse(csv_gen(), media_type="text/csv", headers={
             "Content-Disposition": f'attachment; filename="{fname}.csv"'})

@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, status
 
 from server import auth, crud
 from server.deps import AdminDep, CtxDep, DbDep
-from server.schemas import TokenCreate
+from server.schemas import DbId, TokenCreate
 
 router = APIRouter(prefix="/tokens", tags=["tokens"])
 
@@ -33,7 +33,7 @@ def create_token(body: TokenCreate, ctx: CtxDep, who: AdminDep) -> dict[str, Any
 
 
 @router.delete("/{token_id}")
-def revoke_token(token_id: int, ctx: CtxDep, who: AdminDep) -> dict[str, Any]:
+def revoke_token(token_id: DbId, ctx: CtxDep, who: AdminDep) -> dict[str, Any]:
     """Revoke a token (and end its console sessions)."""
     def tx(db: Any) -> bool:
         ok = auth.revoke_token(db, token_id)

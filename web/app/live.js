@@ -75,7 +75,7 @@ export async function render(main) {
       field("Mode", select("mode", ["encrypted", "plain"], "encrypted"))),
     field("Key group", select("group", GROUPS, "ffdhe2048"), "⚠ marks groups that are not secure"),
     h("div.row2",
-      field("Period T (ms)", h("input", { name: "period_ms", type: "number", min: "0.5", max: "500", step: "any", value: "20" })),
+      field("Period T (ms)", h("input", { name: "period_ms", type: "number", min: "0.5", max: "500", step: "any", value: "10" })),
       field("Duration (s)", h("input", { name: "duration_s", type: "number", min: "0.1", step: "any", value: "10" }))),
     h("div.actions",
       h("button.btn.btn-primary#start", { type: "submit" }, "Start trial"),

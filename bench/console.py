@@ -1,0 +1,237 @@
+"""Console benchmark: what an operator's browser gets while a real-time trial runs.
+
+``python bench/console.py --json`` starts a real ``encbilat serve`` on 127.0.0.1 (temp
+database) and prints one JSON object with:
+
+- ``pose_fps``: pose updates of the leader's yaw joint per second received by a Viser
+  client through the authenticated ``/viser/`` relay;
+- ``live_latency_ms``: p50/p99 of (client receipt − the node's telemetry send time) on
+  the live WebSocket ``/api/v1/live`` (same host, same clock);
+- ``deadline_miss_rate``: the trial's miss rate with no browser and with three headless
+  Chromium browsers on the console's Live page (target: no rise).
+
+Numbers from one run are comparable with each other only (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)  # bench/server.py would shadow the server package
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--disable-gpu"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    """``encbilat serve`` in a subprocess; reads the admin token it prints once."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.token = ""
+        cmd = [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
+               "--db", str(workdir / "bench.db"), "--recovery-dir", str(workdir / "rec")]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        ready = threading.Event()
+
+        def read() -> None:
+            assert self.proc.stdout is not None
+            for line in self.proc.stdout:
+                m = re.search(r"admin token: (ebt_\S+)", line)
+                if m:
+                    self.token = m.group(1)
+                if "console at" in line:
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=read, daemon=True).start()
+        if not ready.wait(60) or not self.token:
+            self.stop()
+            raise RuntimeError("encbilat serve did not start")
+        self.headers = {"Authorization": f"Bearer {self.token}"}
+
+    def api(self, method: str, path: str, **kw: Any) -> Any:
+        r = httpx.request(method, self.url + "/api/v1" + path, headers=self.headers,
+                          timeout=30, **kw)
+        r.raise_for_status()
+        return r.json()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(30)
+        if self.proc.poll() is None:
+            self.proc.kill()
+
+
+def _run_trial(srv: Server, args: argparse.Namespace) -> tuple[int, dict]:
+    run = srv.api("POST", "/runs", json={
+        "scenario": "free-motion", "kind": "realtime", "mode": "encrypted",
+        "group": args.group, "period_s": args.period_ms / 1000, "duration_s": args.duration})
+    return int(run["id"]), run
+
+
+def _wait_run(srv: Server, run_id: int, timeout: float) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        run = srv.api("GET", f"/runs/{run_id}")
+        if run.get("status") in ("completed", "stopped", "failed", "aborted"):
+            return run
+        time.sleep(0.5)
+    raise TimeoutError(f"run {run_id} did not finish")
+
+
+def _miss_rate(run: dict) -> float | None:
+    metrics = run.get("metrics") or {}
+    misses = metrics.get("deadline_misses")
+    steps = (metrics.get("steps") or run.get("samples") or run.get("sample_count")
+             or run.get("n_samples"))
+    if misses is None:
+        return None
+    if not steps:
+        duration = float((run.get("config") or {}).get("duration_s") or 0)
+        period = float((run.get("config") or {}).get("period_s") or 0.01)
+        steps = 2 * duration / period
+    else:
+        steps = 2 * float(steps)  # both nodes
+    return float(misses) / max(steps, 1.0)
+
+
+async def _measure(srv: Server, seconds: float) -> dict[str, Any]:
+    """Live-feed latency and relayed pose rate, concurrently, for ``seconds``."""
+    import websockets
+
+    from server.scene_wire import ViserWireClient, decode_server_frame
+
+    latencies: list[float] = []
+    poses: list[float] = []
+    ws_url = srv.url.replace("http", "ws", 1)
+
+    async def live() -> None:
+        async with websockets.connect(ws_url + "/api/v1/live",
+                                      additional_headers=srv.headers) as ws:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    raw = await asyncio.wait_for(ws.recv(), max(0.05, end - time.monotonic()))
+                except TimeoutError:
+                    break
+                now = time.time()
+                active = (json.loads(raw).get("active") or {})
+                sent = active.get("telemetry_wall_time")
+                if isinstance(sent, int | float):
+                    latencies.append((now - sent) * 1e3)
+
+    async def scene() -> None:
+        async with ViserWireClient(ws_url + "/viser/", headers=srv.headers) as c:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    raw = await asyncio.wait_for(c._ws.recv(), max(0.05, end - time.monotonic()))
+                except TimeoutError:
+                    break
+                if isinstance(raw, str):
+                    continue
+                for m in decode_server_frame(raw):
+                    if m.get("type") == "SetOrientationMessage" and \
+                            str(m.get("name", "")).endswith("leader/yaw"):
+                        poses.append(time.monotonic())
+
+    await asyncio.gather(live(), scene())
+    lat = np.array(latencies) if latencies else np.array([np.nan])
+    span = (poses[-1] - poses[0]) if len(poses) > 1 else float("nan")
+    return {
+        "pose_fps": round((len(poses) - 1) / span, 2) if len(poses) > 1 else 0.0,
+        "pose_updates": len(poses),
+        "live_messages": len(latencies),
+        "live_latency_ms": {"p50": round(float(np.nanpercentile(lat, 50)), 2),
+                            "p99": round(float(np.nanpercentile(lat, 99)), 2)},
+    }
+
+
+@contextlib.contextmanager
+def _browsers(srv: Server, n: int) -> Any:
+    """``n`` headless Chromium pages logged in on the console's Live page."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            for _ in range(n):
+                page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+                page.goto(srv.url + "/#/live")
+                page.fill("#login-token", srv.token)
+                page.click("#login-form button[type=submit]")
+                page.wait_for_selector("#who:has-text('·')", timeout=30_000)
+            yield browser
+        finally:
+            browser.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the console benchmark; prints JSON with ``--json``."""
+    p = argparse.ArgumentParser(prog="bench/console.py", description=__doc__.splitlines()[0])
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds per trial")
+    p.add_argument("--group", default="ffdhe2048", help="key group of the trials")
+    p.add_argument("--period-ms", type=float, default=10.0, help="control period")
+    p.add_argument("--browsers", type=int, default=3, help="browsers in the loaded phase")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="encbilat-bench-console-") as tmp:
+        srv = Server(Path(tmp))
+        try:
+            phases: dict[str, Any] = {}
+            run_id, _ = _run_trial(srv, args)
+            time.sleep(1.5)  # handshake and pre-roll
+            measured = asyncio.run(_measure(srv, max(2.0, args.duration - 4.0)))
+            run = _wait_run(srv, run_id, args.duration + 60)
+            phases["no_browser"] = {"run_id": run_id, "status": run.get("status"),
+                                    "miss_rate": _miss_rate(run)}
+            with _browsers(srv, args.browsers):
+                run_id, _ = _run_trial(srv, args)
+                run = _wait_run(srv, run_id, args.duration + 60)
+            phases[f"{args.browsers}_browsers"] = {"run_id": run_id,
+                                                   "status": run.get("status"),
+                                                   "miss_rate": _miss_rate(run)}
+        finally:
+            srv.stop()
+    out = {"benchmark": "console", "group": args.group, "period_ms": args.period_ms,
+           "duration_s": args.duration, **measured, "deadline_miss_rate": phases}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:20s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

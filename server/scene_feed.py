@@ -1,0 +1,160 @@
+"""Glue between the lab server and its Viser scene (:mod:`server.scene`).
+
+* :func:`scene_telemetry` maps a :class:`~server.live.LiveHub` snapshot (the active
+  real-time trial's live state, keys like ``theta_l_yaw``, ``tau_f_pitch``,
+  ``safety_l``, ``epoch_l``, ``fingerprint_l``) to the scene's
+  :data:`~server.scene.TELEMETRY_KEYS`.
+* :class:`SceneBridge` owns the scene for the app: it starts it on loopback, feeds it
+  from the hub at ``rate_hz``, turns the scene's E-STOP into a supervisor e-stop (on
+  a thread of its own: viser's event loop must never block) and its drag target into
+  the interactive operator's hand target of the running trial.
+
+Examples:
+    >>> scene_telemetry({"active": {"theta_l_yaw": 0.1, "safety": "running",
+    ...                             "epoch_l": 1}, "safety": "normal"})["safety"]
+    'RUNNING'
+    >>> scene_telemetry({"active": None, "safety": "estop"})["safety"]
+    'ESTOP'
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
+
+from server.scene import TELEMETRY_KEYS
+
+if TYPE_CHECKING:
+    from server.live import LiveHub
+    from server.scene import Scene
+    from server.supervisor import Supervisor
+
+__all__ = ["SceneBridge", "scene_telemetry"]
+
+log = logging.getLogger("encbilat.server.scene")
+
+_NUMERIC = ("theta_l_yaw", "theta_l_pitch", "theta_f_yaw", "theta_f_pitch",
+            "tau_l_yaw", "tau_l_pitch", "tau_f_yaw", "tau_f_pitch", "sink_deg")
+_PASS = ("epoch_l", "epoch_f", "fingerprint_l", "fingerprint_f", "contact")
+
+
+def _finite(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def scene_telemetry(snapshot: Mapping[str, Any]) -> dict[str, Any]:
+    """Scene telemetry (keys of :data:`~server.scene.TELEMETRY_KEYS`) from a hub snapshot.
+
+    The safety shown is the worst of the server's (``estop`` after an e-stop) and the
+    nodes' (``safe_hold``, ``estop``); with no active real-time trial it is ``IDLE``
+    (or the server's non-normal state). Non-finite numbers are left out (the scene
+    keeps the previous value).
+    """
+    active = snapshot.get("active") or {}
+    if not isinstance(active, Mapping) or active.get("kind") not in (None, "realtime"):
+        active = {}
+    out: dict[str, Any] = {}
+    for key in _NUMERIC:
+        v = _finite(active.get(key))
+        if v is not None:
+            out[key] = v
+    for key in _PASS:
+        if active.get(key) is not None:
+            out[key] = active[key]
+    server_safety = str(snapshot.get("safety") or "normal")
+    node_safety = str(active.get("safety") or "") if active else ""
+    if server_safety == "estop" or node_safety == "estop":
+        safety = "ESTOP"
+    elif node_safety == "safe_hold" or server_safety == "safe_hold":
+        safety = "SAFE_HOLD"
+    elif active:
+        safety = node_safety.upper() or "RUNNING"
+    else:
+        safety = "IDLE"
+    out["safety"] = safety
+    assert set(out) <= set(TELEMETRY_KEYS)
+    return out
+
+
+class SceneBridge:
+    """The app's scene: started on loopback, fed from the hub, wired to the supervisor.
+
+    Args:
+        hub: the live-state hub (source of postures, torques, safety, key epochs).
+        supervisor: receives the scene's E-STOP and drag targets.
+        port: the scene's loopback port (0 = a free one).
+        rate_hz: feed rate (≤ 60 Hz).
+        scene_factory: builds the scene (tests may substitute one).
+    """
+
+    def __init__(self, hub: LiveHub, supervisor: Supervisor, *, port: int = 0,
+                 rate_hz: float = 30.0,
+                 scene_factory: Callable[..., Scene] | None = None) -> None:
+        self.hub, self.supervisor = hub, supervisor
+        self.port_setting, self.rate_hz = int(port), float(min(rate_hz, 60.0))
+        self._factory = scene_factory
+        self.scene: Scene | None = None
+        self._last_version = -1
+        self.targets_sent = 0
+
+    def start(self) -> Scene:
+        """Start the scene and its feed; returns it."""
+        if self._factory is None:
+            from server.scene import Scene
+
+            factory: Callable[..., Scene] = Scene
+        else:
+            factory = self._factory
+        scene = factory(host="127.0.0.1", port=self.port_setting, label="encbilat lab")
+        scene.on_estop(self._on_estop)
+        scene.on_target(self._on_target)
+        scene.start_feed(self._source, rate_hz=self.rate_hz)
+        self.scene = scene
+        return scene
+
+    @property
+    def port(self) -> int:
+        """The scene's actual loopback port."""
+        if self.scene is None:
+            raise RuntimeError("the scene is not started (viser_enabled is off or start-up "
+                               "has not run)")
+        return self.scene.port
+
+    def close(self) -> None:
+        """Stop the feed and the scene."""
+        if self.scene is not None:
+            self.scene.close()
+
+    def _source(self) -> dict[str, Any] | None:
+        version, snap = self.hub.snapshot()
+        if version == self._last_version:
+            return None
+        self._last_version = version
+        return scene_telemetry(snap)
+
+    def _on_estop(self) -> None:
+        def run() -> None:
+            from server import crud
+
+            try:
+                out = self.supervisor.estop(actor="scene")
+                self.supervisor.storage.submit(lambda db: crud.audit(
+                    db, actor="scene", action="safety.estop", detail={**out, "via": "scene"}))
+            except Exception:
+                log.exception("E-STOP from the 3D scene failed")
+
+        threading.Thread(target=run, name="encbilat-scene-estop", daemon=True).start()
+
+    def _on_target(self, yaw: float, pitch: float) -> None:
+        try:
+            if self.supervisor.set_target(yaw, pitch):
+                self.targets_sent += 1
+        except Exception:
+            log.exception("scene drag target could not be forwarded")
