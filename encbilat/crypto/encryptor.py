@@ -11,8 +11,8 @@ pool never fails: the pair is then computed on the spot (slower; counted in
 ``pool_misses``).
 
 Thread safety: one Encryptor is used from one thread (encrypt and refill on the same
-thread); different Encryptors may run in parallel (the shared ``g`` table is
-immutable and built under a lock).
+thread); different Encryptors may run in parallel (the shared ``g`` and ``h`` tables are
+immutable; the caches that hand them out are lock-protected).
 
 Example:
     >>> from encbilat.crypto.group import generate_group

@@ -32,10 +32,7 @@ def run_case(group_name: str, period_s: float, duration_s: float,
     import numpy as np
 
     from encbilat.crypto.group import generate_group, get_group
-
-    # tests.node_helpers is the supervised-process driver; import it from the repo.
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    from tests.node_helpers import NodePair, pair_configs
+    from encbilat.node.pair import NodePair, pair_configs
 
     grp = (generate_group(int(group_name.split("-")[1])) if group_name.startswith("safe-")
            else get_group(group_name))

@@ -522,15 +522,15 @@ class RealtimeNode:
                 late = time.perf_counter() - (t0 + k * T)
                 if late > T:
                     # Stalled for more than a period (a VM or an overloaded host): drop the
-                    # missed periods rather than run them back to back. A simulated arm
-                    # lives through the lost time with the current held, as hardware would.
+                    # missed periods rather than run them back to back. Hardware moved on
+                    # meanwhile (the derivative then spans the gap); a simulated arm is
+                    # paused with the process that simulates it, so nothing happened there.
                     skipped = int(late // T)
-                    gap_periods = skipped + 1
+                    if not simulated:
+                        gap_periods = skipped + 1
                     self.counters["skipped_periods"] += skipped
                     self.counters["deadline_misses"] += skipped
                     after_skip = True  # this step is flagged: the periods before it were lost
-                    if simulated:
-                        self.arm.advance(skipped * T)
                     self._k += skipped
                     k = self._k
                     if n_steps is not None and k >= n_steps:
