@@ -120,32 +120,25 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
     srv.stop()
 
 
-_SHARED: dict[str, Any] = {"pw": None, "browser": None, "users": 0}
-
-
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    """One headless Chromium per test session (Debian's /usr/bin/chromium).
+    """One headless Chromium per test module (Debian's /usr/bin/chromium).
 
-    Test modules import this fixture (there is no shared conftest), so pytest may hold
-    one session-scoped definition per module; they all share this one browser.
+    Module scope on purpose: Playwright's sync API keeps an asyncio loop running in the
+    main thread while it is started, which would break every later test that calls
+    ``asyncio.run()`` (the scene and relay tests) if it lived for the whole session.
     """
-    if _SHARED["browser"] is None:
-        from playwright.sync_api import sync_playwright
+    from playwright.sync_api import sync_playwright
 
-        pw = sync_playwright().start()
-        _SHARED["pw"] = pw
-        _SHARED["browser"] = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS,
-                                                headless=True)
-    _SHARED["users"] += 1
+    pw = sync_playwright().start()
     try:
-        yield _SHARED["browser"]
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
     finally:
-        _SHARED["users"] -= 1
-        if _SHARED["users"] == 0:
-            _SHARED["browser"].close()
-            _SHARED["pw"].stop()
-            _SHARED["browser"] = _SHARED["pw"] = None
+        pw.stop()
 
 
 def shot(page: Any, name: str) -> Path:
