@@ -8,6 +8,7 @@ waits for events and heartbeats, collects the records and cleans up;
 records up in real (monotonic) time.
 
 Example:
+    >>> import tempfile
     >>> cfg = pair_configs(Path(tempfile.mkdtemp()), fresh_group_json(64), duration_s=1.0)
     >>> sorted(cfg), cfg["leader"]["peer"] == cfg["follower"]["local"]
     (['follower', 'leader'], True)

@@ -190,6 +190,16 @@ SCENARIOS: dict[str, Scenario] = {
             push_torque_nm=0.3,
         ),
         Scenario(
+            name="interactive",
+            description="the operator drags the leader's target (console's 3D scene); the "
+            "follower meets a sponge at 20° yaw",
+            duration_s=120.0,
+            trajectory="interactive",
+            environment="soft",
+            block_stiffness=4.0,
+            block_damping=0.05,
+        ),
+        Scenario(
             name="ident-static",
             description="stand-still test: yaw −120…120°, pitch 10…80° in 10° steps",
             kind="ident-static",
