@@ -29,6 +29,7 @@ under a retired epoch is then rejected by the link ("epoch").
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import select
@@ -51,7 +52,7 @@ from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder
 __all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
 
 JOINTS = ("yaw", "pitch")
-_SPIN_S = 0.0004  # sleep until this long before the deadline, then spin
+_SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
 
 
 @dataclass
@@ -116,6 +117,7 @@ class RealtimeNode:
         self._last_peer_data_step = -1
         self._last_peer_rx_k = -1
         self._silent_steps = 0  # executed periods since the last authenticated packet
+        self._spin_s = _SPIN_S
         self._brake_released = False
         self._peer_used_step = -1
         self._peer_fresh = False
@@ -165,65 +167,74 @@ class RealtimeNode:
         self._send_channel({"type": "event", **ev.to_dict()})
 
     # ------------------------------------------------------------------ handshake
-    def handshake(self, timeout_s: float = 15.0, *, start_delay_s: float = 0.3) -> None:
-        """Exchange hellos (public keys) and agree on the start; raises on timeout.
+    def handshake(self, timeout_s: float = 30.0, *, start_delay_s: float = 0.15) -> None:
+        """Exchange public keys, get both sides ready, agree on the start; raises on timeout.
 
-        The leader picks the wall-clock start of step 0 and sends it in its key-ack
-        (the header's step field, in µs since the epoch); both nodes start their
-        periods then, so their steps line up in time (on two hosts, as well as their
-        clocks agree: run NTP/PTP).
+        1. Both send hellos (public keys). On the peer's hello a side builds its
+           controllers (Enc(Φ), fixed-base tables: up to ~1 s at ffdhe3072) and only
+           then acknowledges: an ack means "ready".
+        2. The leader, ready and acknowledged, picks the wall-clock start of step 0 and
+           sends it in its acks (the header's step field, µs since the epoch); the
+           follower confirms (an ack with step 1). Both start their periods then, so
+           their steps line up in time (on two hosts as well as their clocks agree:
+           run NTP/PTP).
         """
         from encbilat.link import PacketType
 
         if self.cfg.mode == "encrypted":
             self._keypair = self._new_keypair(0)
         deadline = time.monotonic() + timeout_s
-        got_peer = False
-        acked = False
+        ready = peer_ready = confirmed = False
         next_send = 0.0
         while time.monotonic() < deadline:
             now = time.monotonic()
+            if self.role == "leader" and ready and peer_ready and self._start_wall is None:
+                self._start_wall = time.time() + start_delay_s
             if now >= next_send:
                 pk = self._keypair.public if self._keypair is not None else None
                 self.transport.send(self.tx.pack_hello(0, public_key=pk))
-                if got_peer:
-                    self.transport.send(self.tx.pack_key_ack(self._ack_step(start_delay_s),
-                                                             epoch=0))
-                next_send = now + 0.05
+                if ready:
+                    self.transport.send(self.tx.pack_key_ack(self._ack_step(), epoch=0))
+                next_send = now + 0.03
+            if self._start_wall is not None and (
+                    confirmed or (self.role == "leader" and time.time() > self._start_wall)):
+                break
             data = self.transport.recv()
             if data is None:
-                if got_peer and acked and self._start_wall is not None:
-                    break
                 time.sleep(0.002)
                 continue
             pkt = self.rx.accept(data)
             if pkt is None:
                 continue
-            if pkt.type == PacketType.HELLO:
+            if pkt.type == PacketType.HELLO and not ready:
                 if self.cfg.mode == "encrypted":
                     self._peer_pk = pkt.payload.public_key
-                got_peer = True
+                self._build_controllers()
+                ready = True
+                next_send = 0.0  # acknowledge at once
             elif pkt.type == PacketType.KEY_ACK:
-                acked = True
-                if self.role == "follower" and self._start_wall is None and pkt.step > 10**15:
+                peer_ready = True
+                if self.role == "follower" and pkt.step > 10**15:
                     self._start_wall = pkt.step / 1e6
-            elif pkt.type == PacketType.DATA and got_peer:
-                acked = True  # the peer is already running: it has our key
+                    confirmed = True
+                elif self.role == "leader" and pkt.step == 1:
+                    confirmed = True
+            elif pkt.type == PacketType.DATA and ready:
+                peer_ready = confirmed = True  # the peer already runs
                 if self._start_wall is None:
                     self._start_wall = time.time()
         else:
             raise SafetyFault(f"{self.role}: no handshake with the peer within {timeout_s} s")
-        # Tell the peer once more that we have its key (and the start), then start.
-        self.transport.send(self.tx.pack_key_ack(self._ack_step(start_delay_s), epoch=0))
+        # The follower confirms the start (a few times: UDP may drop one).
+        for _ in range(3):
+            self.transport.send(self.tx.pack_key_ack(self._ack_step(), epoch=0))
         self._event("handshake", "public keys exchanged" if self._peer_pk else "plain mode")
-        self._build_controllers()
 
-    def _ack_step(self, start_delay_s: float) -> int:
-        if self.role != "leader":
-            return 0
-        if self._start_wall is None:
-            self._start_wall = time.time() + start_delay_s
-        return int(self._start_wall * 1e6)
+    def _ack_step(self) -> int:
+        """What this side's key-ack carries in its step field (see :meth:`handshake`)."""
+        if self.role == "leader":
+            return int(self._start_wall * 1e6) if self._start_wall is not None else 0
+        return 1 if self._start_wall is not None else 0
 
     def _build_controllers(self) -> None:
         from encbilat.control.factory import build_side_controllers
@@ -491,6 +502,16 @@ class RealtimeNode:
             self._event("realtime_priority",
                         f"SCHED_FIFO {cfg.realtime_priority}" if err is None
                         else f"unavailable ({err}); running at normal priority")
+        # The cyclic garbage collector can pause for milliseconds at any allocation:
+        # keep it out of the periods (the loop makes no reference cycles; it collects
+        # in idle time below and when the trial ends).
+        # Spin at most a tenth of the period: a real-time-priority thread spinning long
+        # (two nodes on two cores at T = 1 ms) starves the kernel's packet processing.
+        self._spin_s = min(_SPIN_S, 0.1 * T)
+        gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
         self.arm.enable()
         if brake is not None:
             brake(True)
@@ -628,7 +649,9 @@ class RealtimeNode:
                 self._receive()
                 # The watchdog counts periods this node actually ran: its own stall is
                 # no evidence that the peer went silent.
-                if state == SafetyState.RUNNING and self._silent_steps > cfg.watchdog_periods:
+                limit = cfg.watchdog_periods if self._last_peer_rx_k >= 0 else \
+                    cfg.watchdog_periods + pre  # the peer may still be in its pre-roll
+                if state == SafetyState.RUNNING and self._silent_steps > limit:
                     self._fault(f"peer silent for more than {cfg.watchdog_periods} periods"
                                 if self._last_peer_rx_k >= 0 else
                                 "no data from the peer since the start")
@@ -664,6 +687,9 @@ class RealtimeNode:
         finally:
             self.arm.write_currents(0.0, 0.0)
             self.arm.disable()
+            gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
             self.monitor.stop(self._k, stop_reason)
             try:
                 self.transport.send(self.tx.pack_stop(self._k, epoch=self._epoch()))
@@ -695,8 +721,10 @@ class RealtimeNode:
                 fd = fileno()
             except (OSError, ValueError, AttributeError):
                 fd = None
+        if deadline - time.perf_counter() > 0.002 and gc.get_count()[0] > 5000:
+            gc.collect(0)  # idle time: a young-generation pass takes well under 1 ms
         while True:
-            remaining = deadline - time.perf_counter() - _SPIN_S
+            remaining = deadline - time.perf_counter() - self._spin_s
             if remaining <= 0:
                 break
             if fd is not None:
