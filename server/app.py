@@ -193,7 +193,7 @@ def create_app(settings: Settings | None = None, *,
     if s.viser_enabled:
         from server.scene_feed import SceneBridge
 
-        bridge = SceneBridge(hub, supervisor, port=s.viser_port, rate_hz=min(s.live_hz, 60.0))
+        bridge = SceneBridge(hub, supervisor, port=s.viser_port, rate_hz=s.scene_hz)
         ctx.extra["scene_bridge"] = bridge
 
     @contextlib.asynccontextmanager

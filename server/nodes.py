@@ -44,7 +44,7 @@ __all__ = ["NodeBackend", "merge_node_recovery"]
 log = logging.getLogger("encbilat.server.nodes")
 
 ROLES = ("leader", "follower")
-_LIVE_PERIOD_S = 1 / 30
+_LIVE_PERIOD_S = 1 / 50  # the nodes send telemetry batches at 50 Hz; publish each
 
 
 def _free_udp_port(host: str = "127.0.0.1") -> int:

@@ -108,6 +108,8 @@ class Settings(BaseSettings):
         20, ge=1, le=99, description="SCHED_FIFO priority of the real-time nodes' step loops "
         "(Linux; needs root or CAP_SYS_NICE, else the nodes run at normal priority); null: "
         "normal priority")
+    scene_hz: float = Field(50.0, ge=1, le=60, description="3D scene pose update rate "
+                            "(never the control rate)")
     viser_enabled: bool = Field(True, description="serve the 3D scene under /viser/")
     viser_port: int = Field(
         0, ge=0, le=65535, description="loopback port of the Viser scene (0 = a free one)"
