@@ -6,13 +6,10 @@ Real uvicorn subprocess, real node processes (safe-128 encrypted, T = 10 ms).
 from __future__ import annotations
 
 import signal
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from test_server_fakes import LabServer, wait_run
+from test_server_fakes import LabServer, wait_for, wait_run
 
 from encbilat.node.safety import SafetyState
 from encbilat.trial.record import NodeRecord, TrialRecord
@@ -20,16 +17,6 @@ from encbilat.trial.record import NodeRecord, TrialRecord
 REAL_BACKEND = "server.trials:EncbilatTrialBackend"
 RT = {"scenario": "free-motion", "kind": "realtime", "mode": "encrypted",
       "group": "safe-128", "period_s": 0.01, "duration_s": 120}
-
-
-def wait_for(pred: Callable[[], Any], timeout: float = 30.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = pred()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise TimeoutError("condition not met")
 
 
 def test_sigkill_during_realtime_trial_then_restart(tmp_path: Path) -> None:

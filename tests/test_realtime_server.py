@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 import websockets.sync.client
-from test_server_fakes import LabServer, wait_run
+from test_server_fakes import LabServer, wait_for, wait_run
 
 from encbilat.node.safety import SafetyState
 from encbilat.plant.kinematics import forward
@@ -97,16 +97,6 @@ def start_rt(c: httpx.Client, **body: Any) -> int:
     run = r.json()
     assert run["kind"] == "realtime" and run["status"] == "running"
     return int(run["id"])
-
-
-def wait_for(pred: Callable[[], Any], timeout: float = 30.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = pred()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise TimeoutError("condition not met")
 
 
 def node_records(lab: LabServer, rid: int) -> dict[str, NodeRecord]:

@@ -185,3 +185,14 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
         yield server
     finally:
         server.stop()
+
+
+def wait_for(pred: Callable[[], Any], timeout: float = 30.0) -> Any:
+    """Poll ``pred`` every 50 ms until it returns something truthy; return that."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = pred()
+        if got:
+            return got
+        time.sleep(0.05)
+    raise TimeoutError("condition not met")

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import signal
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_server_fakes import COLUMNS, LabServer, wait_run
+from test_server_fakes import COLUMNS, LabServer, wait_for, wait_run
 
 from encbilat.client import Lab, LabError
 
@@ -74,14 +73,6 @@ def test_client_against_fake_backend(tmp_path: Path) -> None:
         server.stop()
 
 
-def _wait_for(pred, timeout: float = 30.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise TimeoutError("condition not met")
-        time.sleep(0.05)
-
-
 def test_kill_mid_trial_marks_aborted_and_imports_recovery_file(tmp_path: Path) -> None:
     server = LabServer(tmp_path).start()
     token = str(server.admin_token)
@@ -90,10 +81,10 @@ def test_kill_mid_trial_marks_aborted_and_imports_recovery_file(tmp_path: Path) 
                                     "duration_s": 60, "overrides": {"sleep_s": 0.005}}
                      ).json()["id"]
         queued = c.post("/runs", json={"scenario": "free-motion", "mode": "plain"}).json()["id"]
-        _wait_for(lambda: c.get(f"/runs/{rid}").json()["progress"] > 0.01)
+        wait_for(lambda: c.get(f"/runs/{rid}").json()["progress"] > 0.01)
     server.stop(signal.SIGKILL)
     recovery = server.recovery / f"run-{rid}-batch.npz"
-    _wait_for(recovery.exists)  # the orphaned worker saw EOF, stopped, saved its record
+    wait_for(recovery.exists)  # the orphaned worker saw EOF, stopped, saved its record
     server2 = LabServer(tmp_path, db=server.db).start()
     try:
         assert server2.admin_token is None  # printed only on the first start
@@ -120,7 +111,7 @@ def test_sigterm_stops_running_trial_and_stores_its_record(tmp_path: Path) -> No
                                     "duration_s": 60, "overrides": {"sleep_s": 0.005}}
                      ).json()["id"]
         queued = c.post("/runs", json={"scenario": "free-motion", "mode": "plain"}).json()["id"]
-        _wait_for(lambda: c.get(f"/runs/{rid}").json()["progress"] > 0.01)
+        wait_for(lambda: c.get(f"/runs/{rid}").json()["progress"] > 0.01)
     server.stop(signal.SIGTERM)
     assert any("shutting down" in ln for ln in server.lines)
     server2 = LabServer(tmp_path, db=server.db).start()
