@@ -165,6 +165,17 @@ def _m0002_sessions_state(db: Database) -> None:
     db["audit"].create_index(["at"])
 
 
+@MIGRATIONS(name="0003_outcomes_and_run_keys")
+def _m0003_outcomes_and_run_keys(db: Database) -> None:
+    """Honest run outcomes, the preflight override, keys looked up by run, samples by step."""
+    db["runs"].add_column("outcome", str)
+    db["runs"].add_column("preflight", str)  # JSON: the crypto-cost estimate at start
+    db["runs"].add_column("forced", int)  # 1: started with force=true despite preflight
+    db["runs"].create_index(["outcome"])
+    db["keys"].create_index(["run_id", "node"])
+    db["sample_chunks"].create_index(["run_id", "step0"])
+
+
 MIGRATION_NAMES: list[str] = [m.name for m in MIGRATIONS._migrations]
 
 

@@ -18,8 +18,10 @@ Example::
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
+import sqlite3
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -39,7 +41,7 @@ from server.nodes import NodeBackend, merge_node_recovery
 from server.realtime import RealtimeBackend, RealtimeUnavailable
 from server.recovery import import_recovery_files
 from server.settings import Settings, get_settings
-from server.storage import Storage
+from server.storage import Storage, StorageClosedError, StorageUnavailable
 from server.supervisor import Conflict, Supervisor
 from server.trials import load_backend
 
@@ -176,7 +178,8 @@ def create_app(settings: Settings | None = None, *,
     from server.routes import ROUTERS
 
     s = settings or get_settings()
-    storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s)
+    storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s,
+                      retry_s=s.storage_retry_s)
     hub = LiveHub()
     backend = load_backend(s.trial_backend)
     if realtime is None and s.realtime_enabled:
@@ -231,6 +234,21 @@ def create_app(settings: Settings | None = None, *,
     @app.exception_handler(Conflict)
     async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
         return JSONResponse(status_code=409, content={"detail": str(exc)})
+
+    @app.exception_handler(StorageUnavailable)
+    @app.exception_handler(StorageClosedError)
+    @app.exception_handler(sqlite3.OperationalError)
+    @app.exception_handler(concurrent.futures.TimeoutError)
+    async def _storage_down(request: Request, exc: Exception) -> JSONResponse:
+        # Never a bare 500 for a database that cannot be written: say why, and that
+        # trying again later is the remedy (running trials keep their rows in memory
+        # and retry; see server.storage).
+        reason = str(exc) or type(exc).__name__
+        if isinstance(exc, concurrent.futures.TimeoutError):
+            reason = "the database did not answer in time"
+        log.error("%s %s: storage unavailable: %s", request.method, request.url.path, reason)
+        return JSONResponse(status_code=503, headers={"Retry-After": "2"}, content={
+            "detail": f"storage unavailable: {reason}", "storage_error": reason})
 
     @app.exception_handler(RealtimeUnavailable)
     async def _no_rt(request: Request, exc: RealtimeUnavailable) -> JSONResponse:

@@ -34,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, help="TOML or JSON settings file "
                    "(env ENCBILAT_CONFIG)")
     p.add_argument("--recovery-dir", type=Path,
-                   help="where nodes leave recovery files (default ./recovery)")
+                   help="where nodes leave recovery files (default: recovery/ next to "
+                   "the database)")
     p.add_argument("--workers", dest="batch_workers", type=int,
                    help="parallel batch-trial processes (default 1)")
     p.add_argument("--web-dir", type=Path, help="console static files (default web/dist "

@@ -7,6 +7,7 @@ are already decoded (JSON columns parsed) and use the API's field names.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Iterator, Sequence
@@ -19,7 +20,9 @@ from server.storage import SAMPLE_CHUNK_ROWS, decode_chunk, encode_chunk, utcnow
 
 __all__ = [
     "ACTIVE_STATUSES",
+    "DEFAULT_DEGRADED_SHARE",
     "FINAL_STATUSES",
+    "OUTCOMES",
     "add_events",
     "append_samples",
     "audit",
@@ -37,16 +40,27 @@ __all__ = [
     "list_models",
     "list_runs",
     "mark_interrupted",
+    "merge_samples",
+    "outcome_of",
     "read_samples",
     "record_key",
+    "retire_run_keys",
     "sample_step_count",
     "set_default_model",
     "set_state",
+    "stored_steps",
     "update_run",
 ]
 
 ACTIVE_STATUSES = ("queued", "running")
 FINAL_STATUSES = ("completed", "stopped", "failed", "aborted", "cancelled")
+#: A run's honest verdict (null while queued/running and for cancelled runs).
+OUTCOMES = ("completed", "completed_with_faults", "estopped", "degraded", "stopped",
+            "failed", "aborted")
+DEFAULT_DEGRADED_SHARE = 0.01
+#: Event kinds that make a finished run "completed_with_faults" (not a clean one).
+FAULT_EVENT_KINDS = frozenset({"safe_hold", "fault", "node_died", "storage_error",
+                               "peer_input_fault", "watchdog"})
 _JSON_RUN_FIELDS = ("config", "metrics", "tags", "sample_columns")
 
 
@@ -93,16 +107,16 @@ def create_run(
     kind: str,
     scenario: str,
     mode: str,
-    group: str,
+    group: str | None,
     period_s: float,
-    duration_s: float,
+    duration_s: float | None,
     config: dict[str, Any],
     operator: str,
     tags: Sequence[str] = (),
     notes: str = "",
     status: str = "queued",
 ) -> int:
-    """Insert a run and return its id."""
+    """Insert a run and return its id (``duration_s`` None: until it ends)."""
     pk = db["runs"].insert(
         {
             "created": utcnow(),
@@ -110,9 +124,9 @@ def create_run(
             "kind": kind,
             "scenario": scenario,
             "mode": mode,
-            "key_group": group,
+            "key_group": group if mode != "plain" else None,  # plain runs have no group
             "period_s": float(period_s),
-            "duration_s": float(duration_s),
+            "duration_s": float(duration_s) if duration_s else None,
             "config": _dumps(clean_json(config)),
             "metrics": "{}",
             "operator": operator,
@@ -143,6 +157,77 @@ def update_run(db: sqlite_utils.Database, run_id: int, **fields: Any) -> None:
         upd[k] = v
     if upd:
         db["runs"].update(run_id, upd)
+    if fields.get("status") in FINAL_STATUSES:
+        _finalize(db, run_id, explicit_fault="fault_summary" in fields)
+
+
+def outcome_of(status: str, events: Sequence[dict[str, Any]], metrics: dict[str, Any],
+               *, degraded_share: float = DEFAULT_DEGRADED_SHARE) -> str | None:
+    """The honest verdict of a finished run (see :data:`OUTCOMES`); None if not finished.
+
+    Precedence: failed, aborted, estopped (any e-stop), stopped, degraded (the nodes
+    missed or skipped more than ``degraded_share`` of their periods), completed with
+    faults (any safe hold, fault, dead node or storage error), completed.
+    """
+    if status not in ("completed", "stopped", "failed", "aborted"):
+        return None
+    if status in ("failed", "aborted"):
+        return status
+    kinds = {str(e.get("kind")) for e in events}
+    if "estop" in kinds:
+        return "estopped"
+    if status == "stopped":
+        return "stopped"
+    share = metrics.get("missed_share")
+    if isinstance(share, int | float) and share > degraded_share:
+        return "degraded"
+    safety = metrics.get("safety") or {}
+    if kinds & FAULT_EVENT_KINDS or safety.get("safe_hold_steps") or safety.get("faults"):
+        return "completed_with_faults"
+    return "completed"
+
+
+def _fault_lines(events: Sequence[dict[str, Any]]) -> list[str]:
+    out: list[str] = []
+    for e in events:
+        kind = str(e.get("kind"))
+        if kind not in FAULT_EVENT_KINDS and kind != "estop":
+            continue
+        d = e.get("detail")
+        if isinstance(d, dict):
+            d = d.get("reason") or d.get("message") or d.get("error") or \
+                ", ".join(f"{k}={v}" for k, v in d.items())
+        step = e.get("step")
+        line = kind + (f" at step {step}" if step is not None and step >= 0 else "")
+        out.append(f"{line}: {d}" if d else line)
+    return out
+
+
+def _finalize(db: sqlite_utils.Database, run_id: int, *, explicit_fault: bool) -> None:
+    """A run just got a final status: its outcome, fault summary, keys, real duration."""
+    run = get_run(db, run_id)
+    if run is None:
+        return
+    events = list_events(db, run_id)
+    share = (run.get("config") or {}).get("degraded_share", DEFAULT_DEGRADED_SHARE)
+    upd: dict[str, Any] = {"outcome": outcome_of(run["status"], events, run["metrics"] or {},
+                                                 degraded_share=float(share))}
+    lines = _fault_lines(events)
+    if lines:
+        shown = lines[:20] + ([f"... and {len(lines) - 20} more"] if len(lines) > 20 else [])
+        summary = "; ".join(shown)
+        if explicit_fault and run.get("fault_summary"):
+            summary = f"{run['fault_summary']}; {summary}"
+        upd["fault_summary"] = summary
+    if not run.get("duration_s"):
+        # A run without a duration shows how long it really ran.
+        metrics = run["metrics"] or {}
+        d = metrics.get("duration_s")
+        if not isinstance(d, int | float) or d <= 0:
+            d = (run.get("n_samples") or 0) * float(run.get("period_s") or 0.0)
+        upd["duration_s"] = float(d) if d else None
+    db["runs"].update(run_id, upd)
+    retire_run_keys(db, run_id)
 
 
 def delete_run(db: sqlite_utils.Database, run_id: int) -> bool:
@@ -205,7 +290,7 @@ def mark_interrupted(db: sqlite_utils.Database, *, reason: str) -> list[int]:
         "SELECT id FROM runs WHERE status IN ('queued', 'running') ORDER BY id")]
     now = utcnow()
     for rid in ids:
-        db["runs"].update(rid, {"status": "aborted", "ended": now, "incomplete_reason": reason})
+        update_run(db, rid, status="aborted", ended=now, incomplete_reason=reason)
     return ids
 
 
@@ -217,6 +302,15 @@ def sample_step_count(db: sqlite_utils.Database, run_id: int) -> int:
     return int(row[0])
 
 
+def _contiguous_runs(steps: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` index ranges of ``steps`` where each step is previous + 1."""
+    if steps.size == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(steps) != 1) + 1
+    bounds = [0, *cuts.tolist(), int(steps.size)]
+    return list(itertools.pairwise(bounds))
+
+
 def append_samples(
     db: sqlite_utils.Database,
     run_id: int,
@@ -226,6 +320,11 @@ def append_samples(
     chunk_rows: int = SAMPLE_CHUNK_ROWS,
 ) -> int:
     """Append rows (shape ``(n, len(columns))``) as column chunks; returns rows stored.
+
+    With a ``step`` column, rows are sorted by step and every chunk holds one run of
+    consecutive steps with ``step0`` = its first step, so chunks read in ``step0``
+    order give the record in step order even when gaps are filled later
+    (:func:`merge_samples`). Without one, ``step0`` counts the rows stored before.
 
     Raises:
         ValueError: the array's shape does not match ``columns``, or the columns differ
@@ -252,21 +351,71 @@ def append_samples(
             raise ValueError(
                 f"run {run_id} stores columns {stored_cols}; cannot append {cols}"
             )
-    step0 = sample_step_count(db, run_id)
+    count0 = sample_step_count(db, run_id)
     chunk = -1 if last_chunk is None else int(last_chunk)
     ti = cols.index("t")
     cols_json = _dumps(cols)
-    for start in range(0, data.shape[0], chunk_rows):
-        part = data[start:start + chunk_rows]
-        chunk += 1
-        db["sample_chunks"].insert({
-            "run_id": run_id, "chunk": chunk, "step0": step0 + start, "n": int(part.shape[0]),
-            "t0": float(part[0, ti]), "t1": float(part[-1, ti]),
-            "columns": cols_json, "data": encode_chunk(part),
-        })
-    n_total = step0 + data.shape[0]
+    if "step" in cols and data.shape[0]:
+        si = cols.index("step")
+        data = data[np.argsort(data[:, si], kind="stable")]
+        steps = data[:, si].astype(np.int64)
+        pieces = [(a, b, int(steps[a])) for a, b in _contiguous_runs(steps)]
+    else:
+        pieces = [(0, data.shape[0], count0)]
+    for a, b, first in pieces:
+        for start in range(a, b, chunk_rows):
+            part = data[start:min(b, start + chunk_rows)]
+            chunk += 1
+            db["sample_chunks"].insert({
+                "run_id": run_id, "chunk": chunk, "step0": first + (start - a),
+                "n": int(part.shape[0]), "t0": float(part[0, ti]), "t1": float(part[-1, ti]),
+                "columns": cols_json, "data": encode_chunk(part),
+            })
+    n_total = count0 + data.shape[0]
     db["runs"].update(run_id, {"n_samples": n_total, "sample_columns": cols_json})
     return int(data.shape[0])
+
+
+def stored_steps(db: sqlite_utils.Database, run_id: int, lo: int | None = None,
+                 hi: int | None = None) -> np.ndarray:
+    """Sorted steps already stored for the run (optionally only those in ``[lo, hi]``)."""
+    sql = "SELECT step0, n FROM sample_chunks WHERE run_id = ?"
+    params: list[Any] = [run_id]
+    if lo is not None and hi is not None:
+        sql += " AND step0 <= ? AND step0 + n - 1 >= ?"
+        params += [int(hi), int(lo)]
+    ranges = db.execute(sql, params).fetchall()
+    if not ranges:
+        return np.empty(0, np.int64)
+    out = np.unique(np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in ranges]))
+    if lo is not None and hi is not None:
+        out = out[(out >= lo) & (out <= hi)]
+    return out
+
+
+def merge_samples(db: sqlite_utils.Database, run_id: int, columns: Sequence[str],
+                  data: np.ndarray) -> int:
+    """Store the rows whose ``step`` is not stored yet; returns how many (idempotent).
+
+    Live batches, hand-over files and recovery files all come through here, keyed by
+    step: importing the same record twice stores it once, and a gap (a dropped batch,
+    a failed write) is filled by whichever source has those steps.
+    """
+    data = np.asarray(data, dtype=np.float64)
+    cols = list(columns)
+    if "step" not in cols:
+        have = sample_step_count(db, run_id)  # no step column: rows are positional
+        return append_samples(db, run_id, cols, data[have:]) if data.shape[0] > have else 0
+    if data.ndim != 2 or data.shape[0] == 0:
+        return 0
+    steps = data[:, cols.index("step")].astype(np.int64)
+    _, first = np.unique(steps, return_index=True)  # one row per step
+    data, steps = data[np.sort(first)], steps[np.sort(first)]
+    have = stored_steps(db, run_id, int(steps.min()), int(steps.max()))
+    new = ~np.isin(steps, have)
+    if not new.any():
+        return 0
+    return append_samples(db, run_id, cols, data[new])
 
 
 def iter_sample_chunks(
@@ -286,7 +435,7 @@ def iter_sample_chunks(
         where.append("t0 <= ?")
         params.append(t1)
     sql = ("SELECT columns, data FROM sample_chunks WHERE " + " AND ".join(where)  # noqa: S608
-           + " ORDER BY chunk")
+           + " ORDER BY step0, chunk")
     for cols_json, blob in db.execute(sql, params).fetchall():
         cols = json.loads(cols_json)
         arr = decode_chunk(blob, len(cols))
@@ -351,20 +500,42 @@ def list_events(db: sqlite_utils.Database, run_id: int) -> list[dict[str, Any]]:
 
 def record_key(db: sqlite_utils.Database, *, node: str, epoch: int, group: str,
                fingerprint: str, run_id: int | None = None) -> int:
-    """Record a node's new public key (fingerprint only) and retire the previous epoch."""
+    """Record a node's new public key (fingerprint only); retire that run's older epochs.
+
+    Keys belong to a run: a rotation in one run never retires another run's keys.
+    A repeated report of the same (run, node, epoch, fingerprint) is stored once.
+    """
     now = utcnow()
-    db.execute("UPDATE keys SET retired = ? WHERE node = ? AND retired IS NULL AND epoch < ?",
-               [now, node, epoch])
+    dup = db.execute("SELECT id FROM keys WHERE run_id IS ? AND node = ? AND epoch = ? AND "
+                     "fingerprint = ?", [run_id, node, int(epoch), fingerprint]).fetchone()
+    if dup is not None:
+        return int(dup[0])
+    db.execute("UPDATE keys SET retired = ? WHERE run_id IS ? AND node = ? AND retired IS NULL "
+               "AND epoch < ?", [now, run_id, node, epoch])
     return int(db["keys"].insert({
         "run_id": run_id, "node": node, "epoch": int(epoch), "key_group": group,
         "fingerprint": fingerprint, "created": now, "retired": None,
     }).last_pk)
 
 
-def list_keys(db: sqlite_utils.Database, *, current_only: bool = False) -> list[dict[str, Any]]:
-    """Key rows (newest first); never contains secrets because none are stored."""
-    sql = "SELECT * FROM keys" + (" WHERE retired IS NULL" if current_only else "")  # noqa: S608
-    rows = list(db.query(sql + " ORDER BY id DESC"))
+def retire_run_keys(db: sqlite_utils.Database, run_id: int) -> int:
+    """Retire every key of a run (it ended: its nodes dropped their secrets)."""
+    cur = db.execute("UPDATE keys SET retired = ? WHERE run_id = ? AND retired IS NULL",
+                     [utcnow(), run_id])
+    return int(cur.rowcount or 0)
+
+
+def list_keys(db: sqlite_utils.Database, *, current_only: bool = False,
+              run_id: int | None = None) -> list[dict[str, Any]]:
+    """Key rows (newest first), optionally one run's; never secrets (none are stored)."""
+    where, params = [], []
+    if current_only:
+        where.append("retired IS NULL")
+    if run_id is not None:
+        where.append("run_id = ?")
+        params.append(run_id)
+    sql = "SELECT * FROM keys" + (" WHERE " + " AND ".join(where) if where else "")  # noqa: S608
+    rows = list(db.query(sql + " ORDER BY id DESC", params))
     for r in rows:
         r["group"] = r.pop("key_group")
     return rows

@@ -23,7 +23,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 __all__ = ["Settings", "get_settings", "load_settings"]
@@ -66,7 +66,9 @@ class Settings(BaseSettings):
     db_path: Path = Field(Path("encbilat.db"), description="SQLite database file")
     recovery_dir: Path = Field(
         Path("recovery"),
-        description="directory where nodes and batch workers leave recovery CSV/NPZ files",
+        description="directory where nodes and batch workers leave recovery CSV/NPZ files; "
+        "a relative path is taken relative to the database's directory and made absolute "
+        "here, the one place every consumer (server, workers, node configs) reads it from",
     )
     web_dir: Path | None = Field(
         None, description="console static files; default web/dist if it exists, else web/"
@@ -120,6 +122,16 @@ class Settings(BaseSettings):
         "lower roles only watch",
     )
     log_level: str = Field("info", description="uvicorn log level")
+    degraded_share: float = Field(
+        0.01, ge=0, le=1, description="a finished run whose nodes missed or skipped more "
+        "than this share of their periods gets the outcome 'degraded'")
+    storage_retry_s: float = Field(
+        30.0, ge=0, le=3600, description="how long a failing database write batch is "
+        "retried before its rows are given up (the run then says so); API requests "
+        "meanwhile answer 503")
+    preflight_budget: float = Field(
+        0.6, gt=0, le=1, description="share of the control period the estimated per-period "
+        "crypto cost may take in a real-time trial (the rest: plant I/O, link, jitter)")
 
     @field_validator("host")
     @classmethod
@@ -127,6 +139,14 @@ class Settings(BaseSettings):
         if not v.strip():
             raise ValueError("host must not be empty; use 127.0.0.1 for loopback")
         return v
+
+    @model_validator(mode="after")
+    def _absolute_recovery_dir(self) -> Settings:
+        # Nodes resolve relative paths against their config file's folder and the server
+        # against its cwd: an absolute path here is what makes both look in one place.
+        if not self.recovery_dir.is_absolute():
+            self.recovery_dir = (self.db_path.resolve().parent / self.recovery_dir).resolve()
+        return self
 
     @classmethod
     def settings_customise_sources(

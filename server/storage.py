@@ -44,6 +44,7 @@ __all__ = [
     "SAMPLE_CHUNK_ROWS",
     "Storage",
     "StorageClosedError",
+    "StorageUnavailable",
     "decode_chunk",
     "encode_chunk",
     "utcnow",
@@ -78,11 +79,22 @@ class StorageClosedError(RuntimeError):
     """A write was submitted after :meth:`Storage.close`."""
 
 
+class StorageUnavailable(RuntimeError):
+    """The database cannot be written now (HTTP 503); the message says why."""
+
+
+def _is_storage_fault(exc: BaseException) -> bool:
+    """An error of the database file itself (worth retrying), not of one write's data."""
+    return isinstance(exc, sqlite3.OperationalError)
+
+
 @dataclass
 class _Job:
     fn: Callable[[sqlite_utils.Database], Any]
     future: Future[Any] = field(default_factory=Future)
     urgent: bool = True
+    durable: bool = False
+    first_failure: float | None = None
 
 
 def _connect(path: Path, *, readonly: bool) -> sqlite3.Connection:
@@ -103,9 +115,13 @@ class Storage:
         batch_interval_s: longest time a non-urgent write waits before commit.
     """
 
-    def __init__(self, path: str | Path, *, batch_interval_s: float = 0.1) -> None:
+    def __init__(self, path: str | Path, *, batch_interval_s: float = 0.1,
+                 retry_s: float = 30.0) -> None:
         self.path = Path(path)
         self.batch_interval_s = float(batch_interval_s)
+        self.retry_s = float(retry_s)
+        self.error: str | None = None
+        self.failed_batches = 0
         self._queue: queue.Queue[_Job | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._closed = False
@@ -149,20 +165,33 @@ class Storage:
 
     # -- writes ----------------------------------------------------------------------
     def submit(
-        self, fn: Callable[[sqlite_utils.Database], T], *, urgent: bool = True
+        self, fn: Callable[[sqlite_utils.Database], T], *, urgent: bool = True,
+        durable: bool | None = None,
     ) -> Future[T]:
-        """Queue ``fn(db)`` for the writer thread; the future holds its result."""
+        """Queue ``fn(db)`` for the writer thread; the future holds its result.
+
+        ``durable`` (default: ``not urgent``) keeps the write through a database fault
+        and retries it for up to ``retry_s`` (see the module docstring).
+        """
         if self._closed or self._thread is None:
             raise StorageClosedError(
                 "storage is closed (or was never opened); call Storage.open() first"
             )
-        job = _Job(fn, urgent=urgent)
+        job = _Job(fn, urgent=urgent, durable=(not urgent) if durable is None else durable)
         self._queue.put(job)
         return job.future
 
-    def write(self, fn: Callable[[sqlite_utils.Database], T], *, timeout: float = 60.0) -> T:
-        """Run ``fn(db)`` on the writer thread and wait for its result (or exception)."""
-        return self.submit(fn, urgent=True).result(timeout=timeout)
+    def write(self, fn: Callable[[sqlite_utils.Database], T], *, timeout: float = 60.0,
+              durable: bool = False) -> T:
+        """Run ``fn(db)`` on the writer thread and wait for its result (or exception).
+
+        Raises:
+            StorageUnavailable: the database cannot be written (a durable write: not
+                even after ``retry_s`` of retries).
+        """
+        if durable:
+            timeout = max(timeout, self.retry_s + 30.0)
+        return self.submit(fn, urgent=True, durable=durable).result(timeout=timeout)
 
     def flush(self, timeout: float = 60.0) -> None:
         """Wait until everything submitted so far is committed."""
@@ -198,14 +227,64 @@ class Storage:
     def _run_batch(
         self, conn: sqlite3.Connection, db: sqlite_utils.Database, batch: list[_Job]
     ) -> None:
+        backoff = 0.05
+        while batch:
+            fault = self._try_batch(conn, db, batch)
+            if fault is None:
+                if self.error is not None:
+                    log.warning("database writes go through again")
+                self.error = None
+                return
+            now = time.monotonic()
+            self.failed_batches += 1
+            self.error = f"database write failed: {fault}"
+            log.error("database batch of %d writes failed (%s); durable writes are retried "
+                      "for up to %.0f s", len(batch), fault, self.retry_s)
+            keep = []
+            for job in batch:
+                if job.first_failure is None:
+                    job.first_failure = now
+                if job.durable and now - job.first_failure < self.retry_s and not self._closed:
+                    keep.append(job)
+                else:
+                    reason = (f"{self.error} (retried for {now - job.first_failure:.1f} s)"
+                              if job.durable else f"{self.error}; try again later")
+                    job.future.set_exception(StorageUnavailable(reason))
+            if not keep:
+                return
+            time.sleep(backoff)
+            backoff = min(1.0, backoff * 2)
+            # Writes queued meanwhile join the retry after the kept ones (order kept):
+            # urgent ones get their answer (or their 503) within a second.
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    self._queue.put(None)  # close() after the retries end
+                    break
+                keep.append(item)
+            batch = keep
+
+    def _apply(self, job: _Job, db: sqlite_utils.Database) -> Any:
+        """Run one write (the seam tests use to inject a database fault)."""
+        return job.fn(db)
+
+    def _try_batch(
+        self, conn: sqlite3.Connection, db: sqlite_utils.Database, batch: list[_Job]
+    ) -> BaseException | None:
+        """One transaction for the batch; returns the database fault if it failed whole."""
         results: list[tuple[_Job, Any, BaseException | None]] = []
         try:
             conn.execute("BEGIN IMMEDIATE")
             for i, job in enumerate(batch):
                 conn.execute(f"SAVEPOINT w{i}")
                 try:
-                    res = job.fn(db)
+                    res = self._apply(job, db)
                 except BaseException as exc:
+                    if _is_storage_fault(exc):
+                        raise  # the file, not this write: roll the whole batch back
                     conn.execute(f"ROLLBACK TO w{i}")
                     conn.execute(f"RELEASE w{i}")
                     results.append((job, None, exc))
@@ -215,18 +294,21 @@ class Storage:
             conn.execute("COMMIT")
             self.batches_committed += 1
         except sqlite3.Error as exc:
-            log.exception("database batch of %d writes failed", len(batch))
             with contextlib.suppress(sqlite3.Error):
                 conn.execute("ROLLBACK")
+            if _is_storage_fault(exc):
+                return exc
+            log.exception("database batch of %d writes failed", len(batch))
             for job in batch:
                 if not job.future.done():
                     job.future.set_exception(exc)
-            return
+            return None
         for job, res, exc in results:
             if exc is not None:
                 job.future.set_exception(exc)
             else:
                 job.future.set_result(res)
+        return None
 
     # -- reads -----------------------------------------------------------------------
     @contextlib.contextmanager

@@ -20,7 +20,9 @@ def health(ctx: CtxDep) -> dict[str, Any]:
     return {"status": "ok", "version": __version__,
             "uptime_s": round(time.monotonic() - ctx.started_monotonic, 3),
             "queue_length": st["queue_length"],
-            "active_trial": bool(st["active_batch"]) or st["active_realtime"] is not None}
+            "active_trial": bool(st["active_batch"]) or st["active_realtime"] is not None,
+            # None while writes go through; else why they fail (writes are retried)
+            "storage_error": ctx.storage.error}
 
 
 @router.get("/status")
