@@ -105,7 +105,12 @@ class _TooLarge(Exception):
 def _startup(ctx: AppContext) -> None:
     s = ctx.settings
     ctx.storage.open()
-    for merged in merge_node_recovery(s.recovery_dir):
+    def run_config(run_id: int) -> dict[str, Any] | None:
+        with ctx.storage.reader() as db:
+            run = crud.get_run(db, run_id)
+        return run["config"] if run else None
+
+    for merged in merge_node_recovery(s.recovery_dir, configs=run_config):
         log.warning("recovery: merged the real-time nodes' records into %s", merged)
     reports = import_recovery_files(ctx.storage, s.recovery_dir)
     for r in reports:

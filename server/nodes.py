@@ -7,18 +7,29 @@ The server is never in the control path. For a real-time trial this module
 2. writes each node's JSON config (no secret in it) and spawns
    ``encbilat node ROLE --config FILE --supervised``; the link secret goes over the
    node's stdin pipe, never to disk;
-3. reads each node's JSON-lines messages (:mod:`encbilat.node.channel`): telemetry
-   batches are merged by step into the trial record's columns and stored in order,
-   the latest merged row feeds the live WebSocket, events and public-key fingerprints
-   go to the run's events and keys tables;
+3. reads each node's JSON-lines messages (:mod:`encbilat.node.channel`): each node's
+   telemetry rows are kept by step and every step both nodes reported is merged into
+   the trial record's columns and stored at once, whatever order it completes in (a
+   step one node skipped or whose batch was dropped never holds up later ones: such
+   rows wait at most ``_PENDING_S`` and the hand-over fills them); the latest rows
+   feed the live WebSocket; events and public-key fingerprints go to the run's events
+   and keys tables;
 4. forwards operator commands (stop, e-stop, resume, rotate, interactive target);
-5. when both nodes exit, loads their complete records (the hand-over), stores every
-   step not streamed yet, computes the metrics and finishes the run.
+5. when both nodes exit, loads their complete records (the hand-over) and merges them
+   into the run keyed by step (:func:`server.crud.merge_samples`: only steps not
+   stored yet), computes the metrics from the records and the nodes' own counters
+   and finishes the run.
+
+If ONE node dies (killed, crashed), the survivor goes to safe hold on its watchdog; the
+backend notices the exit at once, marks the run ``failed`` with the reason, tells the
+live feed, stops the survivor and stores its complete record (the dead side's columns
+are NaN after its last reported step).
 
 If the server dies, the nodes see their stdin close, go to SAFE_HOLD, stop after
-0.5 s and write ``run-<id>-<role>.npz`` recovery files; :func:`merge_node_recovery`
-(called at the next start, before the generic importer) merges each pair into
-``run-<id>.npz`` in the trial record's columns.
+0.5 s and write ``run-<id>-<role>.npz`` recovery files into the (absolute)
+``recovery_dir`` setting; :func:`merge_node_recovery` (called at the next start, before
+the generic importer) merges each pair into ``run-<id>.npz`` in the trial record's
+columns.
 """
 
 from __future__ import annotations
@@ -45,6 +56,31 @@ log = logging.getLogger("encbilat.server.nodes")
 
 ROLES = ("leader", "follower")
 _LIVE_PERIOD_S = 1 / 50  # the nodes send telemetry batches at 50 Hz; publish each
+_PENDING_S = 2.0  # a step only one node reported waits this long for the other's row
+
+
+def scene_block(config: dict[str, Any]) -> tuple[Any, str, dict[str, Any] | None]:
+    """The follower's block of a run's scenario: ``(block or None, axis, meta)``.
+
+    The node's simulated arm is built from the same scenario, overrides and seed, so
+    contact derived from the recorded angle is the contact the arm felt.
+    """
+    try:
+        from encbilat.trial import TrialConfig
+        from encbilat.trial.runner import build_scene
+
+        sc = TrialConfig(scenario=config.get("scenario", "free-motion"), mode="plain",
+                         overrides=dict(config.get("overrides") or {})).resolved_scenario()
+        block = build_scene(sc, seed=int(config.get("seed", 0) or 0)).block
+    except Exception:  # a scenario the library does not know: no contact columns
+        log.warning("no scene for scenario %r: contact is not derived", config.get("scenario"))
+        return None, "yaw", None
+    if block is None:
+        return None, str(sc.block_axis or "yaw"), None
+    return block, str(sc.block_axis), {"axis": sc.block_axis,
+                                       "theta_contact": block.theta_contact,
+                                       "stiffness": block.stiffness,
+                                       "direction": block.direction}
 
 
 def _free_udp_port(host: str = "127.0.0.1") -> int:
@@ -53,10 +89,12 @@ def _free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def _records_to_trial(leader: Any, follower: Any) -> Any:
+def _records_to_trial(leader: Any, follower: Any, block: Any = None,
+                      block_axis: str = "yaw", meta: dict[str, Any] | None = None) -> Any:
     from encbilat.trial.record import TrialRecord
 
-    return TrialRecord.from_nodes(leader, follower)
+    return TrialRecord.from_nodes(leader, follower, meta=meta, block=block,
+                                  block_axis=block_axis)
 
 
 def _node_record(role: str, columns: list[str], rows: list[list[float]]) -> Any:
@@ -80,7 +118,9 @@ class _Node:
         self.role = role
         self.proc = proc
         self.log_path = log_path
-        self.rows: dict[int, list[float]] = {}
+        self.rows: dict[int, list[float]] = {}  # reported, not merged yet
+        self.latest: list[float] | None = None  # newest row (the live feed)
+        self.top = -1  # newest step reported
         self.columns: list[str] | None = None
         self.record_path: str | None = None
         self.key: dict[str, Any] | None = None
@@ -127,8 +167,14 @@ class NodeBackend:
         self._run_id: int | None = None
         self._nodes: dict[str, _Node] = {}
         self._sink: RealtimeSink | None = None
-        self._stored_steps = 0
+        self._stored: set[int] = set()  # steps handed to storage (merged, both sides)
         self._store_lock = threading.Lock()
+        self._block: Any = None
+        self._block_axis = "yaw"
+        self._block_meta: dict[str, Any] | None = None
+        self._failure: str | None = None
+        self._failed_at: float | None = None
+        self._period = 0.01
         self._keys: dict[str, dict[str, Any]] = {}
         self._stop_reason: str | None = None
         self._config: dict[str, Any] = {}
@@ -187,9 +233,13 @@ class NodeBackend:
         ports = {r: _free_udp_port(self.host) for r in ROLES}
         self._sink = sink
         self._config = dict(config)
-        self._stored_steps = 0
+        self._stored = set()
         self._stop_reason = None
+        self._failure = None
+        self._failed_at = None
+        self._period = period
         self._keys = {}
+        self._block, self._block_axis, self._block_meta = scene_block(config)
         nodes: dict[str, _Node] = {}
         for role in ROLES:
             peer = "follower" if role == "leader" else "leader"
@@ -230,6 +280,9 @@ class NodeBackend:
             node.reader = threading.Thread(target=self._reader, args=(node,), daemon=True,
                                            name=f"node-{node.role}-reader")
             node.reader.start()
+        for node in nodes.values():
+            threading.Thread(target=self._wait_node, args=(node,), daemon=True,
+                             name=f"node-{node.role}-exit").start()
         threading.Thread(target=self._watch, args=(run_id,), daemon=True,
                          name="node-watch").start()
 
@@ -269,12 +322,14 @@ class NodeBackend:
                     if "deadline_miss" in node.columns else None
                 for row in msg.get("rows") or []:
                     step = int(row[0])
-                    if step < self._stored_steps - 1 or step in node.rows:
-                        continue  # already stored (and pruned) or a duplicate
+                    if step in self._stored or step in node.rows:
+                        continue  # already stored, or a duplicate
                     node.rows[step] = row
+                    if step > node.top:
+                        node.top, node.latest = step, row
                     if miss_ix is not None and row[miss_ix]:
                         node.misses += 1
-            self._store_contiguous(final=False)
+            self._store_ready()
         elif kind == "event" and sink is not None:
             sink.event({k: msg.get(k) for k in ("step", "kind", "detail", "node", "wall_time")})
         elif kind == "keys" and sink is not None:
@@ -291,8 +346,18 @@ class NodeBackend:
         elif kind == "bye":
             node.bye = str(msg.get("reason"))
 
-    def _store_contiguous(self, *, final: bool) -> None:
-        """Store merged rows in step order, as far as both sides are contiguous."""
+    def _merge(self, leader: Any, follower: Any) -> Any:
+        """The trial record of two node records (contact derived from this run's block)."""
+        meta = {"block": self._block_meta} if self._block_meta else None
+        return _records_to_trial(leader, follower, self._block, self._block_axis, meta)
+
+    def _store_ready(self) -> None:
+        """Store every step both nodes reported, now; drop rows that wait too long.
+
+        A step only one node reported (the other skipped that period, or its telemetry
+        batch was dropped) never blocks the steps after it; its row is kept for
+        ``_PENDING_S`` and then left to the hand-over, which fills the gap at the end.
+        """
         sink = self._sink
         if sink is None:
             return
@@ -301,34 +366,24 @@ class NodeBackend:
             if lead is None or foll is None or lead.columns is None or foll.columns is None:
                 return
             with lead.lock, foll.lock:
-                k = self._stored_steps
-                steps = []
-                while k in lead.rows and k in foll.rows:
-                    steps.append(k)
-                    k += 1
-                lrows = [lead.rows[s] for s in steps]
-                frows = [foll.rows[s] for s in steps]
-                latest = (max(lead.rows) if lead.rows else None,
-                          max(foll.rows) if foll.rows else None)
-                live_rows = None
-                if latest[0] is not None and latest[1] is not None:
-                    s = min(latest)
-                    if s in lead.rows and s in foll.rows:
-                        live_rows = (lead.rows[s], foll.rows[s])
+                steps = sorted(lead.rows.keys() & foll.rows.keys())
+                lrows = [lead.rows.pop(k) for k in steps]
+                frows = [foll.rows.pop(k) for k in steps]
+                horizon = max(1, round(_PENDING_S / self._period))
+                for mine, other in ((lead, foll), (foll, lead)):
+                    for k in [k for k in mine.rows if k < other.top - horizon]:
+                        del mine.rows[k]
+                live_rows = (lead.latest, foll.latest)
                 lcols, fcols = list(lead.columns), list(foll.columns)
-                # Stored rows are not needed again (the final hand-over is the node's
-                # own complete record); keep the newest stored one for the live feed.
-                for node in (lead, foll):
-                    for s_old in [s for s in node.rows if s < k - 1]:
-                        del node.rows[s_old]
             if steps:
-                rec = _records_to_trial(_node_record("leader", lcols, lrows),
-                                        _node_record("follower", fcols, frows))
+                rec = self._merge(_node_record("leader", lcols, lrows),
+                                  _node_record("follower", fcols, frows))
                 cols, data = _trial_array(rec)
                 sink.samples(cols, data)
-                self._stored_steps = k
+                self._stored.update(steps)
             now = time.monotonic()
-            if live_rows is not None and now - self._last_live >= _LIVE_PERIOD_S:
+            if live_rows[0] is not None and live_rows[1] is not None and \
+                    now - self._last_live >= _LIVE_PERIOD_S:
                 self._last_live = now
                 sink.state(self._live_state(lcols, live_rows[0], live_rows[1]))
 
@@ -372,9 +427,64 @@ class NodeBackend:
             if s in ("estop", "safe_hold"):
                 worst = s if worst != "estop" else worst
         state["safety"] = worst
+        if self._failure is not None:
+            state["status"], state["failure"] = "failed", self._failure
         return state
 
     # ---------------------------------------------------------------- the end
+    def _wait_node(self, node: _Node) -> None:
+        """Notice a node's exit at once; one that dies fails the run within a period."""
+        rc = node.proc.wait()
+        if rc == 0 or self._failure is not None or self._sink is None:
+            return
+        how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+        tail = _tail(node.log_path, 300)
+        reason = (f"the {node.role} node died ({how}) after step {node.top}"
+                  + (f": {tail}" if tail and rc > 0 else ""))
+        self._failure = reason
+        self._failed_at = time.monotonic()
+        log.error("run %s: %s", self._run_id, reason)
+        sink = self._sink
+        sink.event({"kind": "node_died", "step": node.top, "node": node.role,
+                    "detail": {"node": node.role, "exit_code": rc, "reason": reason},
+                    "wall_time": time.time()})
+        failing = getattr(sink, "failing", None)
+        if callable(failing):
+            failing(reason)  # the run says "failed" now, not when the survivor is collected
+        lead, foll = self._nodes.get("leader"), self._nodes.get("follower")
+        if lead is not None and foll is not None and lead.latest and foll.latest \
+                and lead.columns is not None:
+            sink.state(self._live_state(list(lead.columns), lead.latest, foll.latest))
+        else:
+            sink.state({"status": "failed", "failure": reason})
+        survivors = [n for n in self._nodes.values() if n is not node and n.proc.poll() is None]
+        # The survivor's watchdog puts it in safe hold (its arm holds still); give it
+        # that moment, then stop it so it hands over its complete record.
+        time.sleep(min(0.5, max(0.1, 15 * self._period)))
+        for other in survivors:
+            other.send({"cmd": "stop"})
+
+    def _dead_side(self, node: _Node, survivor: Any) -> Any:
+        """A NaN record on the survivor's steps, with the dead node's unmerged rows."""
+        from encbilat.trial.record import NodeRecord
+
+        steps = np.asarray(survivor["step"], dtype=np.int64)
+        data = {"step": steps, "t": np.asarray(survivor["t"], dtype=np.float64)}
+        with node.lock:
+            cols, rows = node.columns, dict(node.rows)
+        if cols and rows:
+            pos = {int(k): i for i, k in enumerate(steps.tolist())}
+            arrays = {c: np.full(steps.shape[0], np.nan) for c in cols if c not in data}
+            for k, row in rows.items():
+                i = pos.get(int(k))
+                if i is None:
+                    continue
+                for j, c in enumerate(cols):
+                    if c in arrays:
+                        arrays[c][i] = row[j]
+            data.update({c: a for c, a in arrays.items()})
+        return NodeRecord(node.role, data, {"role": node.role, "died": True})
+
     def _watch(self, run_id: int) -> None:
         nodes = dict(self._nodes)
         for node in nodes.values():
@@ -385,6 +495,8 @@ class NodeBackend:
                 node.reader.join(30.0)
         sink = self._sink
         status, reason, metrics = "completed", None, {}
+        cols: list[str] | None = None
+        data: np.ndarray | None = None
         try:
             records = {}
             from encbilat.trial.record import NodeRecord
@@ -398,48 +510,71 @@ class NodeBackend:
                     path = str(node.expected_record)
                 if path and Path(path).exists():
                     records[role] = NodeRecord.from_npz(path)
-            if len(records) == 2:
+            if records:
+                full = dict(records)
+                for role in ROLES:
+                    if role not in full:  # died without a record: the survivor's steps
+                        full[role] = self._dead_side(nodes[role], next(iter(records.values())))
                 with self._store_lock:
-                    rec = _records_to_trial(records["leader"], records["follower"])
+                    rec = self._merge(full["leader"], full["follower"])
                     cols, data = _trial_array(rec)
-                    rest = data[self._stored_steps:]
-                    if rest.shape[0] and sink is not None:
-                        sink.samples(cols, rest)
-                    self._stored_steps = data.shape[0]
-                metrics = self._metrics(rec, records)
-                if self._stop_reason:
-                    status, reason = "stopped", self._stop_reason
-            else:
-                self._store_contiguous(final=True)
+                metrics = self._metrics(rec, records) if len(records) == 2 else \
+                    self._counter_metrics(records)
+            if self._failure is not None:
+                status, reason = "failed", self._failure
+            elif len(records) < 2:
                 missing = [r for r in ROLES if r not in records]
                 codes = {r: nodes[r].proc.returncode for r in ROLES}
                 errors = {r: _tail(nodes[r].log_path) for r in missing}
                 status = "failed"
                 reason = f"no record from {missing} (exit codes {codes}): {errors}"
+            elif self._stop_reason:
+                status, reason = "stopped", self._stop_reason
         except Exception as exc:  # never leave a run open
             log.exception("run %d: collecting the node records failed", run_id)
             status, reason = "failed", f"collecting the node records failed: {exc}"
         try:
             if sink is not None:
-                sink.finished(status=status, reason=reason, metrics=metrics)
+                sink.finished(status=status, reason=reason, metrics=metrics,
+                              columns=cols, data=data)
         finally:
             with self._lock:
                 self._run_id = None
             self._idle.set()
 
+    def _counter_metrics(self, records: dict[str, Any]) -> dict[str, Any]:
+        """What the nodes' own counters say: misses, skipped periods, the missed share."""
+        from encbilat.node.safety import SafetyState
+
+        out: dict[str, Any] = {"counters": {}, "link": {}}
+        misses = skipped = 0
+        share = 0.0
+        hold = SafetyState.SAFE_HOLD.code
+        safety = {"safe_hold_steps": 0, "faults": 0}
+        for role, r in records.items():
+            meta = r.meta
+            counters = dict(meta.get("counters") or {})
+            out["counters"][role] = counters
+            out["link"][role] = meta.get("link", {})
+            m = int(counters.get("deadline_misses", int(np.sum(r["deadline_miss"]))))
+            sk = int(counters.get("skipped_periods", 0))
+            misses += m
+            skipped += sk
+            periods = len(r) + sk  # the periods this node's clock ran through
+            if periods:
+                share = max(share, m / periods)
+            safety["safe_hold_steps"] += int(np.sum(np.asarray(r["safety_state"]) == hold))
+            safety["faults"] += int(counters.get("faults", 0))
+        out.update(deadline_misses=misses, skipped_periods=skipped,
+                   missed_share=round(share, 6), safety=safety)
+        return out
+
     def _metrics(self, rec: Any, records: dict[str, Any]) -> dict[str, Any]:
         from encbilat.trial.metrics import compute_metrics
 
-        try:
-            metrics = compute_metrics(rec)
-        except TypeError:
-            metrics = compute_metrics(rec, None)
-        for role, r in records.items():
-            meta = r.meta
-            metrics.setdefault("link", {})[role] = meta.get("link", {})
-            metrics.setdefault("counters", {})[role] = meta.get("counters", {})
-        metrics["deadline_misses"] = int(sum(
-            int(np.sum(r["deadline_miss"])) for r in records.values()))
+        metrics = compute_metrics(rec, block_axis=self._block_axis)
+        # The record's flags undercount: a skipped period has no row. The nodes count both.
+        metrics.update(self._counter_metrics(records))
         return metrics
 
     # ---------------------------------------------------------------- commands
@@ -520,12 +655,14 @@ def _tail(path: Path, n: int = 400) -> str:
         return ""
 
 
-def merge_node_recovery(recovery_dir: Path) -> list[Path]:
+def merge_node_recovery(recovery_dir: Path, configs: Any = None) -> list[Path]:
     """Merge ``run-<id>-leader.npz`` + ``run-<id>-follower.npz`` into ``run-<id>.npz``.
 
-    Runs before the generic recovery importer, which then appends the merged rows the
-    database does not have yet. A lone side is merged against an empty peer (its own
-    columns are kept; the peer's are NaN). The node files move to ``imported/``.
+    Runs before the generic recovery importer, which then merges the rows the database
+    does not have yet (by step). A lone side is merged against an empty peer (its own
+    columns are kept; the peer's are NaN). ``configs(run_id) -> dict | None`` gives the
+    run's config, for the contact columns of its scenario. The node files move to
+    ``imported/``.
     """
     import re
 
@@ -551,8 +688,16 @@ def merge_node_recovery(recovery_dir: Path) -> list[Path]:
             if role not in recs:
                 other = next(iter(recs.values()))
                 recs[role] = NodeRecord(role, {"step": other["step"], "t": other["t"]})
+        cfg = None
+        if configs is not None:
+            try:
+                cfg = configs(int(run))
+            except Exception:
+                log.exception("recovery: no config for run %s", run)
+        block, axis, bmeta = scene_block(cfg) if cfg else (None, "yaw", None)
         trial = TrialRecord.from_nodes(recs["leader"], recs["follower"],
-                                       meta={"recovered_from": sorted(sides)})
+                                       meta={"recovered_from": sorted(sides), "block": bmeta},
+                                       block=block, block_axis=axis)
         out = recovery_dir / f"run-{run}.npz"
         trial.to_npz(out)
         written.append(out)

@@ -47,8 +47,17 @@ class RealtimeSink(Protocol):
         """A node's new public key (fingerprint of the public key, never a secret)."""
         ...
 
-    def finished(self, *, status: str, reason: str | None, metrics: dict[str, Any]) -> None:
-        """The trial ended (``completed``, ``stopped`` or ``failed``)."""
+    def failing(self, reason: str) -> None:
+        """A node died: mark the run ``failed`` now (``finished`` follows with its record)."""
+        ...
+
+    def finished(self, *, status: str, reason: str | None, metrics: dict[str, Any],
+                 columns: list[str] | None = None, data: np.ndarray | None = None) -> None:
+        """The trial ended (``completed``, ``stopped`` or ``failed``).
+
+        ``columns``/``data``: the merged hand-over record; the sink stores the steps not
+        stored yet (by step) in the same transaction as the final status.
+        """
         ...
 
 

@@ -9,9 +9,11 @@ File names: ``run-<id>[-<suffix>].csv`` or ``.npz`` in the ``recovery_dir`` sett
   write — or the :mod:`encbilat.trial.record` format (one 1-D array per column plus
   ``__meta__``), what ``NodeRecord.to_npz`` / ``TrialRecord.to_npz`` write.
 
-:func:`import_recovery_files` appends every row not already stored (by step count)
-to the run, marks the run ``aborted`` with the reason, and moves the file into
-``recovery_dir/imported/`` so it is never imported twice.
+:func:`import_recovery_files` merges every row whose step is not stored yet into the
+run (:func:`server.crud.merge_samples`: keyed by step, so a second import of the same
+rows adds nothing), marks an interrupted run ``aborted`` with the reason, and moves the
+file into ``recovery_dir/imported/``. Temporary files (``*.tmp.npz``, being written by
+a node right now) are left alone.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ __all__ = ["ImportReport", "import_recovery_files", "read_recovery_file",
            "write_recovery_npz"]
 
 log = logging.getLogger("encbilat.server.recovery")
-_NAME = re.compile(r"^run-(\d+)(?:-[A-Za-z0-9_.-]+)?\.(csv|npz)$")
+_NAME = re.compile(r"^run-(\d+)(?:-[A-Za-z0-9_-]+)?\.(csv|npz)$")
 
 
 @dataclass
@@ -132,20 +134,22 @@ def import_recovery_files(storage: Storage, recovery_dir: Path, *,
                 run = crud.get_run(db, run_id)
                 if run is None:
                     raise LookupError(f"run {run_id} is not in the database")
-                have = crud.sample_step_count(db, run_id)
-                new = data[have:]
-                if new.shape[0]:
-                    crud.append_samples(db, run_id, columns, new)
-                if have == 0 and events:
+                had = crud.sample_step_count(db, run_id)
+                added = crud.merge_samples(db, run_id, columns, data)
+                if had == 0 and events:
                     crud.add_events(db, run_id, events)
                 crud.add_events(db, run_id, [{"kind": "recovered", "detail": {
                     "file": fname, "rows_in_file": int(data.shape[0]),
-                    "rows_added": int(new.shape[0])}}])
-                upd: dict[str, Any] = {"incomplete_reason": reason}
+                    "rows_added": int(added)}}])
+                upd: dict[str, Any] = {}
                 if run["status"] in crud.ACTIVE_STATUSES:
-                    upd.update(status="aborted", ended=run.get("ended") or crud.utcnow())
-                crud.update_run(db, run_id, **upd)
-                return int(new.shape[0])
+                    upd.update(status="aborted", incomplete_reason=reason,
+                               ended=run.get("ended") or crud.utcnow())
+                elif added:
+                    upd["incomplete_reason"] = run.get("incomplete_reason") or reason
+                if upd:
+                    crud.update_run(db, run_id, **upd)
+                return int(added)
 
             added = storage.write(_store)
             done_dir.mkdir(exist_ok=True)

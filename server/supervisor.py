@@ -15,6 +15,7 @@ a shutdown are marked ``cancelled`` with the reason.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import threading
@@ -56,19 +57,44 @@ class _Active:
 
 
 class _RunSink:
-    """:class:`~server.realtime.RealtimeSink` that stores into the run and the hub."""
+    """:class:`~server.realtime.RealtimeSink` that stores into the run and the hub.
+
+    Live rows are merged by step (idempotent) as durable writes: a database fault is
+    retried, and rows that still could not be written are noted — the final hand-over
+    merge fills them, and the run says so if any remain missing.
+    """
 
     def __init__(self, sup: Supervisor, run_id: int) -> None:
         self.sup, self.run_id = sup, run_id
+        self.storage_errors: list[str] = []
+        self._lock = threading.Lock()
+
+    def _failed_write(self, fut: Any, what: str) -> None:
+        exc = fut.exception()
+        if exc is None:
+            return
+        msg = f"{what}: {exc}"
+        with self._lock:
+            first = not self.storage_errors
+            self.storage_errors.append(msg)
+        log.error("run %d: %s", self.run_id, msg)
+        if first:  # one event (written once the database takes writes again)
+            rid = self.run_id
+            ev = {"kind": "storage_error", "detail": {"reason": msg}}
+            with contextlib.suppress(Exception):
+                self.sup.storage.submit(lambda db: crud.add_events(db, rid, [ev]), urgent=False)
+            self.sup.hub.publish({"storage_error": {"run_id": rid, "reason": msg}})
 
     def samples(self, columns: list[str], data: np.ndarray) -> None:
         cols, arr, rid = list(columns), np.array(data, np.float64), self.run_id
-        self.sup.storage.submit(lambda db: crud.append_samples(db, rid, cols, arr),
-                                urgent=False)
+        fut = self.sup.storage.submit(lambda db: crud.merge_samples(db, rid, cols, arr),
+                                      urgent=False)
+        fut.add_done_callback(lambda f: self._failed_write(f, "storing live samples failed"))
 
     def event(self, event: dict[str, Any]) -> None:
         ev, rid = dict(event), self.run_id
-        self.sup.storage.submit(lambda db: crud.add_events(db, rid, [ev]), urgent=False)
+        fut = self.sup.storage.submit(lambda db: crud.add_events(db, rid, [ev]), urgent=False)
+        fut.add_done_callback(lambda f: self._failed_write(f, "storing an event failed"))
 
     def state(self, state: dict[str, Any]) -> None:
         self.sup.hub.publish({"active": {"run_id": self.run_id, "kind": "realtime", **state}})
@@ -76,17 +102,60 @@ class _RunSink:
     def key(self, *, node: str, epoch: int, group: str, fingerprint: str) -> None:
         rid = self.run_id
         self.sup.storage.submit(lambda db: crud.record_key(
-            db, node=node, epoch=epoch, group=group, fingerprint=fingerprint, run_id=rid))
+            db, node=node, epoch=epoch, group=group, fingerprint=fingerprint, run_id=rid),
+            urgent=False)
 
-    def finished(self, *, status: str, reason: str | None, metrics: dict[str, Any]) -> None:
+    def failing(self, reason: str) -> None:
+        """A node died: the run is ``failed`` now; its record is still being collected."""
         rid = self.run_id
-        self.sup.storage.write(lambda db: crud.update_run(
-            db, rid, status=status, incomplete_reason=reason, metrics=metrics,
-            ended=utcnow(), progress=1.0))
-        with self.sup._cv:
-            self.sup._realtime_run = None
-            self.sup._cv.notify_all()
-        self.sup.hub.publish({"active": None})
+        fut = self.sup.storage.submit(lambda db: crud.update_run(
+            db, rid, status="failed", incomplete_reason=reason, fault_summary=reason,
+            ended=utcnow()), urgent=True, durable=True)
+        fut.add_done_callback(lambda f: self._failed_write(f, "marking the run failed failed"))
+
+    def finished(self, *, status: str, reason: str | None, metrics: dict[str, Any],
+                 columns: list[str] | None = None, data: np.ndarray | None = None) -> None:
+        rid = self.run_id
+        cols = list(columns or [])
+        arr = None if data is None else np.asarray(data, np.float64)
+
+        def store(db: Any) -> None:
+            added = crud.merge_samples(db, rid, cols, arr) if arr is not None and arr.size \
+                else 0
+            why = reason
+            if self.storage_errors:
+                missing = 0
+                if arr is not None and "step" in cols and arr.size:
+                    steps = arr[:, cols.index("step")].astype(np.int64)
+                    have = crud.stored_steps(db, rid)
+                    missing = int(np.count_nonzero(~np.isin(steps, have)))
+                note = (f"{missing} samples could not be stored ({self.storage_errors[0]})"
+                        if missing else
+                        f"database writes failed during the trial and were filled from the "
+                        f"nodes' hand-over records ({added} rows): {self.storage_errors[0]}")
+                if missing or why is None:
+                    why = f"{why}; {note}" if why else note
+                metrics["storage_errors"] = len(self.storage_errors)
+            upd: dict[str, Any] = dict(status=status, incomplete_reason=why, metrics=metrics,
+                                       ended=utcnow(), progress=1.0)
+            if status == "failed":
+                upd["fault_summary"] = reason
+            crud.update_run(db, rid, **upd)
+
+        try:
+            self.sup.storage.write(store, durable=True)
+        except Exception as exc:
+            log.exception("run %d: storing the record failed", rid)
+            if arr is not None and arr.size:
+                path = write_recovery_npz(self.sup.recovery_dir / f"run-{rid}.npz", cols, arr,
+                                          metrics, [{"kind": "storage_error",
+                                                     "detail": {"reason": str(exc)}}])
+                log.error("run %d: record kept in %s for the next start", rid, path)
+        finally:
+            with self.sup._cv:
+                self.sup._realtime_run = None
+                self.sup._cv.notify_all()
+            self.sup.hub.publish({"active": None})
 
 
 class Supervisor:
@@ -295,6 +364,8 @@ class Supervisor:
             self.storage.write(lambda db, i=info: crud.record_key(
                 db, node=str(i["node"]), epoch=int(i["epoch"]), group=str(i["group"]),
                 fingerprint=str(i["fingerprint"]), run_id=rt))
+        for info in infos:
+            info["run_id"] = rt  # the audit and the answer name the run the keys belong to
         return infos
 
     def status(self) -> dict[str, Any]:
@@ -421,7 +492,7 @@ class Supervisor:
                                 incomplete_reason=reason, ended=utcnow(),
                                 progress=1.0 if not stopped else act.progress)
             try:
-                self.storage.write(store, timeout=300.0)
+                self.storage.write(store, timeout=300.0, durable=True)
             except Exception as exc:
                 log.exception("run %d: storing the record failed", rid)
                 path = write_recovery_npz(self.recovery_dir / f"run-{rid}-batch.npz",
@@ -459,7 +530,8 @@ class Supervisor:
                 last = time.monotonic()
                 try:
                     self.rotate_keys("both", actor="schedule")
-                    detail = {"periodic": True, "interval_s": interval}
+                    detail = {"periodic": True, "interval_s": interval,
+                              "run_id": self._realtime_run}
                     self.storage.submit(lambda db, d=detail: crud.audit(
                         db, actor="schedule", action="keys.rotate", target="both", detail=d))
                 except Exception:

@@ -54,7 +54,8 @@ def test_sigkill_during_realtime_trial_then_restart(tmp_path: Path) -> None:
             js = c.get(f"/runs/{rid}/samples").json()
             rows = np.array(js["rows"], dtype=float)
             steps = rows[:, js["columns"].index("step")]
-            np.testing.assert_array_equal(steps, np.arange(len(merged)))
+            # every merged step once, in step order (a period a node skipped has no row)
+            np.testing.assert_array_equal(steps, np.asarray(merged["step"], float))
             np.testing.assert_allclose(rows[:, js["columns"].index("theta_f_yaw")],
                                        np.asarray(merged["theta_f_yaw"], float), atol=1e-12)
             # A new real-time trial is possible after the restart.

@@ -40,7 +40,9 @@ __all__ = [
     "TRIAL_COLUMNS",
     "NodeRecord",
     "NodeRecordBuilder",
+    "SCENE_COLUMNS",
     "TrialRecord",
+    "contact_columns",
 ]
 
 Array = npt.NDArray[Any]
@@ -81,6 +83,13 @@ for _ax in ("yaw", "pitch"):
         _TRIAL_FROM_NODE[f"delta_{_s}_{_ax}"] = (_s, f"delta_{_ax}")
 _TRIAL_FROM_NODE["compute_ms_l"] = ("l", "compute_ms")
 _TRIAL_FROM_NODE["compute_ms_f"] = ("f", "compute_ms")
+#: Scene columns of every trial record, right after the node extras: the leader's hand
+#: target (rad), the operator's push (Nm), the contact flag and the follower's sink into
+#: the block (deg). ONE definition for the lock-step runner and the real-time nodes:
+#: contact and sink are functions of the follower's recorded angle and the block only
+#: (:func:`contact_columns`), so both paths compute them the same way.
+SCENE_COLUMNS: tuple[str, ...] = ("target_l_yaw", "target_l_pitch", "push_nm", "contact",
+                                  "sink_deg")
 # extra node columns carried into the trial record (after TRIAL_COLUMNS)
 _TRIAL_EXTRA_FROM_NODE: tuple[tuple[str, str, str], ...] = tuple(
     (f"{name}_{s}_{ax}", s, f"{name}_{ax}")
@@ -92,6 +101,20 @@ _TRIAL_EXTRA_FROM_NODE: tuple[tuple[str, str, str], ...] = tuple(
     for name in ("deadline_miss", "stale_input", "jitter_ms", "key_epoch")
     for s in ("l", "f")
 )
+
+
+def contact_columns(theta_f: npt.ArrayLike, block: Any) -> dict[str, Array]:
+    """``contact`` (0/1) and ``sink_deg`` per step from the follower's angle on the block axis.
+
+    ``block`` is an :class:`encbilat.plant.environment.Block` (or anything with
+    ``penetration(theta) -> rad``); None (free space) gives no contact.
+    """
+    th = np.asarray(theta_f, dtype=np.float64).reshape(-1)
+    if block is None:
+        return {"contact": np.zeros(th.shape[0], np.int64),
+                "sink_deg": np.zeros(th.shape[0])}
+    pen = np.array([block.penetration(float(v)) if v == v else 0.0 for v in th.tolist()])
+    return {"contact": (pen > 0.0).astype(np.int64), "sink_deg": np.degrees(pen)}
 
 
 def _dtype(col: str) -> type:
@@ -333,8 +356,16 @@ class TrialRecord(_Columnar):
         follower: NodeRecord,
         extras: Mapping[str, npt.ArrayLike] | None = None,
         meta: dict[str, Any] | None = None,
+        *,
+        block: Any = None,
+        block_axis: str = "yaw",
     ) -> TrialRecord:
-        """Merge by step (steps present in both); ``extras`` are indexed like ``leader``."""
+        """Merge by step (steps present in both); ``extras`` are indexed like ``leader``.
+
+        Every :data:`SCENE_COLUMNS` column is present: from ``extras`` when given (the
+        lock-step runner), else ``contact``/``sink_deg`` from ``block`` on
+        ``block_axis`` via :func:`contact_columns` (the real-time nodes) and NaN targets.
+        """
         sl, sf = leader["step"], follower["step"]
         common, il, jf = np.intersect1d(sl, sf, assume_unique=False, return_indices=True)
         side = {"l": (leader, il), "f": (follower, jf)}
@@ -354,6 +385,12 @@ class TrialRecord(_Columnar):
                     f"expected {len(leader)} (one per leader step)"
                 )
             data[col] = arr[il]
+        derived = {} if "contact" in data else \
+            contact_columns(data[f"theta_f_{block_axis}"], block)
+        for col in SCENE_COLUMNS:  # always all of them, in this order
+            if col not in data:
+                data[col] = derived.get(col, np.full(common.shape[0], _default(col),
+                                                     dtype=_dtype(col)))
         return cls(data, meta)
 
     @classmethod
