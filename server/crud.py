@@ -97,6 +97,10 @@ def _run_row(row: dict[str, Any]) -> dict[str, Any]:
         v = out.get(k)
         out[k] = json.loads(v) if v else ({} if k in ("config", "metrics") else [])
     out["group"] = out.pop("key_group", None)
+    pf = out.get("preflight")
+    out["preflight"] = json.loads(pf) if isinstance(pf, str) and pf else None
+    out["forced"] = bool(out.get("forced"))
+    out.setdefault("outcome", None)
     return out
 
 
@@ -248,6 +252,7 @@ def list_runs(
     mode: str | None = None,
     group: str | None = None,
     status: str | None = None,
+    outcome: str | None = None,
     tag: str | None = None,
     since: str | None = None,
     until: str | None = None,
@@ -259,7 +264,7 @@ def list_runs(
     where: list[str] = []
     params: list[Any] = []
     for col, val in (("scenario", scenario), ("mode", mode), ("key_group", group),
-                     ("status", status)):
+                     ("status", status), ("outcome", outcome)):
         if val is not None:
             where.append(f"{col} = ?")
             params.append(val)

@@ -45,6 +45,9 @@ class RunCreate(_Body):
     f_model: Literal["identified", "seed", "true", "zero"] | None = Field(
         None, description="built-in f̂ source; overrides any stored model")
     shadow: bool | None = Field(None, description="encrypted: run a plaintext shadow for δ")
+    force: bool = Field(False, description="real-time: start even if the preflight "
+                        "estimates that the per-period crypto cannot keep the period "
+                        "(recorded on the run)")
     tags: list[Tag] = Field(default_factory=list, max_length=32)
     notes: str = Field("", max_length=10_000)
 

@@ -130,7 +130,7 @@ class Settings(BaseSettings):
         "retried before its rows are given up (the run then says so); API requests "
         "meanwhile answer 503")
     preflight_budget: float = Field(
-        0.6, gt=0, le=1, description="share of the control period the estimated per-period "
+        0.9, gt=0, le=1, description="share of the control period the estimated per-period "
         "crypto cost may take in a real-time trial (the rest: plant I/O, link, jitter)")
 
     @field_validator("host")

@@ -11,6 +11,7 @@ from server.routes import (
     live,
     login,
     models,
+    preflight,
     runs,
     safety,
     samples,
@@ -22,4 +23,5 @@ __all__ = ["ROUTERS"]
 ROUTERS: list[APIRouter] = [
     health.router, login.router, tokens.router, runs.router, samples.router,
     compare.router, keys.router, models.router, safety.router, live.router,
+    preflight.router,
 ]

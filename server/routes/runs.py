@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -79,6 +80,31 @@ def _complete_realtime_config(config: dict[str, Any], s: Any) -> None:
     config["period_s"] = period
 
 
+def _preflight(config: dict[str, Any], s: Any, *, force: bool) -> dict[str, Any]:
+    """Refuse (422) a real-time config whose per-period crypto cannot keep the period."""
+    from server.preflight import estimate
+
+    mode = str(config.get("mode", "encrypted"))
+    group = config.get("group") if mode == "encrypted" else None
+    try:
+        est = estimate(mode=mode, group=str(group) if group else None,
+                       period_s=float(config["period_s"]), budget=s.preflight_budget)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise _unprocessable(f"preflight of group {group!r} failed: {exc}") from None
+    if not est["feasible"] and not force:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, detail={
+            "field": "period_s",
+            "message": (
+                f"period_s={config['period_s']} is too short for {mode} {group or ''}".rstrip()
+                + f" on this machine: the per-period crypto takes about "
+                f"{est['per_period_ms']:.2f} ms of the {est['period_ms']:.2f} ms period "
+                f"(budget {est['budget']:.0%}); the shortest feasible period is "
+                f"{est['shortest_feasible_period_s']} s. Pass force=true to start anyway "
+                "(recorded on the run)."),
+            "preflight": est})
+    return est
+
+
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Start a trial (batch: queued for a worker; realtime: the node processes)."""
@@ -94,7 +120,7 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
                                      "see GET /api/v1/models")
         else:
             model = crud.get_default_model(db)
-    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id"})
+    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id", "force"})
     request = {k: v for k, v in request.items() if v is not None}
     if body.kind == "realtime":
         _check_realtime_request(request, s)
@@ -104,23 +130,35 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
         config = ctx.backend.validate(request)
     except (ValueError, TypeError) as exc:
         raise _unprocessable(f"invalid trial configuration: {exc}") from None
+    est: dict[str, Any] | None = None
     if body.kind == "realtime":
         _complete_realtime_config(config, s)
+        est = _preflight(config, s, force=body.force)
+    # The verdict's threshold is recorded with the run (its outcome is judged by it).
+    config["degraded_share"] = s.degraded_share
     duration = config.get("duration_s")
     if isinstance(duration, int | float) and duration > s.max_duration_s:
         raise _unprocessable(f"the scenario's duration {duration} s exceeds the limit "
                              f"{s.max_duration_s} s (setting max_duration_s); pass duration_s")
     ctx.supervisor.check_can_start(body.kind)
 
+    if not duration:
+        duration = _scenario_duration(config)  # None: the run shows its real one at the end
+
     def tx(db: Any) -> int:
         rid = crud.create_run(
             db, kind=body.kind, scenario=body.scenario, mode=config.get("mode", body.mode),
             group=config.get("group", body.group),
             period_s=float(config.get("period_s") or 0.0),
-            duration_s=float(config.get("duration_s") or 0.0), config=config,
+            duration_s=float(duration) if duration else None, config=config,
             operator=who.actor, tags=body.tags, notes=body.notes)
+        if est is not None:
+            crud.update_run(db, rid, preflight=json.dumps(est),
+                            forced=int(bool(body.force) and not est["feasible"]))
         crud.audit(db, actor=who.actor, action="run.create", target=str(rid),
-                   detail={"scenario": body.scenario, "kind": body.kind})
+                   detail={"scenario": body.scenario, "kind": body.kind,
+                           **({"forced": True} if body.force and est and not est["feasible"]
+                              else {})})
         return rid
 
     run_id = ctx.storage.write(tx)
@@ -139,6 +177,10 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
         return crud.get_run(db, run_id) or {"id": run_id}
 
 
+Outcome = Literal["completed", "completed_with_faults", "estopped", "degraded", "stopped",
+                  "failed", "aborted"]
+
+
 @router.get("")
 def list_runs(
     db: DbDep,
@@ -147,6 +189,7 @@ def list_runs(
     mode: Literal["plain", "encrypted"] | None = None,
     group: Annotated[str | None, Query(max_length=32)] = None,
     status_: Annotated[Status | None, Query(alias="status")] = None,
+    outcome: Outcome | None = None,
     tag: Annotated[str | None, Query(max_length=64)] = None,
     since: datetime | None = None,
     until: datetime | None = None,
@@ -156,7 +199,7 @@ def list_runs(
 ) -> dict[str, Any]:
     """Runs, newest first, filtered and paged."""
     items, total = crud.list_runs(
-        db, scenario=scenario, mode=mode, group=group, status=status_, tag=tag,
+        db, scenario=scenario, mode=mode, group=group, status=status_, outcome=outcome, tag=tag,
         since=since.isoformat() if since else None, until=until.isoformat() if until else None,
         text=q, limit=limit, offset=offset)
     return {"items": items, "total": total, "limit": limit, "offset": offset}

@@ -1,0 +1,153 @@
+"""Preflight of a real-time trial: can this machine do the config's crypto every period?
+
+Before a real-time run starts, :func:`estimate` times the REAL per-period crypto code of
+one side — for every joint: pre-decrypt the peer's packet
+(``EncryptedJointController.incoming``), the encrypted step (``step``: encrypt ξ, the
+encrypted product, decrypt ψ), the outgoing ciphertexts (``outgoing``) and the
+randomizer refill (``refill``) — on both sides' controllers built exactly as a trial
+builds them (:func:`encbilat.control.factory.build_side_controllers`), for a few
+periods. Whatever that code costs after an optimisation is what the estimate says.
+
+The estimate is cached per (mode, group, joints): the cost does not depend on the
+period (Φ's values do not change the exponent lengths) and ``safe-N`` groups of one size
+cost the same. A config is feasible when the estimate fits in ``budget`` × the period
+(the rest of the period is plant I/O, the link, jitter); otherwise the API answers 422
+with the estimate and the shortest feasible period, unless the request says
+``force: true`` (recorded on the run).
+
+Example::
+
+    >>> from server.preflight import estimate
+    >>> est = estimate(mode="plain", group=None, period_s=0.01)
+    >>> est["feasible"], est["per_period_ms"] < 1.0
+    (True, True)
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import threading
+import time
+from typing import Any
+
+__all__ = ["clear_cache", "estimate", "measure_ms"]
+
+JOINTS = ("yaw", "pitch")
+_CACHE: dict[tuple[str, str | None, tuple[str, ...]], dict[str, Any]] = {}
+_LOCK = threading.Lock()
+
+
+def clear_cache() -> None:
+    """Forget every cached measurement (the next estimate times the code again)."""
+    with _LOCK:
+        _CACHE.clear()
+
+
+def _group_for(name: str) -> Any:
+    from encbilat.crypto import generate_group, get_group
+
+    if name.startswith("safe-"):
+        return generate_group(int(name.split("-", 1)[1]))
+    return get_group(name)
+
+
+def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS,
+               periods: int = 5, period_s: float = 0.01) -> dict[str, Any]:
+    """Time the per-period crypto of one side on this machine (not cached).
+
+    Returns ``per_period_ms`` (median over ``periods`` periods of the slower side),
+    ``max_ms``, ``samples`` and ``setup_ms`` (key generation and Enc(Φ), paid once
+    before the trial starts).
+    """
+    from encbilat.control import controller_matrix
+    from encbilat.control.bilateral import signal_bounds
+    from encbilat.control.factory import SideKeys, build_side_controllers
+    from encbilat.plant.arm import DEFAULT_ARM
+    from encbilat.trial import runner
+
+    phis = {j: controller_matrix(runner.CONTROLLER_PARAMS[j], period_s) for j in joints}
+    t_setup = time.perf_counter()
+    if mode == "encrypted":
+        from encbilat.crypto import KeyPair
+
+        grp = _group_for(str(group))
+        kl, kf = KeyPair.generate(grp, epoch=0), KeyPair.generate(grp, epoch=0)
+        bounds = {j: signal_bounds(runner.CONTROLLER_PARAMS[j], period_s,
+                                   **DEFAULT_ARM.limits[j].signal_bound_kwargs(f_max=2.0))
+                  for j in joints}
+        kw: dict[str, Any] = {"xi_bounds": bounds}
+        gam = _gammas(phis, bounds, grp)
+        kw.update(gamma_c=gam, gamma_p=gam)
+        ctrl = {"leader": build_side_controllers("encrypted", "leader", phis,
+                                                 keys=SideKeys(kl, kf.public), **kw),
+                "follower": build_side_controllers("encrypted", "follower", phis,
+                                                   keys=SideKeys(kf, kl.public), **kw)}
+    else:
+        ctrl = {r: build_side_controllers("plain", r, phis) for r in ("leader", "follower")}
+    setup_ms = (time.perf_counter() - t_setup) * 1e3
+    theta = {"leader": 0.1, "follower": 0.09}
+    times: dict[str, list[float]] = {"leader": [], "follower": []}
+    for k in range(periods + 1):  # the first period warms caches up: not counted
+        msgs = {r: {j: ctrl[r][j].outgoing(theta[r]) for j in joints} for r in ctrl}
+        for role, peer in (("leader", "follower"), ("follower", "leader")):
+            t0 = time.perf_counter()
+            for j in joints:
+                c = ctrl[role][j]
+                c.incoming(msgs[peer][j])
+                c.step(theta[role], 0.0, 0.0)
+                c.outgoing(theta[role])
+                refill = getattr(c, "refill", None)
+                if refill is not None:
+                    refill()
+            if k:
+                times[role].append((time.perf_counter() - t0) * 1e3)
+    per_side = {r: statistics.median(v) for r, v in times.items()}
+    return {"per_period_ms": max(per_side.values()), "per_side_ms": per_side,
+            "max_ms": max(max(v) for v in times.values()), "samples": periods,
+            "setup_ms": setup_ms}
+
+
+def _gammas(phis: dict[str, Any], bounds: dict[str, Any], grp: Any) -> float:
+    """The trial's γ (1e16) unless the group is too small for it (safe-N): then lower."""
+    from encbilat.crypto.overflow import check_overflow
+
+    gamma = 1e16
+    while gamma > 1.0 and not all(check_overflow(phis[j], gamma, gamma, bounds[j], grp).fits
+                                  for j in phis):
+        gamma /= 10.0
+    return gamma
+
+
+def estimate(*, mode: str, group: str | None, period_s: float, budget: float = 0.9,
+             joints: tuple[str, ...] = JOINTS, periods: int = 5, refresh: bool = False
+             ) -> dict[str, Any]:
+    """The preflight verdict for a real-time config (measured once per key, then cached).
+
+    ``refresh`` measures again (e.g. after the machine's load changed).
+
+    Returns a JSON-able dict: ``per_period_ms``, ``period_ms``, ``budget``,
+    ``feasible``, ``shortest_feasible_period_s``, ``cached``, ``group``, ``mode``.
+    """
+    key = (mode, group if mode == "encrypted" else None, tuple(joints))
+    with _LOCK:
+        hit = None if refresh else _CACHE.get(key)
+    cached = hit is not None
+    if hit is None:
+        hit = measure_ms(mode, key[1], joints=tuple(joints), periods=periods)
+        hit["measured_at"] = time.time()
+        with _LOCK:
+            _CACHE[key] = hit
+    cost = float(hit["per_period_ms"])
+    period_ms = float(period_s) * 1e3
+    shortest = math.ceil(cost / budget * 2.0) / 2.0 / 1e3  # ms, rounded up to 0.5 ms
+    return {
+        "mode": mode, "group": key[1], "joints": list(joints),
+        "per_period_ms": round(cost, 4), "max_ms": round(float(hit["max_ms"]), 4),
+        "per_side_ms": {r: round(v, 4) for r, v in hit["per_side_ms"].items()},
+        "setup_ms": round(float(hit["setup_ms"]), 1), "samples": hit["samples"],
+        "period_ms": period_ms, "budget": budget,
+        "feasible": cost <= budget * period_ms,
+        "shortest_feasible_period_s": max(shortest, 0.0005),
+        "cached": cached, "measured_at": hit["measured_at"],
+    }
