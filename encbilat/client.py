@@ -113,13 +113,29 @@ class Lab:
                 raise TimeoutError(f"run {run_id} is still {run['status']} after {timeout} s")
             time.sleep(poll_s)
 
+    @staticmethod
+    def outcome(run: dict[str, Any]) -> str:
+        """A run's honest verdict: ``run["outcome"]`` (completed, completed_with_faults,
+        estopped, degraded, stopped, failed, aborted), else its status (queued, running,
+        cancelled)."""
+        return str(run.get("outcome") or run["status"])
+
+    def preflight(self, *, mode: str = "encrypted", group: str = "ffdhe2048",
+                  period_s: float | None = None) -> dict[str, Any]:
+        """Would a real-time trial keep its period on the server? (estimated crypto cost,
+        ``feasible``, ``shortest_feasible_period_s``)."""
+        params: dict[str, Any] = {"mode": mode, "group": group}
+        if period_s is not None:
+            params["period_s"] = period_s
+        return self._request("GET", "/preflight", params=params)  # type: ignore[no-any-return]
+
     def stop(self, run_id: int) -> dict[str, Any]:
         """Stop a queued or running trial."""
         return self._request("POST", f"/runs/{run_id}/stop")  # type: ignore[no-any-return]
 
     def runs(self, **filters: Any) -> list[dict[str, Any]]:
-        """List runs (filters: scenario, mode, group, status, tag, since, until, q,
-        limit, offset)."""
+        """List runs (filters: scenario, mode, group, status, outcome, tag, since, until,
+        q, limit, offset); each run carries ``outcome`` (see :meth:`outcome`)."""
         return self._request("GET", "/runs", params=filters)["items"]  # type: ignore[no-any-return]
 
     def annotate(self, run_id: int, *, add_tags: Iterable[str] = (),

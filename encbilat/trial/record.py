@@ -37,10 +37,10 @@ from encbilat.errors import ConfigError
 __all__ = [
     "INT_COLUMNS",
     "NODE_COLUMNS",
+    "SCENE_COLUMNS",
     "TRIAL_COLUMNS",
     "NodeRecord",
     "NodeRecordBuilder",
-    "SCENE_COLUMNS",
     "TrialRecord",
     "contact_columns",
 ]

@@ -50,6 +50,7 @@ def compare(db: DbDep, _: ViewerDep,
     keys = sorted(set().union(*flat))
     return {
         "runs": [{k: r[k] for k in ("id", "scenario", "kind", "mode", "group", "period_s",
-                                    "duration_s", "status", "tags", "created")} for r in runs],
+                                    "duration_s", "status", "outcome", "fault_summary", "tags",
+                                    "created")} for r in runs],
         "metrics": {k: [f.get(k) for f in flat] for k in keys},
     }

@@ -121,14 +121,23 @@ def get_samples(
     cols, chunks = _iter_selected(ctx.storage, run_id, t0=t0, t1=t1, every=every,
                                   buckets=buckets, columns=wanted)
     fname = f"run-{run_id}"
+    with ctx.storage.reader() as db:
+        meta_run = crud.get_run(db, run_id) or {}
+    # The archive's verdict travels with the data (headers for CSV, __run__ in NPZ).
+    run_meta = {k: meta_run.get(k) for k in ("id", "status", "outcome", "incomplete_reason",
+                                             "fault_summary", "n_samples", "period_s")}
+    meta_headers = {"X-Run-Status": str(run_meta["status"]),
+                    "X-Run-Outcome": str(run_meta["outcome"] or "")}
     if format == "npz":
         parts = list(chunks)
         arr = np.concatenate(parts) if parts else np.empty((0, len(cols)))
         buf = io.BytesIO()
-        np.savez(buf, columns=np.array(cols, dtype=str), **{c: arr[:, i] for i, c in
-                                                            enumerate(cols)})
+        np.savez(buf, columns=np.array(cols, dtype=str),
+                 __run__=np.array(json.dumps(crud.clean_json(run_meta))),
+                 **{c: arr[:, i] for i, c in enumerate(cols)})
         return Response(buf.getvalue(), media_type="application/octet-stream",
-                        headers={"Content-Disposition": f'attachment; filename="{fname}.npz"'})
+                        headers={"Content-Disposition": f'attachment; filename="{fname}.npz"',
+                                 **meta_headers})
     if format == "csv":
         def csv_gen() -> Iterator[bytes]:
             yield (",".join(cols) + "\n").encode()
@@ -138,7 +147,7 @@ def get_samples(
                 yield "".join(",".join(map(repr, row)) + "\n"
                               for row in arr.tolist()).encode()
         return StreamingResponse(csv_gen(), media_type="text/csv", headers={
-            "Content-Disposition": f'attachment; filename="{fname}.csv"'})
+            "Content-Disposition": f'attachment; filename="{fname}.csv"', **meta_headers})
 
     def json_gen() -> Iterator[bytes]:
         yield (f'{{"run_id":{run_id},"columns":{json.dumps(cols)},"rows":[').encode()

@@ -97,6 +97,7 @@ export const health = () => get("health");
 export const listRuns = (q) => get("runs", q);
 export const getRun = (id) => get(`runs/${id}`);
 export const createRun = (body) => post("runs", body);
+export const preflight = (q) => get("preflight", q);
 export const stopRun = (id) => post(`runs/${id}/stop`);
 export const patchRun = (id, body) => patch(`runs/${id}`, body);
 export const compare = (ids) => get("compare", { ids: ids.join(",") });

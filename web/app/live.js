@@ -77,6 +77,7 @@ export async function render(main) {
     h("div.row2",
       field("Period T (ms)", h("input", { name: "period_ms", type: "number", min: "0.5", max: "500", step: "any", value: "10" })),
       field("Duration (s)", h("input", { name: "duration_s", type: "number", min: "0.1", step: "any", value: "10" }))),
+    h("p.muted#preflight", { "aria-live": "polite" }, ""),
     h("div.actions",
       h("button.btn.btn-primary#start", { type: "submit" }, "Start trial"),
       h("button.btn#stop", { type: "button", disabled: true, on: { click: () => stopTrial() } }, "Stop")));
@@ -84,6 +85,26 @@ export async function render(main) {
   const groupWarn = h("p.warn-text#group-warning", { hidden: true }, "Insecure demonstration group: do not use for real secrets.");
   groupSel.addEventListener("change", () => { groupWarn.hidden = !isInsecure(groupSel.value); });
   form.insertBefore(groupWarn, form.querySelector(".row2:nth-of-type(2)"));
+  // Preflight (real-time only): the server's estimate of the per-period crypto cost.
+  const preflightEl = form.querySelector("#preflight");
+  let preflightSeq = 0;
+  async function updatePreflight() {
+    const f = form.elements;
+    const seq = ++preflightSeq;
+    if (f.kind.value !== "realtime") { preflightEl.textContent = ""; return; }
+    preflightEl.textContent = "Estimating the per-period crypto cost…";
+    try {
+      const q = { mode: f.mode.value, period_s: Number(f.period_ms.value) / 1000 };
+      if (f.mode.value === "encrypted") q.group = f.group.value;
+      const e = await api.preflight(q);
+      if (seq !== preflightSeq) return;
+      preflightEl.textContent = e.feasible
+        ? `Preflight: crypto ≈ ${e.per_period_ms.toFixed(2)} ms per ${e.period_ms} ms period — OK`
+        : `Preflight: crypto ≈ ${e.per_period_ms.toFixed(2)} ms per ${e.period_ms} ms period — too slow; shortest feasible period ${(e.shortest_feasible_period_s * 1000).toFixed(1)} ms`;
+      preflightEl.dataset.feasible = String(e.feasible);
+    } catch (err) { if (seq === preflightSeq) preflightEl.textContent = `Preflight unavailable: ${err.message}`; }
+  }
+  for (const n of ["kind", "mode", "group", "period_ms"]) form.elements[n].addEventListener("change", updatePreflight);
 
   main.append(h("div.live-grid",
     h("section.card.scene-card", h("h2", "3D scene"), scene),

@@ -22,7 +22,7 @@ export async function render(main, { parts }) {
   const events = (run.events || []).map((e) => ({ ...e, t: e.t ?? (e.step != null && period ? e.step * period : null) }));
 
   const meta = [
-    ["status", pill(run.status)], ["scenario", run.scenario], ["kind", run.kind], ["mode", run.mode],
+    ["status", pill(run.status)], ["outcome", run.outcome ?? run.status], ["scenario", run.scenario], ["kind", run.kind], ["mode", run.mode],
     ["group", [run.group ?? "—", isInsecure(run.group) ? h("span.badge.badge-warn", "insecure") : null]],
     ["period", `${fmt((run.period_s || 0) * 1000)} ms`], ["duration", `${fmt(run.duration_s)} s`],
     ["samples", fmt(run.n_samples)], ["operator", run.operator], ["created", fmtTime(run.created)],

@@ -17,6 +17,7 @@ const COLUMNS = [
   { key: "period_s", label: "T (ms)", num: true, fmt: (v) => fmt(v * 1000) },
   { key: "duration_s", label: "dur (s)", num: true, fmt: (v) => fmt(v) },
   { key: "status", label: "status", cell: (r) => pill(r.status) },
+  { key: "outcome", label: "outcome", cell: (r) => r.outcome ?? r.status },
   { key: "err_yaw", label: "max err yaw (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.yaw, fmt: (v) => fmt(v, 3) },
   { key: "err_pitch", label: "max err pitch (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.pitch, fmt: (v) => fmt(v, 3) },
   { key: "tags", label: "tags", cell: (r) => (r.tags || []).map((t) => h("span.tag", t)) },
