@@ -231,9 +231,6 @@ class Storage:
         while batch:
             fault = self._try_batch(conn, db, batch)
             if fault is None:
-                if self.error is not None:
-                    log.warning("database writes go through again")
-                self.error = None
                 return
             now = time.monotonic()
             self.failed_batches += 1
@@ -293,6 +290,9 @@ class Storage:
                     results.append((job, res, None))
             conn.execute("COMMIT")
             self.batches_committed += 1
+            if self.error is not None:  # before any future resolves: callers see it clear
+                log.warning("database writes go through again")
+                self.error = None
         except sqlite3.Error as exc:
             with contextlib.suppress(sqlite3.Error):
                 conn.execute("ROLLBACK")

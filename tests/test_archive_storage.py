@@ -91,7 +91,7 @@ def test_merge_is_idempotent_and_fills_gaps_in_step_order(tmp_path: Path) -> Non
         assert st.write(lambda db: crud.merge_samples(db, rid, cols, full)) == 15
         assert st.write(lambda db: crud.merge_samples(db, rid, cols, full)) == 0
         with st.reader() as db:
-            got_cols, got = crud.read_samples(db, rid)
+            _, got = crud.read_samples(db, rid)
             assert crud.get_run(db, rid)["n_samples"] == 40
             np.testing.assert_array_equal(got[:, 0], np.arange(40))
             np.testing.assert_array_equal(got, full)
