@@ -446,8 +446,8 @@ class NodeBackend:
         log.error("run %s: %s", self._run_id, reason)
         sink = self._sink
         sink.event({"kind": "node_died", "step": node.top, "node": node.role,
-                    "detail": {"node": node.role, "exit_code": rc, "reason": reason},
-                    "wall_time": time.time()})
+                    "detail": {"node": node.role, "exit_code": rc, "reason": reason,
+                               "detected_at": time.time()}})
         failing = getattr(sink, "failing", None)
         if callable(failing):
             failing(reason)  # the run says "failed" now, not when the survivor is collected

@@ -99,10 +99,12 @@ class LabServer:
     """``encbilat serve`` in a subprocess on a free loopback port."""
 
     def __init__(self, tmp: Path, *, backend: str = FAKE_BACKEND, env: dict[str, str] | None
-                 = None, db: Path | None = None) -> None:
+                 = None, db: Path | None = None, recovery_flag: bool = True) -> None:
         self.tmp = tmp
         self.db = db or tmp / "lab.db"
-        self.recovery = tmp / "recovery"
+        # recovery_flag=False: no --recovery-dir, the default (recovery/ next to the db)
+        self.recovery = tmp / "recovery" if recovery_flag else self.db.parent / "recovery"
+        self.recovery_flag = recovery_flag
         self.backend = backend
         self.extra_env = env or {}
         self.proc: subprocess.Popen[str] | None = None
@@ -121,7 +123,8 @@ class LabServer:
         self.lines = []
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
-             "--db", str(self.db), "--recovery-dir", str(self.recovery),
+             "--db", str(self.db),
+             *(["--recovery-dir", str(self.recovery)] if self.recovery_flag else []),
              "--log-level", "warning"],
             cwd=self.tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
             text=True, bufsize=1)

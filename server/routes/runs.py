@@ -92,7 +92,7 @@ def _preflight(config: dict[str, Any], s: Any, *, force: bool) -> dict[str, Any]
     except (ValueError, KeyError, TypeError) as exc:
         raise _unprocessable(f"preflight of group {group!r} failed: {exc}") from None
     if not est["feasible"] and not force:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, detail={
+        raise HTTPException(422, detail={
             "field": "period_s",
             "message": (
                 f"period_s={config['period_s']} is too short for {mode} {group or ''}".rstrip()
