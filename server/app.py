@@ -102,20 +102,32 @@ class _TooLarge(Exception):
     pass
 
 
-def _startup(ctx: AppContext) -> None:
+def recover(ctx: AppContext, *, skip: Any = ()) -> int:
+    """Merge the nodes' recovery files pairwise and import every recovery file.
+
+    Called at start-up and then every few seconds by the supervisor (files a node
+    writes after a restart still reach the archive); returns the rows added.
+    """
     s = ctx.settings
-    ctx.storage.open()
+
     def run_config(run_id: int) -> dict[str, Any] | None:
         with ctx.storage.reader() as db:
             run = crud.get_run(db, run_id)
         return run["config"] if run else None
 
-    for merged in merge_node_recovery(s.recovery_dir, configs=run_config):
+    for merged in merge_node_recovery(s.recovery_dir, configs=run_config, skip=skip):
         log.warning("recovery: merged the real-time nodes' records into %s", merged)
-    reports = import_recovery_files(ctx.storage, s.recovery_dir)
+    reports = import_recovery_files(ctx.storage, s.recovery_dir, skip=skip)
     for r in reports:
         log.warning("recovery file %s: run %d, %d rows, %d added%s", r.path, r.run_id,
                     r.rows_in_file, r.rows_added, f", error: {r.error}" if r.error else "")
+    return sum(r.rows_added for r in reports)
+
+
+def _startup(ctx: AppContext) -> None:
+    s = ctx.settings
+    ctx.storage.open()
+    recover(ctx)
     aborted = ctx.storage.write(lambda db: crud.mark_interrupted(
         db, reason="server stopped during the trial (crash or kill); no recovery file "
         "was found, samples stored before the stop are kept"))
@@ -194,6 +206,7 @@ def create_app(settings: Settings | None = None, *,
                             workers=s.batch_workers, recovery_dir=s.recovery_dir,
                             realtime=realtime, shutdown_timeout_s=s.shutdown_timeout_s,
                             key_rotation_interval_s=s.key_rotation_interval_s)
+    supervisor.recovery_scan = lambda active: recover(ctx, skip=active)
     ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
                      backend=backend, limiter=auth.LoginLimiter(
                          max_failures=s.login_max_failures, window_s=s.login_window_s))

@@ -655,14 +655,17 @@ def _tail(path: Path, n: int = 400) -> str:
         return ""
 
 
-def merge_node_recovery(recovery_dir: Path, configs: Any = None) -> list[Path]:
+def merge_node_recovery(recovery_dir: Path, configs: Any = None, *,
+                        lone_after_s: float = 10.0, skip: Any = ()) -> list[Path]:
     """Merge ``run-<id>-leader.npz`` + ``run-<id>-follower.npz`` into ``run-<id>.npz``.
 
     Runs before the generic recovery importer, which then merges the rows the database
     does not have yet (by step). A lone side is merged against an empty peer (its own
     columns are kept; the peer's are NaN). ``configs(run_id) -> dict | None`` gives the
-    run's config, for the contact columns of its scenario. The node files move to
-    ``imported/``.
+    run's config, for the contact columns of its scenario. A lone side younger than
+    ``lone_after_s`` waits (its peer may still be writing; merging it alone would store
+    its steps with the peer's columns NaN for good). Runs in ``skip`` are left alone.
+    The node files move to ``imported/``.
     """
     import re
 
@@ -678,7 +681,17 @@ def merge_node_recovery(recovery_dir: Path, configs: Any = None) -> list[Path]:
             pairs.setdefault(m.group(1), {})[m.group(2)] = path
     written = []
     done = recovery_dir / "imported"
+    now = time.time()
     for run, sides in sorted(pairs.items()):
+        if int(run) in skip:
+            continue
+        if len(sides) == 1:
+            try:
+                age = now - next(iter(sides.values())).stat().st_mtime
+            except OSError:
+                continue
+            if age < lone_after_s:
+                continue
         try:
             recs = {r: NodeRecord.from_npz(p) for r, p in sides.items()}
         except (OSError, ValueError, KeyError) as exc:

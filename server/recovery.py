@@ -22,6 +22,7 @@ import csv
 import json
 import logging
 import re
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,8 @@ __all__ = ["ImportReport", "import_recovery_files", "read_recovery_file",
 
 log = logging.getLogger("encbilat.server.recovery")
 _NAME = re.compile(r"^run-(\d+)(?:-[A-Za-z0-9_-]+)?\.(csv|npz)$")
+# One node's own record: merged with its peer's by server.nodes.merge_node_recovery first.
+_NODE_FILE = re.compile(r"^run-\d+-(leader|follower)\.npz$")
 
 
 @dataclass
@@ -113,18 +116,23 @@ def read_recovery_file(path: Path) -> tuple[list[str], np.ndarray, list[dict[str
 
 def import_recovery_files(storage: Storage, recovery_dir: Path, *,
                           reason: str = "server stopped during the trial; "
-                          "samples recovered from the node's recovery file"
-                          ) -> list[ImportReport]:
-    """Import every ``run-<id>*.csv|npz`` in ``recovery_dir`` (see module docstring)."""
+                          "samples recovered from the node's recovery file",
+                          skip: Collection[int] = ()) -> list[ImportReport]:
+    """Import every ``run-<id>*.csv|npz`` in ``recovery_dir`` (see module docstring).
+
+    Runs in ``skip`` (active in this server) are left for later.
+    """
     reports: list[ImportReport] = []
     if not recovery_dir.is_dir():
         return reports
     done_dir = recovery_dir / "imported"
     for path in sorted(recovery_dir.iterdir()):
         m = _NAME.match(path.name)
-        if not m or not path.is_file():
+        if not m or not path.is_file() or _NODE_FILE.match(path.name):
             continue
         run_id = int(m.group(1))
+        if run_id in skip:
+            continue
         try:
             columns, data, events = read_recovery_file(path)
 
@@ -145,8 +153,8 @@ def import_recovery_files(storage: Storage, recovery_dir: Path, *,
                 if run["status"] in crud.ACTIVE_STATUSES:
                     upd.update(status="aborted", incomplete_reason=reason,
                                ended=run.get("ended") or crud.utcnow())
-                elif added:
-                    upd["incomplete_reason"] = run.get("incomplete_reason") or reason
+                elif added and run["status"] == "aborted":
+                    upd["incomplete_reason"] = reason  # it was "no recovery file was found"
                 if upd:
                     crud.update_run(db, run_id, **upd)
                 return int(added)

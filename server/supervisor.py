@@ -190,6 +190,8 @@ class Supervisor:
         self._safety = "normal"
         self._shutting_down = False
         self._threads: list[threading.Thread] = []
+        #: ``fn(active_run_ids)``: imports recovery files left after a restart (see app)
+        self.recovery_scan: Any = None
 
     # -- lifecycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -520,8 +522,17 @@ class Supervisor:
 
     def _rotation_loop(self) -> None:
         last = time.monotonic()
+        last_scan = time.monotonic()
         while not self._shutting_down:
             time.sleep(0.5)
+            if self.recovery_scan is not None and time.monotonic() - last_scan >= 5.0:
+                last_scan = time.monotonic()
+                with self._cv:
+                    busy = set(self._active) | ({self._realtime_run} - {None})
+                try:
+                    self.recovery_scan(busy)
+                except Exception:
+                    log.exception("importing recovery files failed")
             interval = self.key_rotation_interval_s
             if not interval or self._realtime_run is None:
                 last = time.monotonic()

@@ -114,6 +114,9 @@ def test_one_node_killed_fails_the_run_at_once_and_keeps_the_survivor(
     wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 150, timeout=30)
     follower = lab.backend._nodes["follower"].proc
     states: list[tuple[float, str]] = []
+    hub = lab.ctx.hub
+    published: list[dict[str, Any]] = []
+    hub.publish = lambda update: (published.append(update), type(hub).publish(hub, update))[1]
     os.kill(follower.pid, signal.SIGKILL)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -130,6 +133,10 @@ def test_one_node_killed_fails_the_run_at_once_and_keeps_the_survivor(
     first_failed = next(t for t, s in states if s == "failed")
     assert first_failed - died[0]["detail"]["detected_at"] < 1.0
     run = finished(c, lab, rid)
+    del hub.publish
+    # the live feed said what happened
+    told = [u["active"] for u in published if (u.get("active") or {}).get("status") == "failed"]
+    assert told and "follower node died" in told[0]["failure"]
     assert run["status"] == "failed" and run["outcome"] == "failed"
     assert "follower node died" in run["incomplete_reason"]
     assert "killed by signal 9" in run["fault_summary"]

@@ -200,3 +200,48 @@ def test_preflight_times_the_real_crypto_and_judges_by_orders_of_magnitude() -> 
     assert ok["feasible"] and ok["per_period_ms"] < ok["period_ms"]
     plain = estimate(mode="plain", group=None, period_s=0.01)
     assert plain["feasible"] and plain["group"] is None
+
+
+def test_node_recovery_files_import_once_and_a_lone_fresh_side_waits(tmp_path: Path) -> None:
+    import os
+
+    from server.nodes import merge_node_recovery
+    from server.recovery import import_recovery_files
+
+    rec_dir = tmp_path / "recovery"
+    rec_dir.mkdir()
+    n = 120
+    data = {"step": np.arange(n), "t": np.arange(n) * 0.01, "theta_yaw": np.linspace(0, 1, n)}
+    for role in ("leader", "follower"):
+        NodeRecord(role, data, {"counters": {"skipped_periods": 0}}).to_npz(
+            rec_dir / f"run-1-{role}.npz")
+    lone = rec_dir / "run-2-leader.npz"
+    NodeRecord("leader", data).to_npz(lone)
+    (rec_dir / "run-2-follower.npz.tmp.npz").write_bytes(b"being written")
+    with Storage(tmp_path / "a.db") as st:
+        r1, r2 = _run(st, status="running"), _run(st, status="running")
+        assert (r1, r2) == (1, 2)
+        st.write(lambda db: crud.update_run(db, r1, status="running"))
+        merged = merge_node_recovery(rec_dir)
+        assert [p.name for p in merged] == ["run-1.npz"]  # run 2's lone side is fresh: waits
+        reports = import_recovery_files(st, rec_dir)
+        assert [(r.run_id, r.rows_added) for r in reports] == [(1, n)]
+        assert (rec_dir / "run-2-follower.npz.tmp.npz").exists()  # a temp file is left alone
+        old = time.time() - 60
+        os.utime(lone, (old, old))
+        assert [p.name for p in merge_node_recovery(rec_dir, skip={2})] == []
+        assert [p.name for p in merge_node_recovery(rec_dir)] == ["run-2.npz"]
+        # the same rows again (a copy of the file): nothing added
+        NodeRecord("leader", data).to_npz(rec_dir / "run-1-leader.npz")
+        NodeRecord("follower", data).to_npz(rec_dir / "run-1-follower.npz")
+        old2 = time.time() - 60
+        for p in rec_dir.glob("run-1-*.npz"):
+            os.utime(p, (old2, old2))
+        merge_node_recovery(rec_dir)
+        again = {r.run_id: r.rows_added for r in import_recovery_files(st, rec_dir)}
+        assert again == {1: 0, 2: n}
+        with st.reader() as db:
+            for rid in (r1, r2):
+                run = crud.get_run(db, rid)
+                assert run["n_samples"] == n and run["status"] == "aborted"
+                assert run["outcome"] == "aborted"
