@@ -10,12 +10,15 @@ shared and noisy):
   with the server otherwise idle — its deadline-miss rate;
 * **load**: the same trial while 20 concurrent clients call ``GET /api/v1/runs`` and
   export the 10⁵-sample run as CSV — latency p50/p99 per endpoint, request rate, and
-  the trial's deadline-miss rate.
+  the trial's deadline-miss rate;
+* **fault** (:func:`fault_case`): SIGKILL the server during a real-time trial and
+  restart it, 3 times — samples stored ÷ samples the nodes recorded (target 1.0).
 
 Usage::
 
     .venv/bin/python bench/server.py --json                 # defaults: 8 s trials
     .venv/bin/python bench/server.py --json --duration 20 --clients 20
+    .venv/bin/python bench/server.py --json --cases fault   # only the kill/restart case
 """
 
 from __future__ import annotations
@@ -93,7 +96,7 @@ def build_db(db: Path, n_samples: int) -> dict[str, Any]:
 class Server:
     """``encbilat serve`` in a subprocess (real backends) on a free loopback port."""
 
-    def __init__(self, tmp: Path, db: Path) -> None:
+    def __init__(self, tmp: Path, db: Path, token: str | None = None) -> None:
         self.tmp, self.db = tmp, db
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -119,8 +122,8 @@ class Server:
             time.sleep(0.1)
         else:
             raise RuntimeError("server did not start:\n" + "".join(self.lines))
-        self.token = next(ln.rsplit(":", 1)[1].strip() for ln in self.lines
-                          if "admin token:" in ln)
+        self.token = token or next(ln.rsplit(":", 1)[1].strip() for ln in self.lines
+                                   if "admin token:" in ln)
 
     def _pump(self) -> None:
         assert self.proc.stdout is not None
@@ -205,6 +208,57 @@ def load(srv: Server, clients: int, stop: threading.Event, export_id: int
     return lat
 
 
+def fault_case(tmp: Path, *, repeats: int = 3, duration: float = 10.0, period: float = 0.01,
+               kill_after: float = 4.0) -> dict[str, Any]:
+    """Kill (SIGKILL) and restart the server during a real-time trial, ``repeats`` times.
+
+    Each time: start a trial, kill the server ``kill_after`` s in, wait for the orphaned
+    nodes' recovery files, restart on the same database, and compare the run's stored
+    samples with the steps of the nodes' own records merged (what they recorded).
+    """
+    from encbilat.trial.record import NodeRecord, TrialRecord
+
+    db = tmp / "fault.db"
+    rec_dir = tmp / "recovery"
+    srv = Server(tmp, db)
+    token = srv.token
+    cases = []
+    try:
+        for _ in range(repeats):
+            with srv.client() as c:
+                rid = int(realtime_trial(c, duration, period)["id"])
+                t0 = time.monotonic()
+                while c.get(f"/runs/{rid}").json()["n_samples"] == 0:
+                    if time.monotonic() - t0 > 60:
+                        raise TimeoutError(f"run {rid} stored nothing")
+                    time.sleep(0.1)
+                time.sleep(max(0.0, kill_after - (time.monotonic() - t0)))
+            srv.proc.send_signal(signal.SIGKILL)
+            srv.proc.wait(30)
+            names = [f"run-{rid}-{r}.npz" for r in ("leader", "follower")]
+            deadline = time.monotonic() + 60
+            while not all((rec_dir / n).exists() for n in names):
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"no recovery files for run {rid}")
+                time.sleep(0.1)
+            recs = [NodeRecord.from_npz(rec_dir / n) for n in names]
+            recorded = len(TrialRecord.from_nodes(*recs))
+            srv = Server(tmp, db, token=token)
+            with srv.client() as c:
+                run = c.get(f"/runs/{rid}").json()
+            stored = int(run["n_samples"])
+            cases.append({"run_id": rid, "status": run["status"], "outcome": run.get("outcome"),
+                          "stored": stored, "recorded": recorded,
+                          "ratio": round(stored / recorded, 5) if recorded else None})
+    finally:
+        srv.stop()
+    stored_all = sum(x["stored"] for x in cases)
+    recorded_all = sum(x["recorded"] for x in cases)
+    return {"repeats": repeats, "kill_after_s": kill_after, "duration_s": duration,
+            "cases": cases, "stored_over_recorded": round(stored_all / recorded_all, 5)
+            if recorded_all else None, "target": 1.0}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench/server.py", description=__doc__.split("\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -212,7 +266,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=0.01, help="control period T, s")
     p.add_argument("--clients", type=int, default=20, help="concurrent API clients")
     p.add_argument("--samples", type=int, default=100_000, help="rows of the export run")
+    p.add_argument("--cases", default="load,fault",
+                   help="comma-separated: load (ingest, idle, under load), fault")
     args = p.parse_args(argv)
+    cases = {x.strip() for x in args.cases.split(",") if x.strip()}
+    fault: dict[str, Any] | None = None
+    if "fault" in cases:
+        with tempfile.TemporaryDirectory(prefix="encbilat-bench-fault-") as tmp_f:
+            fault = fault_case(Path(tmp_f), period=args.period)
+    if "load" not in cases:
+        print(json.dumps({"bench": "server", "machine_cpus": os.cpu_count(),
+                          "fault_kill_restart": fault}, indent=None if args.json else 2))
+        return 0
 
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-server-") as tmp_s:
         tmp = Path(tmp_s)
@@ -268,6 +333,7 @@ def main(argv: list[str] | None = None) -> int:
             "increase": None if loaded["miss_rate"] is None
             else round(float(loaded["miss_rate"] - idle_rate), 5),
         },
+        "fault_kill_restart": fault,
     }
     if args.json:
         print(json.dumps(result))
