@@ -79,3 +79,14 @@ def test_storage_open_applies_migrations_and_wal(tmp_path: Path) -> None:
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     names = [r[0] for r in conn.execute("SELECT name FROM _sqlite_migrations ORDER BY id")]
     assert names == migrations.MIGRATION_NAMES
+
+
+def test_0003_outcomes_and_run_keys(tmp_path: Path) -> None:
+    db = sqlite_utils.Database(tmp_path / "o.db")
+    migrations.apply(db)
+    cols = db["runs"].columns_dict
+    assert {"outcome", "preflight", "forced"} <= set(cols)
+    idx = {tuple(i.columns) for i in db["keys"].indexes}
+    assert ("run_id", "node") in idx
+    assert ("run_id", "step0") in {tuple(i.columns) for i in db["sample_chunks"].indexes}
+    assert ("outcome",) in {tuple(i.columns) for i in db["runs"].indexes}
