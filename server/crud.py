@@ -198,11 +198,14 @@ def _fault_lines(events: Sequence[dict[str, Any]]) -> list[str]:
         if kind not in FAULT_EVENT_KINDS and kind != "estop":
             continue
         d = e.get("detail")
+        who = None
         if isinstance(d, dict):
+            who = d.get("node")
             d = d.get("reason") or d.get("message") or d.get("error") or \
-                ", ".join(f"{k}={v}" for k, v in d.items())
+                ", ".join(f"{k}={v}" for k, v in d.items() if k != "node")
         step = e.get("step")
-        line = kind + (f" at step {step}" if step is not None and step >= 0 else "")
+        line = kind + (f" ({who})" if who else "") + \
+            (f" at step {step}" if step is not None and step >= 0 else "")
         out.append(f"{line}: {d}" if d else line)
     return out
 

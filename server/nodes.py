@@ -331,7 +331,12 @@ class NodeBackend:
                         node.misses += 1
             self._store_ready()
         elif kind == "event" and sink is not None:
-            sink.event({k: msg.get(k) for k in ("step", "kind", "detail", "node", "wall_time")})
+            # The node's name goes into the stored detail (the events table has no
+            # node column): the fault summary then says which side held or faulted.
+            det = msg.get("detail")
+            det = {"node": node.role, **det} if isinstance(det, dict) else \
+                {"node": node.role, "reason": det}
+            sink.event({"step": msg.get("step"), "kind": msg.get("kind"), "detail": det})
         elif kind == "keys" and sink is not None:
             info = {"node": node.role, "epoch": int(msg["epoch"]), "group": str(msg["group"]),
                     "fingerprint": str(msg["fingerprint"]), "created": time.time()}
