@@ -565,6 +565,8 @@ class NodeBackend:
             sk = int(counters.get("skipped_periods", 0))
             misses += m
             skipped += sk
+            out.setdefault("deadline_misses_by_node", {})[role] = m
+            out.setdefault("skipped_periods_by_node", {})[role] = sk
             periods = len(r) + sk  # the periods this node's clock ran through
             if periods:
                 share = max(share, m / periods)

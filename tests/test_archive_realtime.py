@@ -307,9 +307,14 @@ def test_keys_belong_to_their_run(lab: InProcServer, c: httpx.Client) -> None:
     hist1 = c.get("/keys/history", params={"run_id": r1}).json()
     assert {k["run_id"] for k in hist1} == {r1} and len(hist1) == 2
     assert all(k["retired"] for k in hist1)  # retired when run 1 ended
-    hist2 = c.get("/keys/history", params={"run_id": r2}).json()
+    # (the live view has the new key at once; its row is written by the next batch)
+    hist2 = wait_for(lambda: (lambda h: h if len(h) == 3 else None)(
+        c.get("/keys/history", params={"run_id": r2}).json()), timeout=10)
     assert {(k["node"], k["epoch"]) for k in hist2} == {("leader", 0), ("leader", 1),
                                                         ("follower", 0)}
+    assert [k["retired"] is None for k in sorted(hist2, key=lambda k: (k["node"],
+                                                                       k["epoch"]))] == [
+        True, False, True]  # follower 0 current, leader 0 retired by the rotation, leader 1
     rot = c.get("/keys/rotations", params={"run_id": r2}).json()
     assert rot and rot[0]["detail"]["run_id"] == r2
     c.post(f"/runs/{r2}/stop")
