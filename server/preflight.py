@@ -8,9 +8,13 @@ randomizer refill (``refill``) — on both sides' controllers built exactly as a
 builds them (:func:`encbilat.control.factory.build_side_controllers`), for a few
 periods. Whatever that code costs after an optimisation is what the estimate says.
 
-The estimate is cached per (mode, group, joints): the cost does not depend on the
-period (Φ's values do not change the exponent lengths) and ``safe-N`` groups of one size
-cost the same. A config is feasible when the estimate fits in ``budget`` × the period
+The estimate is the lower quartile of the timed periods per side (the slower side
+counts): on a shared machine a period that another process preempted measures the
+other process, not this code. It is cached per (mode, group, joints) for
+``CACHE_TTL_S``: the cost does not depend on the period (Φ's values do not change the
+exponent lengths) and ``safe-N`` groups of one size cost the same. A verdict of
+"infeasible" is measured twice (the lower estimate counts) before it refuses a run.
+A config is feasible when the estimate fits in ``budget`` × the period
 (the rest of the period is plant I/O, the link, jitter); otherwise the API answers 422
 with the estimate and the shortest feasible period, unless the request says
 ``force: true`` (recorded on the run).
@@ -34,6 +38,8 @@ from typing import Any
 __all__ = ["clear_cache", "estimate", "measure_ms"]
 
 JOINTS = ("yaw", "pitch")
+CACHE_TTL_S = 600.0
+_WARMUP = 2  # periods that fill caches and pools first: not counted
 _CACHE: dict[tuple[str, str | None, tuple[str, ...]], dict[str, Any]] = {}
 _LOCK = threading.Lock()
 
@@ -53,10 +59,10 @@ def _group_for(name: str) -> Any:
 
 
 def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS,
-               periods: int = 5, period_s: float = 0.01) -> dict[str, Any]:
+               periods: int = 12, period_s: float = 0.01) -> dict[str, Any]:
     """Time the per-period crypto of one side on this machine (not cached).
 
-    Returns ``per_period_ms`` (median over ``periods`` periods of the slower side),
+    Returns ``per_period_ms`` (lower quartile over ``periods`` periods of the slower side),
     ``max_ms``, ``samples`` and ``setup_ms`` (key generation and Enc(Φ), paid once
     before the trial starts).
     """
@@ -88,7 +94,7 @@ def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS
     setup_ms = (time.perf_counter() - t_setup) * 1e3
     theta = {"leader": 0.1, "follower": 0.09}
     times: dict[str, list[float]] = {"leader": [], "follower": []}
-    for k in range(periods + 1):  # the first period warms caches up: not counted
+    for k in range(periods + _WARMUP):
         msgs = {r: {j: ctrl[r][j].outgoing(theta[r]) for j in joints} for r in ctrl}
         for role, peer in (("leader", "follower"), ("follower", "leader")):
             t0 = time.perf_counter()
@@ -100,9 +106,10 @@ def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS
                 refill = getattr(c, "refill", None)
                 if refill is not None:
                     refill()
-            if k:
+            if k >= _WARMUP:
                 times[role].append((time.perf_counter() - t0) * 1e3)
-    per_side = {r: statistics.median(v) for r, v in times.items()}
+    per_side = {r: float(statistics.quantiles(v, n=4)[0]) if len(v) > 1 else v[0]
+                for r, v in times.items()}
     return {"per_period_ms": max(per_side.values()), "per_side_ms": per_side,
             "max_ms": max(max(v) for v in times.values()), "samples": periods,
             "setup_ms": setup_ms}
@@ -120,7 +127,7 @@ def _gammas(phis: dict[str, Any], bounds: dict[str, Any], grp: Any) -> float:
 
 
 def estimate(*, mode: str, group: str | None, period_s: float, budget: float = 0.9,
-             joints: tuple[str, ...] = JOINTS, periods: int = 5, refresh: bool = False
+             joints: tuple[str, ...] = JOINTS, periods: int = 12, refresh: bool = False
              ) -> dict[str, Any]:
     """The preflight verdict for a real-time config (measured once per key, then cached).
 
@@ -130,16 +137,25 @@ def estimate(*, mode: str, group: str | None, period_s: float, budget: float = 0
     ``feasible``, ``shortest_feasible_period_s``, ``cached``, ``group``, ``mode``.
     """
     key = (mode, group if mode == "encrypted" else None, tuple(joints))
+    period_ms = float(period_s) * 1e3
     with _LOCK:
         hit = None if refresh else _CACHE.get(key)
+    if hit is not None and time.time() - hit["measured_at"] > CACHE_TTL_S:
+        hit = None
     cached = hit is not None
     if hit is None:
-        hit = measure_ms(mode, key[1], joints=tuple(joints), periods=periods)
-        hit["measured_at"] = time.time()
-        with _LOCK:
-            _CACHE[key] = hit
+        hit = {**measure_ms(mode, key[1], joints=tuple(joints), periods=periods),
+               "confirmed": False, "measured_at": time.time()}
+    if hit["per_period_ms"] > budget * period_ms and not hit["confirmed"]:
+        # Before a refusal, measure again; the lower estimate counts (noise only adds).
+        again = measure_ms(mode, key[1], joints=tuple(joints), periods=periods)
+        if again["per_period_ms"] < hit["per_period_ms"]:
+            hit = {**again, "measured_at": time.time()}
+        hit["confirmed"] = True
+        cached = False
+    with _LOCK:
+        _CACHE[key] = hit
     cost = float(hit["per_period_ms"])
-    period_ms = float(period_s) * 1e3
     shortest = math.ceil(cost / budget * 2.0) / 2.0 / 1e3  # ms, rounded up to 0.5 ms
     return {
         "mode": mode, "group": key[1], "joints": list(joints),
