@@ -250,8 +250,8 @@ def test_estopped_safe_hold_and_degraded_runs_get_their_outcome(
 
     # a safe hold (the leader stalls 0.3 s: the follower's watchdog), share not exceeded
     lab.settings.degraded_share = 0.5
-    rid = start_rt(c, duration_s=4)
-    wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 80, timeout=30)
+    rid = start_rt(c, duration_s=8)
+    wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 30, timeout=30)
     _pause(lab.backend._nodes["leader"].proc, 0.3)
     run = finished(c, lab, rid)
     assert run["status"] == "completed", run
@@ -263,8 +263,8 @@ def test_estopped_safe_hold_and_degraded_runs_get_their_outcome(
 
     # the same stall, longer, with the default share: "degraded"
     lab.settings.degraded_share = 0.01
-    rid = start_rt(c, duration_s=4)
-    wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 80, timeout=30)
+    rid = start_rt(c, duration_s=8)
+    wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 30, timeout=30)
     _pause(lab.backend._nodes["leader"].proc, 0.6)
     run = finished(c, lab, rid)
     assert run["outcome"] == "degraded", run
