@@ -111,7 +111,7 @@ class _RunSink:
         fut = self.sup.storage.submit(lambda db: crud.update_run(
             db, rid, status="failed", incomplete_reason=reason, fault_summary=reason,
             ended=utcnow()), urgent=True, durable=True)
-        fut.add_done_callback(lambda f: self._failed_write(f, "marking the run failed failed"))
+        fut.add_done_callback(lambda f: self._failed_write(f, "storing the failed status failed"))
 
     def finished(self, *, status: str, reason: str | None, metrics: dict[str, Any],
                  columns: list[str] | None = None, data: np.ndarray | None = None) -> None:

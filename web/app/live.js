@@ -104,7 +104,11 @@ export async function render(main) {
       preflightEl.dataset.feasible = String(e.feasible);
     } catch (err) { if (seq === preflightSeq) preflightEl.textContent = `Preflight unavailable: ${err.message}`; }
   }
-  for (const n of ["kind", "mode", "group", "period_ms"]) form.elements[n].addEventListener("change", updatePreflight);
+  // Debounced: choosing kind, mode, group and period in a row asks the server once.
+  let preflightTimer = null;
+  const schedulePreflight = () => { clearTimeout(preflightTimer); preflightTimer = setTimeout(updatePreflight, 400); };
+  for (const n of ["kind", "mode", "group", "period_ms"]) form.elements[n].addEventListener("change", schedulePreflight);
+  disposers.push(() => clearTimeout(preflightTimer));
 
   main.append(h("div.live-grid",
     h("section.card.scene-card", h("h2", "3D scene"), scene),
