@@ -18,8 +18,10 @@ Example::
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
+import sqlite3
 import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -39,7 +41,7 @@ from server.nodes import NodeBackend, merge_node_recovery
 from server.realtime import RealtimeBackend, RealtimeUnavailable
 from server.recovery import import_recovery_files
 from server.settings import Settings, get_settings
-from server.storage import Storage
+from server.storage import Storage, StorageClosedError, StorageUnavailable
 from server.supervisor import Conflict, Supervisor
 from server.trials import load_backend
 
@@ -100,15 +102,32 @@ class _TooLarge(Exception):
     pass
 
 
-def _startup(ctx: AppContext) -> None:
+def recover(ctx: AppContext, *, skip: Any = ()) -> int:
+    """Merge the nodes' recovery files pairwise and import every recovery file.
+
+    Called at start-up and then every few seconds by the supervisor (files a node
+    writes after a restart still reach the archive); returns the rows added.
+    """
     s = ctx.settings
-    ctx.storage.open()
-    for merged in merge_node_recovery(s.recovery_dir):
+
+    def run_config(run_id: int) -> dict[str, Any] | None:
+        with ctx.storage.reader() as db:
+            run = crud.get_run(db, run_id)
+        return run["config"] if run else None
+
+    for merged in merge_node_recovery(s.recovery_dir, configs=run_config, skip=skip):
         log.warning("recovery: merged the real-time nodes' records into %s", merged)
-    reports = import_recovery_files(ctx.storage, s.recovery_dir)
+    reports = import_recovery_files(ctx.storage, s.recovery_dir, skip=skip)
     for r in reports:
         log.warning("recovery file %s: run %d, %d rows, %d added%s", r.path, r.run_id,
                     r.rows_in_file, r.rows_added, f", error: {r.error}" if r.error else "")
+    return sum(r.rows_added for r in reports)
+
+
+def _startup(ctx: AppContext) -> None:
+    s = ctx.settings
+    ctx.storage.open()
+    recover(ctx)
     aborted = ctx.storage.write(lambda db: crud.mark_interrupted(
         db, reason="server stopped during the trial (crash or kill); no recovery file "
         "was found, samples stored before the stop are kept"))
@@ -176,7 +195,8 @@ def create_app(settings: Settings | None = None, *,
     from server.routes import ROUTERS
 
     s = settings or get_settings()
-    storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s)
+    storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s,
+                      retry_s=s.storage_retry_s)
     hub = LiveHub()
     backend = load_backend(s.trial_backend)
     if realtime is None and s.realtime_enabled:
@@ -186,6 +206,7 @@ def create_app(settings: Settings | None = None, *,
                             workers=s.batch_workers, recovery_dir=s.recovery_dir,
                             realtime=realtime, shutdown_timeout_s=s.shutdown_timeout_s,
                             key_rotation_interval_s=s.key_rotation_interval_s)
+    supervisor.recovery_scan = lambda active: recover(ctx, skip=active)
     ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
                      backend=backend, limiter=auth.LoginLimiter(
                          max_failures=s.login_max_failures, window_s=s.login_window_s))
@@ -231,6 +252,21 @@ def create_app(settings: Settings | None = None, *,
     @app.exception_handler(Conflict)
     async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
         return JSONResponse(status_code=409, content={"detail": str(exc)})
+
+    @app.exception_handler(StorageUnavailable)
+    @app.exception_handler(StorageClosedError)
+    @app.exception_handler(sqlite3.OperationalError)
+    @app.exception_handler(concurrent.futures.TimeoutError)
+    async def _storage_down(request: Request, exc: Exception) -> JSONResponse:
+        # Never a bare 500 for a database that cannot be written: say why, and that
+        # trying again later is the remedy (running trials keep their rows in memory
+        # and retry; see server.storage).
+        reason = str(exc) or type(exc).__name__
+        if isinstance(exc, concurrent.futures.TimeoutError):
+            reason = "the database did not answer in time"
+        log.error("%s %s: storage unavailable: %s", request.method, request.url.path, reason)
+        return JSONResponse(status_code=503, headers={"Retry-After": "2"}, content={
+            "detail": f"storage unavailable: {reason}", "storage_error": reason})
 
     @app.exception_handler(RealtimeUnavailable)
     async def _no_rt(request: Request, exc: RealtimeUnavailable) -> JSONResponse:
