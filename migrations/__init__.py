@@ -165,6 +165,34 @@ def _m0002_sessions_state(db: Database) -> None:
     db["audit"].create_index(["at"])
 
 
+@MIGRATIONS(name="0006_sweeps")
+def _m0006_sweeps(db: Database) -> None:
+    """Parameter sweeps: one row per sweep, its runs point back with sweep id and index."""
+    db["sweeps"].create(
+        {
+            "id": int,
+            "created": str,
+            "name": str,
+            "operator": str,
+            "base": str,  # JSON: the base trial request (RunCreate fields)
+            "grid": str,  # JSON: {field: [values...]}, in the order given
+            "combine": str,  # product|zip
+            "points": str,  # JSON list of {field: value}, index = runs.sweep_index
+            "tags": str,  # JSON list
+            "notes": str,
+            "cancelled": str,  # when DELETE cancelled the points not yet run
+            "cancelled_by": str,
+        },
+        pk="id",
+        not_null={"created", "base", "grid", "combine", "points"},
+        defaults={"tags": "[]", "notes": "", "name": ""},
+    )
+    db["sweeps"].create_index(["created"])
+    db["runs"].add_column("sweep_id", int)
+    db["runs"].add_column("sweep_index", int)
+    db["runs"].create_index(["sweep_id", "sweep_index"])
+
+
 MIGRATION_NAMES: list[str] = [m.name for m in MIGRATIONS._migrations]
 
 

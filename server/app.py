@@ -34,6 +34,7 @@ import migrations
 from encbilat import __version__
 from server import auth, crud
 from server.deps import AppContext
+from server.executors import make_executor
 from server.live import LiveHub
 from server.nodes import NodeBackend, merge_node_recovery
 from server.realtime import RealtimeBackend, RealtimeUnavailable
@@ -185,7 +186,8 @@ def create_app(settings: Settings | None = None, *,
     supervisor = Supervisor(storage, hub, backend_spec=s.trial_backend,
                             workers=s.batch_workers, recovery_dir=s.recovery_dir,
                             realtime=realtime, shutdown_timeout_s=s.shutdown_timeout_s,
-                            key_rotation_interval_s=s.key_rotation_interval_s)
+                            key_rotation_interval_s=s.key_rotation_interval_s,
+                            executor=make_executor(s))
     ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
                      backend=backend, limiter=auth.LoginLimiter(
                          max_failures=s.login_max_failures, window_s=s.login_window_s))

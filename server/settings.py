@@ -76,6 +76,14 @@ class Settings(BaseSettings):
         "server.trials:EncbilatTrialBackend",
         description="'module:attr' of the batch-trial backend (tests substitute a fake)",
     )
+    batch_cluster: str | None = Field(
+        None, description="Dask scheduler address (e.g. tcp://scheduler:8786) that runs "
+        "batch trials; null: the embedded local process pool (batch_workers)",
+        pattern=r"^(tcp|tls|inproc|ucx)://\S+$")
+    batch_cluster_connect_timeout_s: float = Field(
+        10.0, gt=0, le=300, description="how long to wait for the Dask scheduler")
+    max_sweep_points: int = Field(256, ge=1, le=100_000,
+                                  description="most points (runs) one sweep may have")
     max_duration_s: float = Field(3600.0, gt=0, description="longest trial accepted")
     max_body_bytes: int = Field(65536, ge=1024, description="largest request body accepted")
     writer_interval_s: float = Field(0.1, gt=0, le=5, description="writer batch period")

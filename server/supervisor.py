@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 
 from server import crud
+from server.executors import Executor, LocalPoolExecutor
 from server.live import LiveHub
 from server.realtime import NoRealtimeBackend, RealtimeBackend, RealtimeUnavailable
 from server.recovery import write_recovery_npz
 from server.storage import Storage, utcnow
-from server.worker import worker_main
 
 __all__ = ["Conflict", "Supervisor"]
 
@@ -99,13 +99,16 @@ class Supervisor:
         workers: batch worker processes at once.
         recovery_dir: where workers write recovery files if the server dies.
         realtime: the real-time node backend (default: none available).
+        executor: where batch trials run (default: the local process pool of
+            ``workers``; :class:`~server.executors.DaskExecutor` for a cluster).
     """
 
     def __init__(self, storage: Storage, hub: LiveHub, *, backend_spec: str, workers: int = 1,
                  recovery_dir: Path = Path("recovery"),
                  realtime: RealtimeBackend | None = None,
                  shutdown_timeout_s: float = 20.0,
-                 key_rotation_interval_s: float | None = None) -> None:
+                 key_rotation_interval_s: float | None = None,
+                 executor: Executor | None = None) -> None:
         self.storage, self.hub = storage, hub
         self.backend_spec = backend_spec
         self.workers = int(workers)
@@ -114,6 +117,8 @@ class Supervisor:
         self.shutdown_timeout_s = shutdown_timeout_s
         self.key_rotation_interval_s = key_rotation_interval_s
         self._ctx = mp.get_context("spawn")
+        self.executor: Executor = executor or LocalPoolExecutor(
+            backend_spec, workers=self.workers, recovery_dir=self.recovery_dir)
         self._cv = threading.Condition()
         self._queue: deque[tuple[int, dict[str, Any]]] = deque()
         self._active: dict[int, _Active] = {}
@@ -167,6 +172,7 @@ class Supervisor:
                 log.error("run %d: worker did not stop in time; killing it", act.run_id)
                 act.process.kill()
                 act.thread.join(5.0)
+        self.executor.close()
 
     # -- requests --------------------------------------------------------------------
     def check_can_start(self, kind: str) -> None:
@@ -229,6 +235,21 @@ class Supervisor:
             self.realtime.stop(f"stopped by {actor}")
             return "stopping"
         raise Conflict(f"run {run_id} is not queued or running; nothing to stop")
+
+    def cancel_queued(self, run_ids: list[int], *, actor: str) -> list[int]:
+        """Cancel those of ``run_ids`` still queued (running ones are left alone)."""
+        wanted = set(run_ids)
+        with self._cv:
+            items = [item for item in self._queue if item[0] in wanted]
+            for item in items:
+                self._queue.remove(item)
+        cancelled = [rid for rid, _ in items]
+        reason = f"cancelled by {actor} before it started"
+        for rid in cancelled:
+            self.storage.write(lambda db, r=rid: crud.update_run(
+                db, r, status="cancelled", incomplete_reason=reason, ended=utcnow()))
+            self.hub.publish_batch(rid, None)
+        return cancelled
 
     def estop(self, *, actor: str) -> dict[str, Any]:
         """Emergency stop: every trial stops, the queue holds until :meth:`resume`."""
@@ -309,6 +330,7 @@ class Supervisor:
                 "active_realtime": self._realtime_run,
                 "safety": self._safety,
                 "workers": self.workers,
+                "executor": self.executor.describe(),
             }
 
     # -- internals -------------------------------------------------------------------
@@ -324,9 +346,9 @@ class Supervisor:
         while True:
             with self._cv:
                 while not self._shutting_down and (
-                        not self._queue or len(self._active) >= self.workers
+                        not self._queue or len(self._active) >= self.executor.capacity()
                         or self._safety != "normal"):
-                    self._cv.wait()
+                    self._cv.wait(1.0)  # a cluster's capacity changes without a notify
                 if self._shutting_down:
                     return
                 run_id, config = self._queue.popleft()
@@ -339,15 +361,10 @@ class Supervisor:
                         db, r, status="failed", fault_summary=m, ended=utcnow()))
 
     def _launch(self, run_id: int, config: dict[str, Any]) -> None:
-        """Spawn the worker (called with ``_cv`` held)."""
-        parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(
-            target=worker_main, name=f"encbilat-trial-{run_id}", daemon=True,
-            args=(child, self.backend_spec, run_id, config, str(self.recovery_dir)))
+        """Start the trial on the executor (called with ``_cv`` held)."""
         self.storage.write(lambda db: crud.update_run(db, run_id, status="running",
                                                       started=utcnow()))
-        proc.start()
-        child.close()
+        proc, parent = self.executor.launch(run_id, config)
         act = _Active(run_id, proc, parent)
         act.thread = threading.Thread(target=self._monitor, args=(act,),
                                       name=f"encbilat-monitor-{run_id}", daemon=True)
@@ -410,6 +427,13 @@ class Supervisor:
             cols, data = list(result["columns"]), np.asarray(result["data"], np.float64)
 
             def store(db: Any) -> None:
+                prev = crud.get_run(db, rid)
+                if prev is not None and prev["status"] in crud.FINAL_STATUSES \
+                        and prev.get("n_samples"):
+                    # records are keyed by run id: a second result (a retried task)
+                    # never writes the run twice
+                    log.warning("run %d: already stored; ignoring a second record", rid)
+                    return
                 if data.size:
                     crud.append_samples(db, rid, cols, data)
                 crud.add_events(db, rid, result.get("events") or [])

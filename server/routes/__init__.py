@@ -14,6 +14,7 @@ from server.routes import (
     runs,
     safety,
     samples,
+    sweeps,
     tokens,
 )
 
@@ -22,4 +23,5 @@ __all__ = ["ROUTERS"]
 ROUTERS: list[APIRouter] = [
     health.router, login.router, tokens.router, runs.router, samples.router,
     compare.router, keys.router, models.router, safety.router, live.router,
+    sweeps.router,
 ]
