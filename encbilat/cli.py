@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "node": ("encbilat.node.cli", "run the leader or follower node in real time"),
     "arm-sim": ("encbilat.plant.remote", "serve a simulated arm over the remote-driver protocol"),
     "group": ("encbilat.crypto.cli", "generate, inspect or validate ElGamal groups"),
+    "sweep": ("encbilat.sweep_cli", "run a parameter sweep on a lab server (one batch trial "
+              "per grid point)"),
     "bench": ("encbilat.bench_cli", "run a benchmark (crypto, trial, realtime) and print JSON"),
 }
 

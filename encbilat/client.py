@@ -149,6 +149,56 @@ class Lab:
         with np.load(io.BytesIO(raw), allow_pickle=False) as z:
             return {str(c): np.asarray(z[str(c)]) for c in z["columns"]}
 
+    # -- sweeps ------------------------------------------------------------------------
+    def sweep(self, base: dict[str, Any], grid: dict[str, Iterable[Any]], *,
+              combine: str = "product", name: str = "", tags: Iterable[str] = (),
+              notes: str = "") -> dict[str, Any]:
+        """Start a sweep: one batch run per grid point (``combine``: product or zip).
+
+        ``base`` is a run request (scenario, mode, group, period_s, duration_s, ...);
+        ``grid`` maps a field (or ``"overrides.<scenario field>"``) to its values.
+        Returns the sweep with its points and run ids.
+        """
+        body = {"base": dict(base), "grid": {k: list(v) for k, v in grid.items()},
+                "combine": combine, "name": name, "tags": list(tags), "notes": notes}
+        return self._request("POST", "/sweeps", json=body)  # type: ignore[no-any-return]
+
+    def sweep_status(self, sweep_id: int) -> dict[str, Any]:
+        """One sweep: status, progress, per-point outcome and metrics."""
+        return self._request("GET", f"/sweeps/{sweep_id}")  # type: ignore[no-any-return]
+
+    def sweeps(self, *, limit: int = 50, offset: int = 0) -> list[dict[str, Any]]:
+        """Sweep summaries, newest first."""
+        return self._request("GET", "/sweeps", params={  # type: ignore[no-any-return]
+            "limit": limit, "offset": offset})["items"]
+
+    def cancel_sweep(self, sweep_id: int, *, stop_running: bool = False) -> dict[str, Any]:
+        """Cancel the points not yet run (``stop_running``: stop running ones too)."""
+        return self._request("DELETE", f"/sweeps/{sweep_id}",  # type: ignore[no-any-return]
+                             params={"stop_running": stop_running})
+
+    def wait_sweep(self, sweep_id: int, *,
+                   progress: Callable[[dict[str, Any]], None] | None = None,
+                   timeout: float | None = None, poll_s: float = 0.5) -> dict[str, Any]:
+        """Poll until no point of the sweep is queued or running; return the sweep.
+
+        ``progress(sweep)`` is called after every poll (``sweep["progress"]`` is 0..1).
+
+        Raises:
+            TimeoutError: the sweep did not end within ``timeout`` seconds.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            sw = self.sweep_status(sweep_id)
+            if progress is not None:
+                progress(sw)
+            if sw["status"] != "running":
+                return sw
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"sweep {sweep_id} is still running after {timeout} s "
+                                   f"({sw['progress']:.0%} done)")
+            time.sleep(poll_s)
+
     # -- keys, safety, status ------------------------------------------------------------
     def keys(self) -> dict[str, Any]:
         """Per node: group, epoch, public-key fingerprint (never a secret)."""
