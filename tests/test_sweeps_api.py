@@ -3,7 +3,11 @@ bad grids, auth; plus the grid expansion itself."""
 
 from __future__ import annotations
 
+import json
+import os
 import sqlite3
+import subprocess
+import sys
 from typing import Any
 
 import httpx
@@ -188,3 +192,41 @@ def test_sweep_auth(lab: LabServer, tokens: dict[str, str], op: httpx.Client) ->
     assert op.get("/sweeps/999999").status_code == 404
     assert op.delete("/sweeps/999999").status_code == 404
     wait_sweep(op, sid)
+
+
+def _cli(lab: LabServer, token: str, *args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "ENCBILAT_TOKEN": token, "ENCBILAT_URL": lab.url}
+    return subprocess.run([sys.executable, "-m", "encbilat.cli", "sweep", *args], env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_sweep_json_and_table(lab: LabServer, tokens: dict[str, str]) -> None:
+    res = _cli(lab, tokens["operator"], "--base", "scenario=free-motion,mode=plain",
+               "--base", "duration_ms=200", "--grid", "period_ms=10,20",
+               "--grid", "overrides.amplitude=0.1,0.3", "--name", "cli", "--json")
+    assert res.returncode == 0, res.stderr
+    sw = json.loads(res.stdout)
+    assert sw["status"] == "completed" and sw["n_points"] == 4 and sw["name"] == "cli"
+    assert sw["fields"] == ["period_s", "overrides.amplitude"]
+    assert [p["point"]["period_s"] for p in sw["points"]] == [0.01, 0.01, 0.02, 0.02]
+    assert [p["metrics"]["steps"] for p in sw["points"]] == [20, 20, 10, 10]
+    assert "100.0%" in res.stderr and "4/4 points" in res.stderr  # the progress bar
+    res = _cli(lab, tokens["operator"], "--base", "scenario=free-motion,mode=plain",
+               "--base", "duration_s=0.1", "--grid", "seed=1,2", "--zip",
+               "--grid", "overrides.amplitude=0.1,0.2")
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert lines[0].split()[:4] == ["#", "seed", "overrides.amplitude", "outcome"]
+    assert len(lines) == 3 and all("completed" in ln for ln in lines[1:])
+
+
+def test_cli_sweep_refusals(lab: LabServer, tokens: dict[str, str]) -> None:
+    res = _cli(lab, tokens["operator"], "--base", "scenario=free-motion,mode=plain",
+               "--grid", "colour=red,blue")
+    assert res.returncode == 2 and "grid.colour" in res.stderr, res.stderr
+    res = _cli(lab, tokens["viewer"], "--base", "scenario=free-motion", "--grid", "seed=1")
+    assert res.returncode == 2 and "operator" in res.stderr
+    res = _cli(lab, "", "--grid", "seed=1")
+    assert res.returncode == 2 and "ENCBILAT_TOKEN" in res.stderr
+    res = _cli(lab, tokens["operator"], "--grid", "period_ms=a,b")
+    assert res.returncode == 2 and "period_ms" in res.stderr
