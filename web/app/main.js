@@ -11,6 +11,7 @@ const PAGES = {
   compare: () => import("./compare.js"),
   keys: () => import("./keys.js"),
   models: () => import("./models.js"),
+  sweeps: () => import("./sweeps.js"),
 };
 
 const main = document.getElementById("main");
