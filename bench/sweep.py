@@ -8,10 +8,14 @@ server (``encbilat serve`` in a subprocess, SQLite in a temp dir):
    the server pointed at it with ``batch_cluster``.
 
 Reported: wall time of each (POST /sweeps until the last point is stored), their ratio
-(target ≥ 1.7× on 2 cores), the mean per-run time (started → ended, as the server
-records it) and the per-trial overhead of the cluster path against the local pool:
+(target ≥ 1.7× on 2 cores), after an untimed warm-up sweep of up to 8 short points on
+each path (the cluster connection and the workers' imports), the mean per-run time
+(started → ended, as the server records it) and the per-trial overhead of the cluster
+path against the local pool:
 ``wall_cluster × workers / points − wall_local / points`` (what each trial costs beyond
-the local pool's per-trial time, once the parallelism is taken out).
+the local pool's per-trial time, once the parallelism is taken out), and per path the
+mean time each run spends beyond its own compute (``per_trial_overhead_s``: run time
+minus simulated duration / real-time factor), with the difference between the paths.
 
 The JSON starts with the machine calibration (µs per 2048-bit modular multiplication)
 so numbers from different machines can be compared.
@@ -133,6 +137,13 @@ def _run_sweep(server: _Server, base: dict[str, Any], grid: dict[str, list[Any]]
     from encbilat.client import Lab
 
     with Lab(server.url, server.token, timeout=60) as lab:
+        # warm-up (not timed): the server's first batch trial connects to the cluster
+        # and each worker imports encbilat once; a lab cluster is long-lived
+        t0 = time.perf_counter()
+        warm = lab.sweep({**base, "duration_s": 0.2}, {"seed": list(range(8))[:len(
+            grid["seed"])]}, name="bench warm-up")
+        lab.wait_sweep(warm["id"], timeout=timeout, poll_s=0.05)
+        warmup_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         sw = lab.sweep(base, grid, name="bench")
         done = lab.wait_sweep(sw["id"], timeout=timeout, poll_s=0.05)
@@ -141,15 +152,21 @@ def _run_sweep(server: _Server, base: dict[str, Any], grid: dict[str, list[Any]]
         executor = lab.status().get("executor")
     per_run = [_ts(r["ended"]) - _ts(r["started"]) for r in runs if r["started"] and r["ended"]]
     rtf = [r["metrics"].get("realtime_factor") for r in runs]
+    # run time (server's started -> ended) minus the trial's own compute time
+    # (simulated duration / real-time factor): process start, imports, transfer, storing
+    overhead = [_ts(r["ended"]) - _ts(r["started"]) - r["duration_s"] / f
+                for r, f in zip(runs, rtf, strict=True) if r["started"] and r["ended"] and f]
     workers = {e["detail"]["worker"] for r in runs for e in r.get("events", [])
                if e.get("kind") == "cluster"}
     n = len(done["points"])
     return {
-        "executor": executor, "status": done["status"], "outcomes": done["outcomes"],
+        "executor": executor, "warmup_wall_s": warmup_s, "status": done["status"],
+        "outcomes": done["outcomes"],
         "points": n, "wall_s": wall, "wall_per_point_s": wall / n,
         "run_time_mean_s": statistics.fmean(per_run) if per_run else None,
         "run_time_max_s": max(per_run) if per_run else None,
         "realtime_factor_mean": statistics.fmean(x for x in rtf if x) if any(rtf) else None,
+        "per_trial_overhead_s": statistics.fmean(overhead) if overhead else None,
         "cluster_workers_used": len(workers) if workers else None,
     }
 
@@ -189,6 +206,11 @@ def run(points: int = 16, duration: float = 6.0, period: float = 0.02,
     out["cluster_overhead_per_trial_s"] = cl["wall_s"] * workers / points - loc["wall_s"] / points
     if loc["run_time_mean_s"] and cl["run_time_mean_s"]:
         out["run_time_overhead_s"] = cl["run_time_mean_s"] - loc["run_time_mean_s"]
+    if loc["per_trial_overhead_s"] is not None and cl["per_trial_overhead_s"] is not None:
+        # > 0: the cluster path costs more per trial than the local pool (a spawned
+        # process per trial there, warm worker processes here)
+        out["cluster_minus_local_overhead_per_trial_s"] = (cl["per_trial_overhead_s"]
+                                                          - loc["per_trial_overhead_s"])
     return out
 
 
