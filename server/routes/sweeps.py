@@ -18,6 +18,7 @@ from server import crud
 from server import sweeps as sw
 from server.deps import CtxDep, DbDep, OperatorDep, ViewerDep
 from server.schemas import MAX_DB_ID, DbId, OverrideValue, RunCreate, Tag, _Body
+from server.storage import utcnow
 from server.supervisor import Conflict
 
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
@@ -52,9 +53,10 @@ def _grid_name(loc0: Any, point: dict[str, Any]) -> str | None:
     return None
 
 
-def _validate_points(body: SweepCreate, ctx: Any) -> tuple[list[dict[str, Any]],
-                                                            list[dict[str, Any]]]:
-    """``(points, configs)``: every point checked like POST /runs; raises 422s."""
+def _validate_points(body: SweepCreate, ctx: Any) -> tuple[
+        list[dict[str, Any]], list[dict[str, Any]], RunCreate]:
+    """``(points, configs, first point's request)``: every point checked like POST /runs;
+    raises 422s."""
     s = ctx.settings
     if "kind" in body.base and body.base["kind"] != "batch":
         raise _invalid(("base", "kind"), "sweeps run batch trials only (kind='batch'); "
@@ -76,11 +78,12 @@ def _validate_points(body: SweepCreate, ctx: Any) -> tuple[list[dict[str, Any]],
         default_model = crud.get_default_model(db)
         models: dict[int, dict[str, Any] | None] = {}
         configs = []
+        first: RunCreate | None = None
         for i, point in enumerate(points):
             raw = sw.apply_point(body.base, point)
             raw.pop("kind", None)
             try:
-                run = RunCreate.model_validate({**raw, "tags": [], "notes": ""})
+                run = RunCreate.model_validate(raw)
             except ValidationError as exc:
                 errors = []
                 for e in exc.errors():
@@ -92,6 +95,7 @@ def _validate_points(body: SweepCreate, ctx: Any) -> tuple[list[dict[str, Any]],
                     errors.append({"loc": ("body", *where), "type": e.get("type", ""),
                                    "msg": f"point {i} {point}: {e.get('msg', '')}"})
                 raise RequestValidationError(errors) from None
+            first = first or run
             if run.duration_s is not None and run.duration_s > s.max_duration_s:
                 where = ("grid", "duration_s") if "duration_s" in point else (
                     "base", "duration_s")
@@ -126,7 +130,8 @@ def _validate_points(body: SweepCreate, ctx: Any) -> tuple[list[dict[str, Any]],
                     f"point {i} {point}: the scenario's duration {duration} s exceeds the "
                     f"limit {s.max_duration_s} s (setting max_duration_s); pass duration_s"))
             configs.append(config)
-    return points, configs
+    assert first is not None  # count_points refused an empty grid
+    return points, configs, first
 
 
 def _live(ctx: Any) -> dict[int, float]:
@@ -137,11 +142,13 @@ def _live(ctx: Any) -> dict[int, float]:
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_sweep(body: SweepCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Validate every point, then create and queue one batch run per point."""
-    points, configs = _validate_points(body, ctx)
+    points, configs, first = _validate_points(body, ctx)
     ctx.supervisor.check_can_start("batch")
     base = dict(body.base)
-    base_tags = [str(t) for t in base.get("tags") or []]
-    base_notes = str(base.get("notes") or "")
+    base_tags, base_notes = list(first.tags), first.notes  # validated (Tag, length)
+    if len({*base_tags, *body.tags}) + 1 > 32:
+        raise _invalid(("tags",), "a run has at most 32 tags: the base's and the sweep's "
+                       "tags plus 'sweep:<id>' would give more")
 
     def tx(db: Any) -> tuple[int, list[int]]:
         sid = sw.create_sweep(db, name=body.name, operator=who.actor, base=base,
@@ -172,7 +179,8 @@ def create_sweep(body: SweepCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, 
             reason = f"sweep could not queue this point: {exc}"
             rest = run_ids[k:]
             ctx.storage.write(lambda db, rest=rest, reason=reason: [crud.update_run(
-                db, r, status="cancelled", incomplete_reason=reason) for r in rest])
+                db, r, status="cancelled", incomplete_reason=reason, ended=utcnow())
+                for r in rest])
             ctx.storage.write(lambda db: sw.mark_cancelled(db, sweep_id, actor="server"))
             break
     with ctx.storage.reader() as db:
