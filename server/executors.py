@@ -34,6 +34,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Protocol
 
+from encbilat import __version__ as _VERSION
 from server.worker import worker_main
 
 __all__ = ["PROGRESS_TOPIC", "DaskExecutor", "Executor", "LocalPoolExecutor",
@@ -138,7 +139,10 @@ def run_trial_task(backend_spec: str, run_id: int, config: dict[str, Any]) -> di
         out = load_backend(backend_spec).run(config, progress=progress, stop=stop)
     finally:
         done.set()
-    return {"run_id": run_id, "columns": list(out.columns), "data": out.data,
+    from encbilat import __version__
+
+    return {"run_id": run_id, "encbilat_version": __version__,
+            "columns": list(out.columns), "data": out.data,
             "metrics": out.metrics, "events": out.events, "stopped": bool(out.stopped),
             "keys": out.keys, "worker": worker.address}
 
@@ -209,6 +213,12 @@ class _DaskConn:
                        f"{payload.get('run_id')} for run {self.run_id}; not stored"), final=True)
             return
         worker = str(payload.pop("worker", ""))
+        theirs = payload.pop("encbilat_version", None)
+        if theirs != _VERSION:  # results are only comparable from the same install
+            self._put(("error", f"Dask worker {worker} runs encbilat {theirs}, the server "
+                       f"{_VERSION}: install the same pinned version on every machine; the "
+                       "record was not stored"), final=True)
+            return
         with self._cv:
             workers = list(self._workers)
         if worker and (not workers or workers[-1] != worker):

@@ -79,3 +79,20 @@ def test_storage_open_applies_migrations_and_wal(tmp_path: Path) -> None:
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     names = [r[0] for r in conn.execute("SELECT name FROM _sqlite_migrations ORDER BY id")]
     assert names == migrations.MIGRATION_NAMES
+
+
+def test_sweeps_migration_links_runs_to_sweeps(tmp_path: Path) -> None:
+    db = sqlite_utils.Database(tmp_path / "s.db")
+    migrations.apply(db, stop_before="0006_sweeps")
+    db["runs"].insert({"created": "2026-01-01T00:00:00", "status": "completed",
+                       "kind": "batch", "scenario": "free-motion", "mode": "plain"})
+    migrations.apply(db)
+    assert {"id", "base", "grid", "combine", "points", "cancelled"} <= set(
+        db["sweeps"].columns_dict)
+    assert {"sweep_id", "sweep_index"} <= set(db["runs"].columns_dict)
+    old = next(db["runs"].rows)
+    assert old["sweep_id"] is None and old["sweep_index"] is None  # runs before sweeps
+    assert any(ix.columns == ["sweep_id", "sweep_index"] for ix in db["runs"].indexes)
+    sid = db["sweeps"].insert({"created": "x", "base": "{}", "grid": "{}",
+                               "combine": "zip", "points": "[]"}).last_pk
+    assert db["sweeps"].get(sid)["tags"] == "[]" and db["sweeps"].get(sid)["name"] == ""

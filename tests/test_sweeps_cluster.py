@@ -136,15 +136,17 @@ def _task_worker(client: Client, run_id: int) -> str | None:
 def test_killed_worker_task_is_retried_elsewhere_without_duplicates(
         tmp_path: Path, cluster: LocalCluster) -> None:
     server = _server(tmp_path, "kill", "test_server_fakes:FakeTrialBackend", cluster)
-    base = {"scenario": "free-motion", "mode": "plain", "duration_s": 1.0,
-            "overrides": {"sleep_s": 0.03}}  # 50 steps, ~1.5 s each
+    # 150 steps of >= 30 ms: the kill lands seconds before the first point would end
+    base = {"scenario": "free-motion", "mode": "plain", "duration_s": 3.0,
+            "overrides": {"sleep_s": 0.03}}
     try:
         with Lab(server.url, str(server.admin_token)) as lab, \
                 Client(cluster.scheduler_address, set_as_default=False) as client:
             sw = lab.sweep(base, {"seed": [1, 2, 3, 4]})
             first = sw["points"][0]["run_id"]
-            wait_for(lambda: (lab.run(first)["progress"] or 0) > 0.2, timeout=60)
+            wait_for(lambda: (lab.run(first)["progress"] or 0) > 0.1, timeout=60)
             victim = wait_for(lambda: _task_worker(client, first), timeout=30)
+            assert (lab.run(first)["progress"] or 0) < 0.8
             pids = client.run(os.getpid)
             os.kill(pids[victim], signal.SIGKILL)
             t_kill = time.monotonic()
@@ -159,7 +161,7 @@ def test_killed_worker_task_is_retried_elsewhere_without_duplicates(
             assert cl[0]["detail"]["worker"] != victim
             for p in done["points"]:
                 s = lab.samples(p["run_id"], columns=["step"])
-                assert s["step"].tolist() == list(range(50))  # one complete record
+                assert s["step"].tolist() == list(range(150))  # one complete record
         rows = _stored(server.db, done["id"])
         assert [r[0] for r in rows] == [0, 1, 2, 3]  # no lost points, none twice
         with sqlite3.connect(server.db) as con:
@@ -205,5 +207,32 @@ def test_unreachable_cluster_fails_the_run_with_the_reason(tmp_path: Path) -> No
             assert run["status"] == "failed"
             assert "cannot reach the Dask scheduler" in run["fault_summary"]
             assert "batch_cluster" in run["fault_summary"]
+    finally:
+        server.stop()
+
+
+def _set_version(v: str) -> str:
+    import encbilat
+
+    old, encbilat.__version__ = encbilat.__version__, v
+    return old
+
+
+def test_worker_with_another_encbilat_version_is_refused(tmp_path: Path,
+                                                         cluster: LocalCluster) -> None:
+    server = _server(tmp_path, "version", "test_server_fakes:FakeTrialBackend", cluster)
+    try:
+        with Client(cluster.scheduler_address, set_as_default=False) as client:
+            olds = client.run(_set_version, "0.0.0-other")
+            try:
+                with Lab(server.url, str(server.admin_token)) as lab:
+                    run = lab.wait(lab.start_trial("free-motion", mode="plain")["id"],
+                                   timeout=60)
+            finally:
+                for old in set(olds.values()):
+                    client.run(_set_version, old)
+        assert run["status"] == "failed" and run["n_samples"] == 0
+        assert "runs encbilat 0.0.0-other" in run["fault_summary"]
+        assert "same pinned version" in run["fault_summary"]
     finally:
         server.stop()
