@@ -36,6 +36,7 @@ import migrations
 from encbilat import __version__
 from server import auth, crud
 from server.deps import AppContext
+from server.executors import make_executor
 from server.live import LiveHub
 from server.nodes import NodeBackend, merge_node_recovery
 from server.realtime import RealtimeBackend, RealtimeUnavailable
@@ -205,7 +206,8 @@ def create_app(settings: Settings | None = None, *,
     supervisor = Supervisor(storage, hub, backend_spec=s.trial_backend,
                             workers=s.batch_workers, recovery_dir=s.recovery_dir,
                             realtime=realtime, shutdown_timeout_s=s.shutdown_timeout_s,
-                            key_rotation_interval_s=s.key_rotation_interval_s)
+                            key_rotation_interval_s=s.key_rotation_interval_s,
+                            executor=make_executor(s))
     supervisor.recovery_scan = lambda active: recover(ctx, skip=active)
     ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
                      backend=backend, limiter=auth.LoginLimiter(

@@ -15,6 +15,7 @@ from server.routes import (
     runs,
     safety,
     samples,
+    sweeps,
     tokens,
 )
 
@@ -24,4 +25,5 @@ ROUTERS: list[APIRouter] = [
     health.router, login.router, tokens.router, runs.router, samples.router,
     compare.router, keys.router, models.router, safety.router, live.router,
     preflight.router,
+    sweeps.router,
 ]
