@@ -135,7 +135,7 @@ def _startup(ctx: AppContext) -> None:
     if bridge is not None:
         bridge.start()
         print(f"encbilat serve: 3D scene on 127.0.0.1:{bridge.port} (loopback only), "
-              f"relayed at /viser/", flush=True)
+              f"relayed at /viser/ (direct connections are refused)", flush=True)
     host = "127.0.0.1" if s.host in ("0.0.0.0", "::") else s.host  # noqa: S104
     print(f"encbilat serve: console at http://{host}:{s.port}/  "
           f"(API docs at http://{host}:{s.port}/docs, database {s.db_path})", flush=True)
@@ -258,7 +258,8 @@ def _mount_scene(app: FastAPI, ctx: AppContext, bridge: Any) -> None:
             return False
         return auth.role_allows(principal.role, control_role)
 
-    mount_viser(app, lambda: bridge.port, require_role("viewer"), can_control=can_control)
+    mount_viser(app, lambda: bridge.port, require_role("viewer"), can_control=can_control,
+                upstream_headers=bridge.relay_headers)
 
 
 def schema_version(ctx: AppContext) -> str | None:

@@ -1,8 +1,11 @@
 """The Viser 3D scene of the leader and follower arms.
 
-One :class:`Scene` owns one ``viser.ViserServer`` bound to **loopback only** (Viser has
-no authentication; the lab server relays it under ``/viser/`` behind the console
-login, see :mod:`server.viser_proxy`). It shows:
+One :class:`Scene` owns one ``viser.ViserServer`` bound to **loopback only**. Viser has
+no authentication and loopback is not a trust boundary, so the listener answers 403 to
+every HTTP request and WebSocket handshake that does not carry this process's random
+access key (:meth:`Scene.relay_headers`, checked before the handshake); only the lab
+server's relay under ``/viser/`` (behind the console login, see
+:mod:`server.viser_proxy`) has the key. It shows:
 
 * both two-axis arms side by side (base, yaw column, pitch link, end effector),
   labelled, posed from live telemetry at ≤ 60 Hz (:meth:`Scene.update` drops faster
@@ -36,12 +39,16 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
+import hmac
+import http
 import ipaddress
 import logging
 import math
+import secrets
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -54,6 +61,7 @@ from encbilat.plant.kinematics import ArmGeometry, clamp_joints, forward, invers
 
 __all__ = [
     "ENV_KINDS",
+    "SCENE_KEY_HEADER",
     "TELEMETRY_KEYS",
     "ArmHandle",
     "Scene",
@@ -83,6 +91,9 @@ TELEMETRY_KEYS: tuple[str, ...] = (
     "fingerprint_f",
 )
 """Keys :meth:`Scene.update` understands (angles rad, torques Nm, sink in degrees)."""
+
+SCENE_KEY_HEADER = "X-Encbilat-Scene-Key"
+"""Header carrying the scene's per-process access key (only the in-process relay has it)."""
 
 # Colours (RGB 0..255).
 _GREY = (160, 160, 170)
@@ -154,6 +165,48 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+_GATE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _gated_viser_serve(key: bytes, used: list[bool]) -> Iterator[None]:
+    """While a ``ViserServer`` is built, wrap websockets' ``serve`` so that viser's
+    listener checks :data:`SCENE_KEY_HEADER` in websockets' documented
+    ``process_request`` hook, i.e. *before* the WebSocket handshake and before any
+    HTTP file is served.
+
+    Why this way: viser (pinned, unmodified) has no auth option and calls
+    ``websockets.asyncio.server.serve(..., process_request=<its file server>)`` from its
+    server thread; ``ViserServer.__init__`` returns only after that call has bound the
+    port, so the window is exactly the constructor. The original ``process_request``
+    still runs for requests that pass. ``used`` records that the wrapper ran, so the
+    caller can fail closed if a future viser stops going through it.
+    """
+    import websockets.asyncio.server as ws_server
+
+    original = ws_server.serve
+
+    def serve(handler: Any, *args: Any, process_request: Any = None, **kwargs: Any) -> Any:
+        inner = process_request
+
+        def gate(connection: Any, request: Any) -> Any:
+            presented = request.headers.get(SCENE_KEY_HEADER, "")
+            if not hmac.compare_digest(presented.encode("utf-8", "replace"), key):
+                # Same answer for a missing and a wrong key; nothing of the scene leaves.
+                return connection.respond(http.HTTPStatus.FORBIDDEN, "Forbidden\n")
+            return None if inner is None else inner(connection, request)
+
+        used.append(True)
+        return original(handler, *args, process_request=gate, **kwargs)
+
+    with _GATE_LOCK:
+        ws_server.serve = serve  # type: ignore[assignment,misc]
+        try:
+            yield
+        finally:
+            ws_server.serve = original  # type: ignore[misc]
 
 
 class ArmHandle:
@@ -397,7 +450,19 @@ class Scene:
         self.last_target: tuple[float, float] | None = None
         """Last (yaw, pitch) in rad sent to :meth:`on_target` callbacks."""
 
-        self._server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
+        # Per-process key the relay presents; any other local client gets 403 (loopback
+        # is not a trust boundary: every local user can reach 127.0.0.1 ports).
+        self._access_key = secrets.token_urlsafe(32)
+        used: list[bool] = []
+        with _gated_viser_serve(self._access_key.encode("ascii"), used):
+            self._server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
+        if not used:
+            self._server.stop()
+            raise ConfigError(
+                "the installed viser did not start its listener through "
+                "websockets.asyncio.server.serve, so the scene's access check cannot be "
+                "installed; refusing to expose an unauthenticated scene (pin viser==1.1.1)"
+            )
         self._server.scene.set_up_direction("+z")
         # Frame both arms (viser's default camera at (3, 3, 3) shows them tiny).
         self._server.initial_camera.position = (0.9, 0.12, 0.5)
@@ -417,6 +482,13 @@ class Scene:
     def port(self) -> int:
         """The TCP port viser actually bound (loopback)."""
         return int(self._server.get_port())
+
+    def relay_headers(self) -> dict[str, str]:
+        """Headers the in-process relay must send to reach viser (HTTP and WebSocket).
+
+        The key lives only in this process's memory: never log or return it.
+        """
+        return {SCENE_KEY_HEADER: self._access_key}
 
     @property
     def server(self) -> viser.ViserServer:

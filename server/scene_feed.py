@@ -127,6 +127,12 @@ class SceneBridge:
                                "has not run)")
         return self.scene.port
 
+    def relay_headers(self) -> dict[str, str]:
+        """The scene's access headers for the in-process relay (never sent to clients)."""
+        if self.scene is None:
+            raise RuntimeError("the scene is not started")
+        return self.scene.relay_headers()
+
     def close(self) -> None:
         """Stop the feed and the scene."""
         if self.scene is not None:

@@ -1,7 +1,9 @@
 """Authenticated relay of the loopback-only Viser server under ``/viser/``.
 
-Viser has no authentication, so :class:`server.scene.Scene` binds to 127.0.0.1 and the
-lab server relays it behind the console login:
+Viser has no authentication, so :class:`server.scene.Scene` binds to 127.0.0.1, refuses
+(403) every request without its per-process access key, and the lab server relays it
+behind the console login, presenting that key upstream (``upstream_headers``, by default
+``Scene.relay_headers()``); the key is never sent to the browser:
 
 * ``GET /viser`` → 307 to ``/viser/`` (so the page's relative URLs resolve under the
   prefix);
@@ -120,6 +122,18 @@ def _port_getter(target: Any) -> Callable[[], int]:
     )
 
 
+def _headers_getter(target: Any, upstream_headers: Any) -> Callable[[], dict[str, str]]:
+    """Where the relay gets the scene's access headers (see ``Scene.relay_headers``)."""
+    if upstream_headers is not None:
+        if callable(upstream_headers):
+            return upstream_headers  # type: ignore[no-any-return]
+        fixed = dict(upstream_headers)
+        return lambda: dict(fixed)
+    if hasattr(target, "relay_headers"):
+        return target.relay_headers  # type: ignore[no-any-return]
+    return dict
+
+
 def ws_guard(
     auth_dependency: Callable[..., Any],
 ) -> Callable[[HTTPConnection], Awaitable[None]]:
@@ -167,6 +181,7 @@ def build_viser_router(
     prefix: str = "/viser",
     allowed_origins: tuple[str, ...] = (),
     can_control: Callable[[HTTPConnection], Any] | None = None,
+    upstream_headers: dict[str, str] | Callable[[], dict[str, str]] | None = None,
 ) -> APIRouter:
     """The relay's routes (see the module docstring) as an ``APIRouter``.
 
@@ -183,10 +198,14 @@ def build_viser_router(
             arms (drag, click)? If it returns False the connection is read-only (only
             :data:`VIEW_ONLY_CLIENT_MESSAGES` go upstream). None: every authenticated
             connection may.
+        upstream_headers: headers sent to viser on every relayed request and handshake
+            (the scene's access key); default: ``target.relay_headers()`` if the target
+            has it.
     """
     if not prefix.startswith("/") or prefix.endswith("/"):
         raise ValueError(f"prefix must start and not end with '/'; got {prefix!r}")
     get_port = _port_getter(target)
+    get_headers = _headers_getter(target, upstream_headers)
     allowed = frozenset(o.rstrip("/").lower() for o in allowed_origins)
     router = APIRouter(dependencies=[Depends(auth_dependency)], include_in_schema=False)
 
@@ -202,7 +221,8 @@ def build_viser_router(
         if any(seg == ".." for seg in path.split("/")):
             raise HTTPException(status_code=404, detail="not found")
         url = f"http://{_UPSTREAM_HOST}:{get_port()}/{path}"
-        headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
+        headers = {**get_headers(),
+                   "accept-encoding": request.headers.get("accept-encoding", "identity")}
         try:
             async with httpx.AsyncClient(timeout=10.0) as client:
                 req = client.build_request("GET", url, params=request.query_params, headers=headers)
@@ -235,7 +255,7 @@ def build_viser_router(
                 allowed_ctl = await allowed_ctl
             read_only = not allowed_ctl
         await _relay_ws(websocket, f"ws://{_UPSTREAM_HOST}:{get_port()}/{path}",
-                        read_only=read_only)
+                        read_only=read_only, headers=get_headers())
 
     router.add_api_websocket_route(prefix, viser_ws)
     router.add_api_websocket_route(prefix + "/{path:path}", viser_ws)
@@ -250,6 +270,7 @@ def mount_viser(
     prefix: str = "/viser",
     allowed_origins: tuple[str, ...] = (),
     can_control: Callable[[HTTPConnection], Any] | None = None,
+    upstream_headers: dict[str, str] | Callable[[], dict[str, str]] | None = None,
 ) -> None:
     """Add the authenticated ``/viser/`` relay to ``app``.
 
@@ -264,6 +285,8 @@ def mount_viser(
             server's own origin always is); others are closed with 1008.
         can_control: ``conn -> bool``: may this WebSocket drag/click (command the
             arms)? False makes it read-only (see the module docstring).
+        upstream_headers: headers for viser (the scene's access key); default
+            ``target.relay_headers()`` when ``target`` is a Scene.
 
     Examples:
         >>> from fastapi import FastAPI
@@ -274,7 +297,8 @@ def mount_viser(
     """
     app.include_router(
         build_viser_router(target, auth_dependency, prefix=prefix,
-                           allowed_origins=allowed_origins, can_control=can_control)
+                           allowed_origins=allowed_origins, can_control=can_control,
+                           upstream_headers=upstream_headers)
     )
 
 
@@ -290,12 +314,14 @@ def _same_origin(websocket: WebSocket, allowed: frozenset[str]) -> bool:
     return bool(sep) and bool(host) and netloc == host
 
 
-async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool = False) -> None:
+async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool = False,
+                    headers: dict[str, str] | None = None) -> None:
     offered = [p for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
     try:
         upstream = await websockets.connect(
             upstream_url,
             subprotocols=offered or None,  # type: ignore[arg-type]
+            additional_headers=headers or None,
             max_size=50 * 1024 * 1024,
             compression=None,
             open_timeout=10.0,

@@ -74,7 +74,8 @@ def run(coro):
 
 
 def test_index_through_relay_with_auth(scene, relay):
-    direct = httpx.get(f"http://127.0.0.1:{scene.port}/", headers={"Accept-Encoding": "identity"})
+    direct = httpx.get(f"http://127.0.0.1:{scene.port}/",
+                       headers={**scene.relay_headers(), "Accept-Encoding": "identity"})
     r = httpx.get(f"http://{relay}/viser/", headers={**AUTH, "Accept-Encoding": "identity"})
     assert r.status_code == 200
     assert r.headers["content-type"].startswith("text/html")
@@ -162,7 +163,8 @@ def test_version_mismatch_close_code_is_forwarded(relay):
 def test_ws_guard_plain_predicate(scene):
     """A plain ``conn -> bool`` check: HTTP 401, WebSocket closed 1008 before accept."""
     app = FastAPI()
-    mount_viser(app, lambda: scene.port, ws_guard(lambda conn: conn.cookies.get("s") == "ok"))
+    mount_viser(app, lambda: scene.port, ws_guard(lambda conn: conn.cookies.get("s") == "ok"),
+                upstream_headers=scene.relay_headers)
     with serve(app) as addr:
         assert httpx.get(f"http://{addr}/viser/").status_code == 401
         ok = httpx.get(f"http://{addr}/viser/", cookies={"s": "ok"})

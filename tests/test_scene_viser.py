@@ -67,7 +67,7 @@ def run(coro):
 
 def test_initial_scene_has_both_arms_gizmo_and_estop(scene):
     async def go():
-        async with ViserWireClient(_url(scene)) as c:
+        async with ViserWireClient(_url(scene), headers=scene.relay_headers()) as c:
             assert c.subprotocol == VISER_SUBPROTOCOL
             await c.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
             return c.seen
@@ -102,7 +102,7 @@ def test_posture_follows_telemetry(scene):
     }
 
     async def go():
-        async with ViserWireClient(_url(scene)) as c:
+        async with ViserWireClient(_url(scene), headers=scene.relay_headers()) as c:
             await c.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
             assert scene.update(tel, force=True)
             await c.wait_for(_pose_is("/arms/leader/yaw", _q("z", 0.5)))
@@ -113,7 +113,7 @@ def test_posture_follows_telemetry(scene):
             assert scene.update({"theta_f_yaw": 0.1}, force=True)
             await c.wait_for(_pose_is("/arms/follower/yaw", _q("z", 0.1)))
         # A late joiner gets the current posture in the replayed state.
-        async with ViserWireClient(_url(scene)) as c2:
+        async with ViserWireClient(_url(scene), headers=scene.relay_headers()) as c2:
             await c2.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
             await c2.wait_for(_pose_is("/arms/leader/yaw/pitch", _q("y", -0.6)))
             await c2.wait_for(_pose_is("/arms/follower/yaw", _q("z", 0.1)))
@@ -133,7 +133,7 @@ def test_torques_contact_sink_and_status(scene):
     scene.set_environment("soft", block_angle_rad=0.3, sink_deg=0.0)
 
     async def go():
-        async with ViserWireClient(_url(scene)) as c:
+        async with ViserWireClient(_url(scene), headers=scene.relay_headers()) as c:
             await c.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
             sponge0 = await c.wait_for(_node_update("/env/rot/sponge", "scale", lambda v: True))
             t0 = sponge0["updates"]["scale"][1]
@@ -231,7 +231,7 @@ def test_drag_target_reaches_trial_queue(scene):
     outside = np.array([-0.3, -0.0001, -1.0]) + leader_T[:3, 3]  # unreachable
 
     async def go():
-        async with ViserWireClient(_url(scene)) as c:
+        async with ViserWireClient(_url(scene), headers=scene.relay_headers()) as c:
             await c.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
             await c.send("TransformControlsDragStartMessage", name="/target", owner="")
             await c.send(
@@ -282,7 +282,7 @@ def test_estop_button_stops_the_trial(scene):
     cb = scene.on_estop(stopped.set)
 
     async def go():
-        async with ViserWireClient(_url(scene)) as c:
+        async with ViserWireClient(_url(scene), headers=scene.relay_headers()) as c:
             button = await c.wait_for(lambda m: m["type"] == "GuiButtonMessage")
             assert not stopped.is_set()
             await c.send("GuiUpdateMessage", uuid=button["uuid"], updates={"value": True})
@@ -371,7 +371,7 @@ def test_feed_thread_polls_source_and_stops_on_close():
             sc.start_feed(source)
 
         async def go():
-            async with ViserWireClient(_url(sc)) as c:
+            async with ViserWireClient(_url(sc), headers=sc.relay_headers()) as c:
                 await c.wait_for(_pose_is("/arms/follower/yaw", _q("z", 1.0)))
 
         run(go())
