@@ -49,20 +49,78 @@ log = logging.getLogger("encbilat.server")
 API_PREFIX = "/api/v1"
 
 
-class BodySizeLimit:
-    """ASGI middleware: refuse request bodies over ``max_bytes`` with 413."""
+UPLOAD_PATHS = ("/api/v1/trajectories",)
+"""POST paths whose bodies may be up to ``max_upload_bytes`` (trajectory CSV uploads)."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+
+class BodySizeLimit:
+    """ASGI middleware: refuse request bodies over ``max_bytes`` with 413.
+
+    A declared ``Content-Length`` over the limit is refused at once. A body without one
+    (chunked) is read here up to the limit and then handed on; one byte more and the
+    answer is 413 (raising from ``receive`` inside the app would surface as FastAPI's
+    400 "error parsing the body").
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int, upload_bytes: int | None = None) -> None:
         self.app, self.max_bytes = app, max_bytes
+        self.upload_bytes = upload_bytes if upload_bytes is not None else max_bytes
+
+    def _limit(self, scope: Scope) -> int:
+        path = scope.get("path", "")
+        if scope.get("method") in ("POST", "PUT") and path.rstrip("/") in UPLOAD_PATHS:
+            return max(self.upload_bytes, self.max_bytes)
+        return self.max_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        limit = self._limit(scope)
+        declared = None
         for name, value in scope.get("headers", []):
-            if name == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
-                await self._reject(send)
+            if name == b"content-length":
+                if not value.isdigit():
+                    await self._reject(send, limit, 400)
+                    return
+                declared = int(value)
+        if declared is not None and declared > limit:
+            await self._reject(send, limit)
+            return
+        if declared is not None:
+            await self._pass_counted(scope, receive, send, limit)
+            return
+        # No Content-Length (chunked or none): buffer up to the limit first.
+        chunks: list[bytes] = []
+        seen = 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
                 return
+            if msg["type"] != "http.request":
+                continue
+            body = msg.get("body", b"")
+            seen += len(body)
+            if seen > limit:
+                await self._reject(send, limit)
+                return
+            chunks.append(body)
+            if not msg.get("more_body", False):
+                break
+        whole = b"".join(chunks)
+        delivered = False
+
+        async def replay() -> Message:
+            nonlocal delivered
+            if not delivered:
+                delivered = True
+                return {"type": "http.request", "body": whole, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _pass_counted(self, scope: Scope, receive: Receive, send: Send,
+                            limit: int) -> None:
         seen = 0
         started = False
 
@@ -71,7 +129,7 @@ class BodySizeLimit:
             msg = await receive()
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
-                if seen > self.max_bytes:
+                if seen > limit:  # more than the client declared
                     raise _TooLarge
             return msg
 
@@ -85,12 +143,16 @@ class BodySizeLimit:
             await self.app(scope, limited_receive, tracking_send)
         except _TooLarge:
             if not started:
-                await self._reject(send)
+                await self._reject(send, limit)
 
-    async def _reject(self, send: Send) -> None:
-        body = (b'{"detail":"request body too large: the limit is %d bytes '
-                b'(setting max_body_bytes)"}' % self.max_bytes)
-        await send({"type": "http.response.start", "status": 413,
+    async def _reject(self, send: Send, limit: int, status: int = 413) -> None:
+        if status == 413:
+            body = (b'{"detail":"request body too large: the limit is %d bytes '
+                    b'(setting %s)"}' % (limit, b"max_upload_bytes" if limit != self.max_bytes
+                                         else b"max_body_bytes"))
+        else:
+            body = b'{"detail":"malformed Content-Length header"}'
+        await send({"type": "http.response.start", "status": status,
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
@@ -100,8 +162,17 @@ class _TooLarge(Exception):
     pass
 
 
+def _private_dir(path: Path) -> None:
+    """Create ``path`` owner-only (0700); an existing directory is left as the admin made it."""
+    if not path.exists():
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        path.chmod(0o700)
+
+
 def _startup(ctx: AppContext) -> None:
     s = ctx.settings
+    for d in (s.recovery_dir, s.resolved_node_work_dir()):
+        _private_dir(Path(d))
     ctx.storage.open()
     for merged in merge_node_recovery(s.recovery_dir):
         log.warning("recovery: merged the real-time nodes' records into %s", merged)
@@ -188,7 +259,8 @@ def create_app(settings: Settings | None = None, *,
                             key_rotation_interval_s=s.key_rotation_interval_s)
     ctx = AppContext(settings=s, storage=storage, supervisor=supervisor, hub=hub,
                      backend=backend, limiter=auth.LoginLimiter(
-                         max_failures=s.login_max_failures, window_s=s.login_window_s))
+                         max_failures=s.login_max_failures, window_s=s.login_window_s,
+                         max_backoff_s=s.login_lockout_max_s))
     bridge = None
     if s.viser_enabled:
         from server.scene_feed import SceneBridge
@@ -217,7 +289,12 @@ def create_app(settings: Settings | None = None, *,
                   "samples, keys, plant models, safety. Authenticate with "
                   "'Authorization: Bearer <token>' (or the console's session cookie).")
     app.state.ctx = ctx
-    app.add_middleware(BodySizeLimit, max_bytes=s.max_body_bytes)
+    app.add_middleware(BodySizeLimit, max_bytes=s.max_body_bytes,
+                       upload_bytes=s.max_upload_bytes)
+    from server.origin import WebSocketOriginGuard
+
+    # Every WebSocket (/api/v1/live, /viser/ and any later one) gets the Origin check.
+    app.add_middleware(WebSocketOriginGuard, allowed_origins=s.allowed_origins)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -259,6 +336,7 @@ def _mount_scene(app: FastAPI, ctx: AppContext, bridge: Any) -> None:
         return auth.role_allows(principal.role, control_role)
 
     mount_viser(app, lambda: bridge.port, require_role("viewer"), can_control=can_control,
+                allowed_origins=tuple(ctx.settings.allowed_origins),
                 upstream_headers=bridge.relay_headers)
 
 

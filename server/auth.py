@@ -53,6 +53,7 @@ __all__ = [
     "csrf_for",
     "hash_token",
     "list_tokens",
+    "login_source",
     "new_token",
     "revoke_token",
     "role_allows",
@@ -181,7 +182,14 @@ def verify_session(db: sqlite_utils.Database, secret: str) -> Principal | None:
 
 
 class LoginLimiter:
-    """Failed logins per client in a sliding window; blocks after ``max_failures``.
+    """Per-source failed-login backoff.
+
+    Each source (see :func:`login_source`) may fail ``max_failures`` times per
+    ``window_s``; after that it waits ``window_s``, and every further failure after a
+    wait doubles the wait, up to ``max_backoff_s``. A good login clears the source.
+    The state is per source only, so one source cannot lock out another: on a shared
+    machine the source of a loopback client is its **local user id**, not the address
+    every local client shares.
 
     Example::
 
@@ -191,9 +199,13 @@ class LoginLimiter:
         (True, 0.0)
     """
 
-    def __init__(self, *, max_failures: int = 5, window_s: float = 60.0) -> None:
+    def __init__(self, *, max_failures: int = 5, window_s: float = 60.0,
+                 max_backoff_s: float = 900.0, max_sources: int = 10_000) -> None:
         self.max_failures, self.window_s = max_failures, window_s
+        self.max_backoff_s = max(max_backoff_s, window_s)
+        self.max_sources = max_sources
         self._fails: dict[str, deque[float]] = {}
+        self._blocked: dict[str, tuple[float, int]] = {}  # source -> (until, level)
         self._lock = threading.Lock()
 
     def _prune(self, key: str, now: float) -> deque[float]:
@@ -206,18 +218,104 @@ class LoginLimiter:
         """Seconds until ``key`` may try again (0 if it may now)."""
         now = time.monotonic()
         with self._lock:
-            q = self._prune(key, now)
-            if len(q) < self.max_failures:
-                return 0.0
-            return max(0.0, self.window_s - (now - q[0]))
+            until, _ = self._blocked.get(key, (0.0, 0))
+            return max(0.0, until - now)
 
     def failure(self, key: str) -> None:
-        """Record one failed attempt."""
+        """Record one failed attempt (may start or lengthen the source's backoff)."""
         now = time.monotonic()
         with self._lock:
-            self._prune(key, now).append(now)
+            if len(self._fails) > self.max_sources:  # bounded memory under a spray
+                stale = [k for k, q in self._fails.items()
+                         if not q or now - q[-1] > self.window_s]
+                for k in stale:
+                    self._fails.pop(k, None)
+            q = self._prune(key, now)
+            q.append(now)
+            until, level = self._blocked.get(key, (0.0, 0))
+            if level > 0 and now >= until:
+                # A failure right after a wait: double it (the source keeps guessing).
+                level += 1
+            elif len(q) >= self.max_failures:
+                level = max(level, 1)
+            else:
+                return
+            wait = min(self.window_s * 2 ** (level - 1), self.max_backoff_s)
+            self._blocked[key] = (now + wait, level)
+            q.clear()
 
     def success(self, key: str) -> None:
         """Forget the failures of ``key`` after a good login."""
         with self._lock:
             self._fails.pop(key, None)
+            self._blocked.pop(key, None)
+
+
+def _loopback_peer_uid(host: str, port: int, server: tuple[str, int] | None) -> int | None:
+    """The local user id owning the client end of a loopback TCP connection.
+
+    Read from ``/proc/net/tcp{,6}``: the row whose local address is the client's
+    (host, port) and whose remote port is the server's. None if not found (not Linux,
+    or the connection is gone).
+    """
+    import ipaddress
+
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return None
+    want_port = f"{port:04X}"
+    server_port = f"{server[1]:04X}" if server else None
+    candidates: list[tuple[str, str]] = []
+    if ip.version == 4:
+        packed = ip.packed[::-1].hex().upper()  # /proc prints the u32 in host order (LE)
+        candidates.append(("/proc/net/tcp", packed))
+        v6 = ipaddress.IPv6Address("::ffff:" + host).packed
+        candidates.append(("/proc/net/tcp6", "".join(
+            v6[i:i + 4][::-1].hex().upper() for i in range(0, 16, 4))))
+    else:
+        candidates.append(("/proc/net/tcp6", "".join(
+            ip.packed[i:i + 4][::-1].hex().upper() for i in range(0, 16, 4))))
+    for path, addr in candidates:
+        try:
+            with open(path, encoding="ascii") as fh:
+                next(fh, None)
+                for line in fh:
+                    cols = line.split()
+                    if len(cols) < 8:
+                        continue
+                    if cols[1] != f"{addr}:{want_port}":
+                        continue
+                    if server_port is not None and not cols[2].endswith(f":{server_port}"):
+                        continue
+                    return int(cols[7])
+        except OSError:
+            continue
+    return None
+
+
+def login_source(conn: Any) -> str:
+    """The limiter's key for a connection: the real peer, never a header.
+
+    ``conn.client`` is the TCP peer (uvicorn replaces it from ``X-Forwarded-For`` only
+    for proxies listed in the ``forwarded_allow_ips`` setting). A loopback peer is
+    keyed by its local user id (``uid:1000``), so local users cannot lock each other
+    out; any other peer by its address (IPv6 by its /64).
+    """
+    import ipaddress
+
+    client = getattr(conn, "client", None)
+    host = client.host if client else "unknown"
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return f"host:{host}"
+    if ip.is_loopback or (ip.version == 6 and ip.ipv4_mapped and ip.ipv4_mapped.is_loopback):
+        server = conn.scope.get("server") if hasattr(conn, "scope") else None
+        uid = _loopback_peer_uid(host, int(client.port), server)
+        if uid is not None:
+            return f"uid:{uid}"
+        return f"ip:{host}"
+    if ip.version == 6:
+        return f"ip6:{ipaddress.IPv6Network(f'{host}/64', strict=False).network_address}/64"
+    return f"ip:{host}"

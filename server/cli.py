@@ -14,6 +14,7 @@ stopped and their records stored.
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parallel batch-trial processes (default 1)")
     p.add_argument("--web-dir", type=Path, help="console static files (default web/dist "
                    "or web/)")
+    p.add_argument("--forwarded-allow-ips", help="comma-separated proxy addresses whose "
+                   "X-Forwarded-* headers are trusted (default: none)")
+    p.add_argument("--data-dir", type=Path, help="directory of trajectory CSVs runs may "
+                   "name (default: none, uploads only)")
     p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"),
                    help="uvicorn log level (default info)")
     return p
@@ -52,13 +57,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     from server.settings import load_settings
 
     args = build_parser().parse_args(argv)
+    # Everything the server creates (database, WAL, node dirs, configs, logs, recovery
+    # files) is owner-only; explicit modes below cover the files that matter most.
+    os.umask(0o077)
     overrides: dict[str, Any] = {k: v for k, v in vars(args).items()
                                  if v is not None and k != "config"}
     settings = load_settings(args.config, **overrides)
     app = create_app(settings)
+    # Forwarded headers only from configured proxies: uvicorn's own default trusts
+    # X-Forwarded-For from 127.0.0.1, i.e. from every local user.
+    trusted = settings.forwarded_allow_ips
     config = uvicorn.Config(app, host=settings.host, port=settings.port,
                             log_level=settings.log_level, lifespan="on",
-                            timeout_graceful_shutdown=5, ws_max_size=1 << 20)
+                            timeout_graceful_shutdown=5, ws_max_size=1 << 20,
+                            proxy_headers=bool(trusted), forwarded_allow_ips=trusted or "")
     server = uvicorn.Server(config)
     server.run()  # installs SIGINT/SIGTERM handlers; the lifespan stops the trials
     return 0 if server.started else 1

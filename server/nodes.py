@@ -177,7 +177,8 @@ class NodeBackend:
         from encbilat.crypto import generate_group
 
         run_dir = self.work_dir / f"run-{run_id}"
-        run_dir.mkdir(parents=True, exist_ok=True)
+        run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(run_dir, 0o700)  # owner-only whatever the umask (configs, logs, records)
         mode = config.get("mode", "encrypted")
         group: Any = config.get("group", "ffdhe2048")
         if mode == "encrypted" and isinstance(group, str) and group.startswith("safe-"):
@@ -212,9 +213,12 @@ class NodeBackend:
             if config.get("rotate_every_s"):
                 node_cfg["rotate_every_s"] = float(config["rotate_every_s"])
             path = run_dir / f"{role}.json"
-            path.write_text(json.dumps(node_cfg, indent=2))
+            with os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
+                           "w") as fh:
+                fh.write(json.dumps(node_cfg, indent=2))
             log_path = run_dir / f"{role}.log"
-            with open(log_path, "w") as err:
+            with os.fdopen(os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
+                           "w") as err:
                 proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
                     [self.python, "-m", "encbilat.cli", "node", role, "--config", str(path),
                      "--supervised"],

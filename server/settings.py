@@ -120,6 +120,22 @@ class Settings(BaseSettings):
         "lower roles only watch",
     )
     log_level: str = Field("info", description="uvicorn log level")
+    forwarded_allow_ips: str | None = Field(
+        None, description="comma-separated proxy addresses whose X-Forwarded-For/-Proto "
+        "are trusted (uvicorn's forwarded_allow_ips); None = trust no forwarded header")
+    allowed_origins: list[str] = Field(
+        default_factory=list, description="extra browser origins (https://lab.example) "
+        "allowed to open WebSockets; the server's own origin always is")
+    data_dir: Path | None = Field(
+        None, description="directory of trajectory CSVs that runs may name "
+        "(trajectory_file); None = only uploaded trajectories")
+    max_upload_bytes: int = Field(
+        1 << 20, ge=1024, le=64 << 20,
+        description="largest trajectory CSV upload (POST /api/v1/trajectories)")
+    max_trajectory_rows: int = Field(
+        100_000, ge=2, le=10_000_000, description="most rows of one trajectory CSV")
+    login_lockout_max_s: float = Field(
+        900.0, gt=0, description="longest per-source login backoff after repeated failures")
 
     @field_validator("host")
     @classmethod

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import queue
 import sqlite3
 import threading
@@ -119,8 +120,16 @@ class Storage:
             if self._thread is not None:
                 return self
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            # Owner-only, whatever the umask: the database holds every trial and the
+            # token hashes. SQLite creates the -wal/-shm files with the main file's mode.
+            os.close(os.open(self.path, os.O_CREAT | os.O_RDWR, 0o600))
+            os.chmod(self.path, 0o600)
             conn = _connect(self.path, readonly=False)
             conn.execute("PRAGMA journal_mode = WAL")
+            for extra in ("-wal", "-shm"):
+                side = self.path.with_name(self.path.name + extra)
+                if side.exists():
+                    os.chmod(side, 0o600)
             conn.execute("PRAGMA synchronous = NORMAL")
             db = sqlite_utils.Database(conn)
             migrations.apply(db)

@@ -79,6 +79,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--supervised", action="store_true",
                    help="talk JSON lines with a supervisor on stdin/stdout")
     args = p.parse_args(argv)
+    # Records, recovery files and logs are owner-only (other local users must not read
+    # a trial's signals).
+    os.umask(0o077)
 
     raw = args.config
     config = NodeConfig.load(raw)

@@ -42,7 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--period-ms", type=float, default=None,
                    help="control period T in ms (default: the scenario's, 20 ms)")
     p.add_argument("--duration", type=float, default=None,
-                   help="simulated duration in s (default: the scenario's)")
+                   help="simulated duration in s (default: the scenario's; at most "
+                   "600 s unless --allow-long)")
+    p.add_argument("--allow-long", action="store_true",
+                   help="allow trials (and scenario times set with --set) longer than 600 s")
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     p.add_argument("--gamma-c", type=float, default=None, help="parameter scaling γ_c")
     p.add_argument("--gamma-p", type=float, default=None, help="signal scaling γ_p")
@@ -133,6 +136,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.f_model is not None:
         kwargs["f_model"] = args.f_model
     config = TrialConfig(**kwargs)
+    if not args.allow_long:
+        from encbilat.trial.config import CLI_MAX_DURATION_S
+
+        config.check_limits(CLI_MAX_DURATION_S, "encbilat trial's cap; pass --allow-long "
+                            "to run longer")
     if args.mode == "encrypted" and not args.group.startswith("ffdhe"):
         print(f"warning: group {args.group!r} is a demonstration group and NOT secure; "
               "use ffdhe2048 or larger for real protection", file=sys.stderr)

@@ -14,13 +14,93 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from encbilat.errors import ConfigError
-from encbilat.trial.scenario import Scenario, get_scenario
+from encbilat.trial.scenario import SCENARIOS, Scenario, get_scenario
 
-__all__ = ["F_MODEL_CHOICES", "MODES", "TrialConfig"]
+__all__ = ["CLI_MAX_DURATION_S", "F_MODEL_CHOICES", "MODES", "TIME_FIELDS", "TrialConfig",
+           "check_time_limits"]
+
+CLI_MAX_DURATION_S = 600.0
+"""Longest trial ``encbilat trial`` runs without ``--allow-long`` (simulated seconds)."""
+
+TIME_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in fields(Scenario) if f.name.endswith("_s"))
+"""Scenario fields that are times in s (``duration_s``, ``push_start_s``, ...): each is
+bounded by the duration limit whether it comes top-level or through ``overrides``."""
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def check_time_limits(
+    duration_s: Any,
+    overrides: Mapping[str, Any] | None,
+    *,
+    max_duration_s: float,
+    scenario: str | None = None,
+    limit_name: str = "setting max_duration_s",
+) -> float | None:
+    """The one check of every duration of a trial request, top-level and overrides alike.
+
+    Every time value (``duration_s`` and each ``overrides`` key in :data:`TIME_FIELDS`)
+    must be a finite number of seconds no longer than ``max_duration_s``; so must the
+    duration the trial will really run (``duration_s``, else ``overrides.duration_s``,
+    else the scenario preset's own).
+
+    Args:
+        duration_s: the top-level duration (None = not given).
+        overrides: the scenario overrides of the request (may be None).
+        max_duration_s: the limit in s.
+        scenario: preset name, to check its default duration (unknown names are skipped:
+            another backend may know them).
+        limit_name: where the limit comes from, for the message.
+
+    Returns:
+        The effective duration in s, or None if it cannot be known here.
+
+    Raises:
+        ConfigError: naming the field (``duration_s`` or ``overrides.<name>``).
+
+    Examples:
+        >>> check_time_limits(None, {"duration_s": 5}, max_duration_s=60)
+        5.0
+        >>> check_time_limits(None, {"duration_s": 1e9}, max_duration_s=60)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        encbilat.errors.ConfigError: overrides.duration_s: 1000000000.0 s is longer than ...
+    """
+    if not (_is_number(max_duration_s) and math.isfinite(max_duration_s) and max_duration_s > 0):
+        raise ConfigError(f"max_duration_s: expected a positive limit in s, got {max_duration_s!r}")
+    ov = dict(overrides or {})
+    items: list[tuple[str, Any]] = [("duration_s", duration_s)]
+    items += [(f"overrides.{k}", ov[k]) for k in TIME_FIELDS if k in ov]
+    for name, v in items:
+        if v is None and name == "duration_s":
+            continue
+        if not _is_number(v) or not math.isfinite(float(v)):
+            raise ConfigError(f"{name}: expected a finite time in s, got {v!r}")
+        if float(v) > max_duration_s:
+            raise ConfigError(
+                f"{name}: {float(v)} s is longer than the limit {float(max_duration_s)} s "
+                f"({limit_name}); fix: a shorter time")
+    if duration_s is not None:
+        return float(duration_s)
+    if "duration_s" in ov:
+        return float(ov["duration_s"])
+    preset = SCENARIOS.get(scenario) if isinstance(scenario, str) else None
+    if preset is None:
+        return None
+    if preset.duration_s > max_duration_s:
+        raise ConfigError(
+            f"duration_s: scenario {scenario!r} runs {preset.duration_s} s by default, longer "
+            f"than the limit {float(max_duration_s)} s ({limit_name}); fix: pass a shorter "
+            "duration_s")
+    return float(preset.duration_s)
 
 MODES = ("plain", "encrypted")
 #: f̂ choices: identified on the simulated arm (default), the seed's Table II, the arm's
@@ -127,6 +207,20 @@ class TrialConfig:
     def resolved_scenario(self) -> Scenario:
         """The scenario preset with :attr:`overrides` applied (validated)."""
         return get_scenario(self.scenario).with_overrides(self.overrides)
+
+    def check_limits(self, max_duration_s: float, limit_name: str = "the limit") -> float:
+        """Apply :func:`check_time_limits` to this trial; returns its duration in s.
+
+        Raises:
+            ConfigError: a time (top-level or in ``overrides``) over ``max_duration_s``.
+        """
+        check_time_limits(self.duration_s, self.overrides, max_duration_s=max_duration_s,
+                          scenario=self.scenario, limit_name=limit_name)
+        d = self.resolved_duration_s()
+        if d > max_duration_s:
+            raise ConfigError(
+                f"duration_s: {d} s is longer than the limit {max_duration_s} s ({limit_name})")
+        return d
 
     def resolved_duration_s(self) -> float:
         """The trial length in s: :attr:`duration_s` or the scenario's default."""

@@ -15,14 +15,21 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, st
 
 from server import crud
 from server.deps import get_ctx, get_principal
+from server.origin import normalize_origins, origin_allowed
 
 router = APIRouter(tags=["live"])
 
 
 @router.websocket("/live")
 async def live(websocket: WebSocket) -> None:
-    """Stream live state (auth checked before the handshake is accepted)."""
+    """Stream live state (Origin and auth checked before the handshake is accepted)."""
     ctx = get_ctx(websocket)
+    # The app-wide WebSocketOriginGuard refuses foreign origins already; checked here
+    # too so this route stays safe if mounted without it.
+    if not origin_allowed({k.lower(): v for k, v in websocket.headers.items()},
+                          normalize_origins(ctx.settings.allowed_origins)):
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION)
+        return
     try:
         await asyncio.to_thread(get_principal, websocket, ctx)
     except HTTPException:

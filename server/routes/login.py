@@ -17,8 +17,11 @@ router = APIRouter(prefix="/auth", tags=["auth"])
 @router.post("/login")
 def login(body: LoginBody, request: Request, response: Response, ctx: CtxDep) -> dict[str, Any]:
     """Exchange an API token for a session cookie; returns the CSRF token."""
+    # The real peer (a header is trusted only from forwarded_allow_ips proxies, by
+    # uvicorn), keyed per local user on loopback: see auth.login_source.
     client = request.client.host if request.client else "unknown"
-    wait = ctx.limiter.retry_after(client)
+    source = auth.login_source(request)
+    wait = ctx.limiter.retry_after(source)
     if wait > 0:
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
                             detail=f"too many failed logins; try again in {wait:.0f} s",
@@ -26,14 +29,18 @@ def login(body: LoginBody, request: Request, response: Response, ctx: CtxDep) ->
     with ctx.storage.reader() as db:
         principal = auth.verify_token(db, body.token)
     if principal is None:
-        ctx.limiter.failure(client)
+        ctx.limiter.failure(source)
+        ctx.storage.submit(lambda db: crud.audit(db, actor="anonymous", action="auth.fail",
+                                                 detail={"client": client, "source": source}),
+                           urgent=False)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, detail="invalid or revoked token")
-    ctx.limiter.success(client)
+    ctx.limiter.success(source)
     ttl = ctx.settings.session_ttl_s
     secret = ctx.storage.write(lambda db: auth.create_session(
         db, token_id=principal.token_id, ttl_s=ttl))
     ctx.storage.submit(lambda db: crud.audit(db, actor=principal.actor, action="auth.login",
-                                             detail={"client": client}), urgent=False)
+                                             detail={"client": client, "source": source}),
+                                             urgent=False)
     response.set_cookie(SESSION_COOKIE, secret, max_age=int(ttl), httponly=True,
                         samesite="strict", secure=ctx.settings.cookie_secure, path="/")
     return {"name": principal.name, "role": principal.role,

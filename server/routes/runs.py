@@ -79,13 +79,34 @@ def _complete_realtime_config(config: dict[str, Any], s: Any) -> None:
     config["period_s"] = period
 
 
+def _duration_limit(kind: str, s: Any) -> tuple[float, str]:
+    """The duration limit that applies to this kind of trial, and its setting's name."""
+    if kind == "realtime" and s.realtime_max_duration_s <= s.max_duration_s:
+        return float(s.realtime_max_duration_s), "setting realtime_max_duration_s"
+    return float(s.max_duration_s), "setting max_duration_s"
+
+
+def _check_times(duration: Any, overrides: Any, scenario: Any, kind: str, s: Any) -> float | None:
+    """The one duration check (top-level and overrides alike, via the library's
+    :func:`encbilat.trial.config.check_time_limits`); 422 naming the field."""
+    from encbilat.errors import ConfigError
+    from encbilat.trial.config import check_time_limits
+
+    limit, name = _duration_limit(kind, s)
+    try:
+        return check_time_limits(duration, overrides, max_duration_s=limit,
+                                 scenario=scenario, limit_name=name)
+    except ConfigError as exc:
+        raise _unprocessable(str(exc)) from None
+
+
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Start a trial (batch: queued for a worker; realtime: the node processes)."""
     s = ctx.settings
-    if body.duration_s is not None and body.duration_s > s.max_duration_s:
-        raise _unprocessable(f"duration_s={body.duration_s} is too long: expected at most "
-                             f"{s.max_duration_s} s (setting max_duration_s)")
+    # Before anything else: no time in the request (top-level or override) may exceed
+    # the limit, whatever the backend later makes of it.
+    _check_times(body.duration_s, body.overrides, body.scenario, body.kind, s)
     with ctx.storage.reader() as db:
         if body.model_id is not None:
             model = crud.get_model(db, body.model_id)
@@ -106,10 +127,18 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
         raise _unprocessable(f"invalid trial configuration: {exc}") from None
     if body.kind == "realtime":
         _complete_realtime_config(config, s)
-    duration = config.get("duration_s")
-    if isinstance(duration, int | float) and duration > s.max_duration_s:
-        raise _unprocessable(f"the scenario's duration {duration} s exceeds the limit "
-                             f"{s.max_duration_s} s (setting max_duration_s); pass duration_s")
+    # Again on what the backend normalized (it may have filled the duration in), and
+    # store the duration the trial will really run, never 0.
+    effective = _check_times(config.get("duration_s"), config.get("overrides"),
+                             config.get("scenario", body.scenario), body.kind, s)
+    if effective is None:
+        effective = _scenario_duration(config)
+    if effective is not None:
+        limit, name = _duration_limit(body.kind, s)
+        if effective > limit:
+            raise _unprocessable(f"duration_s: the scenario's duration {effective} s exceeds "
+                                 f"the limit {limit} s ({name}); pass duration_s")
+        config["duration_s"] = float(effective)
     ctx.supervisor.check_can_start(body.kind)
 
     def tx(db: Any) -> int:
