@@ -10,6 +10,7 @@ console's session cookie; a cookie-authenticated request with a mutating method
 
 from __future__ import annotations
 
+import contextlib
 import hmac
 import time
 from collections.abc import Callable, Iterator
@@ -72,6 +73,26 @@ def _unauthorized(msg: str) -> HTTPException:
                          headers={"WWW-Authenticate": "Bearer"})
 
 
+_TOUCH_EVERY_S = 30.0
+"""``tokens.last_used`` is refreshed at most this often per token (one queued write)."""
+
+
+def _touch(ctx: AppContext, principal: Principal) -> Principal:
+    """Record the token's use in ``tokens.last_used`` (throttled, off the request path)."""
+    now = time.monotonic()
+    seen = ctx.extra.setdefault("token_touched", {})
+    last = seen.get(principal.token_id)
+    if last is None or now - last >= _TOUCH_EVERY_S:
+        seen[principal.token_id] = now
+        from server.storage import utcnow
+
+        stamp, tid = utcnow(), principal.token_id
+        with contextlib.suppress(Exception):  # shutting down: not worth failing the request
+            ctx.storage.submit(lambda db: db.execute(
+                "UPDATE tokens SET last_used = ? WHERE id = ?", [stamp, tid]), urgent=False)
+    return principal
+
+
 def get_principal(conn: HTTPConnection, ctx: CtxDep) -> Principal:
     """Authenticate the caller (bearer token or session cookie + CSRF)."""
     header = conn.headers.get("authorization")
@@ -84,7 +105,7 @@ def get_principal(conn: HTTPConnection, ctx: CtxDep) -> Principal:
         if principal is None:
             raise _unauthorized("invalid or revoked token; create one with "
                                 "'encbilat token create --role viewer'")
-        return principal
+        return _touch(ctx, principal)
     cookie = conn.cookies.get(SESSION_COOKIE)
     if cookie:
         with ctx.storage.reader() as db:
@@ -98,7 +119,7 @@ def get_principal(conn: HTTPConnection, ctx: CtxDep) -> Principal:
                 raise HTTPException(status.HTTP_403_FORBIDDEN,
                                     detail=f"missing or wrong {CSRF_HEADER} header; a cookie "
                                     "session must send the csrf_token from /api/v1/auth/me")
-        return principal
+        return _touch(ctx, principal)
     raise _unauthorized("authentication required: send 'Authorization: Bearer <token>' "
                         "or log in at /api/v1/auth/login")
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from fastapi import Path as FastPath
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, create_model
 
-__all__ = ["MAX_DB_ID", "DbId", "LoginBody", "ModelCreate", "RotateBody", "RunCreate",
-           "RunPatch", "ScheduleBody", "TokenCreate"]
+from encbilat.plant.nonlinear import COEFFICIENT_RANGES, JOINT_FORMS
+
+__all__ = ["MAX_DB_ID", "DbId", "LoginBody", "ModelCoefficients", "ModelCreate", "RotateBody",
+           "RunCreate", "RunPatch", "ScheduleBody", "TokenCreate"]
 
 MAX_DB_ID = 2**63 - 1
 """Largest id SQLite can store (64-bit signed INTEGER)."""
@@ -83,15 +85,35 @@ class ScheduleBody(_Body):
     interval_s: float | None = Field(None, ge=1.0, le=86_400.0)
 
 
+def _joint_model(joint: str) -> type[BaseModel]:
+    """Every coefficient of the joint's form: required, finite, within its declared range."""
+    ranges = COEFFICIENT_RANGES[JOINT_FORMS[joint]]
+    fields: dict[str, Any] = {
+        name: (float, Field(ge=lo, le=hi, allow_inf_nan=False,
+                            description=f"declared range [{lo:g}, {hi:g}]"))
+        for name, (lo, hi) in ranges.items()}
+    return create_model(f"{joint.capitalize()}Coefficients", __base__=_Body, **fields)
+
+
+YawCoefficients = _joint_model("yaw")
+PitchCoefficients = _joint_model("pitch")
+
+
+class ModelCoefficients(_Body):
+    """f̂ of both joints (yaw: cable spring + friction; pitch: gravity + friction)."""
+
+    yaw: YawCoefficients  # type: ignore[valid-type]
+    pitch: PitchCoefficients  # type: ignore[valid-type]
+
+
 class ModelCreate(_Body):
-    """Identified f̂ coefficients (per joint) with the run they came from."""
+    """Identified f̂ coefficients (both joints, complete) with the run they came from."""
 
     name: str = Field(min_length=1, max_length=100)
-    coefficients: dict[Annotated[str, StringConstraints(min_length=1, max_length=32)],
-                       dict[Annotated[str, StringConstraints(min_length=1, max_length=32)],
-                            float]] = Field(max_length=8, examples=[{
-                                "yaw": {"a_c": 0.01, "b_c": 0.0, "a_f": 0.02, "b_f": 50.0,
-                                        "c_f": 0.0, "d_f": 0.0}}])
+    coefficients: ModelCoefficients = Field(examples=[{
+        "yaw": {"a_c": 0.06, "b_c": 0.01, "a_f": 0.015, "b_f": 40.0, "c_f": 0.0, "d_f": 0.0},
+        "pitch": {"a_g": 0.05, "b_g": 1.0, "c_g": -1.5708, "a_f": 0.005, "b_f": 50.0,
+                  "c_f": 0.0, "d_f": 0.01, "e_f": 0.0}}])
     ident_run_id: int | None = Field(None, ge=0, le=MAX_DB_ID)
     notes: str = Field("", max_length=10_000)
     make_default: bool = False

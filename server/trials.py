@@ -152,7 +152,13 @@ class EncbilatTrialBackend:
         kwargs = {k: config[k] for k in _REQUEST_TO_CONFIG if config.get(k) is not None}
         model = config.get("plant_model")
         if model and "f_model" not in config and model_file is not None:
-            model_file.write_text(json.dumps(model["coefficients"]), encoding="utf-8")
+            from encbilat.plant.nonlinear import JOINT_FORMS
+
+            # Stored coefficients are validated numbers per joint; the f̂ file also
+            # names each joint's form.
+            coeffs = {j: {"form": JOINT_FORMS.get(j, "zero"), **c}
+                      for j, c in model["coefficients"].items()}
+            model_file.write_text(json.dumps(coeffs), encoding="utf-8")
             kwargs["f_model"] = str(model_file)
         return trial.TrialConfig(**kwargs)
 

@@ -88,6 +88,14 @@ def test_samples_window_and_decimation(op: httpx.Client) -> None:
     assert r.status_code == 422 and "before t0" in r.json()["detail"]
 
 
+VALID_COEFFS = {
+    "yaw": {"a_c": 0.06, "b_c": 0.01, "a_f": 0.015, "b_f": 40.0, "c_f": 0.0, "d_f": 0.0},
+    "pitch": {"a_g": 0.05, "b_g": 1.0, "c_g": -1.5708, "a_f": 0.005, "b_f": 50.0, "c_f": 0.0,
+              "d_f": 0.01, "e_f": 0.0},
+}
+"""A complete f̂ model (both joints, every coefficient in range)."""
+
+
 def _runs_count(c: httpx.Client) -> int:
     return int(c.get("/runs").json()["total"])
 
@@ -216,7 +224,7 @@ def test_keys_models_safety(lab: LabServer, op: httpx.Client) -> None:
     assert op.get("/keys").json()["rotation_interval_s"] == 60
     assert op.get("/keys/rotations").json()[0]["action"] == "keys.schedule"
     op.put("/keys/schedule", json={"interval_s": None})
-    m = op.post("/models", json={"name": "fit1", "coefficients": {"yaw": {"a_c": 0.01}},
+    m = op.post("/models", json={"name": "fit1", "coefficients": VALID_COEFFS,
                                  "make_default": True})
     assert m.status_code == 201 and m.json()["is_default"]
     assert op.get("/models/default").json()["model"]["id"] == m.json()["id"]
@@ -280,7 +288,7 @@ def _endpoints(rid: int, rid2: int, mid: int) -> list[tuple[str, str, Any, str |
         ("GET", "/models/default", None, "viewer"),
         ("GET", "/models/identification-runs", None, "viewer"),
         ("GET", f"/models/{mid}", None, "viewer"),
-        ("POST", "/models", {"name": "m", "coefficients": {"yaw": {"a": 1.0}}}, "operator"),
+        ("POST", "/models", {"name": "m", "coefficients": VALID_COEFFS}, "operator"),
         ("POST", f"/models/{mid}/default", None, "operator"),
         ("DELETE", "/models/default", None, "operator"),
         ("GET", "/safety", None, "viewer"),
@@ -294,7 +302,7 @@ def test_auth_matrix_and_no_secrets_in_responses(lab: LabServer, op: httpx.Clien
                                                  tokens: dict[str, str]) -> None:
     rid = wait_run(op, start(op, duration_s=0.2)["id"])["id"]
     rid2 = wait_run(op, start(op, duration_s=0.2)["id"])["id"]
-    mid = op.post("/models", json={"name": "x", "coefficients": {"p": {"a": 1.0}}}).json()["id"]
+    mid = op.post("/models", json={"name": "x", "coefficients": VALID_COEFFS}).json()["id"]
     bodies: list[tuple[str, str]] = []
     created_tokens: set[str] = set()
     failures = []

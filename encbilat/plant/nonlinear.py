@@ -39,6 +39,8 @@ import numpy.typing as npt
 from encbilat.errors import ConfigError
 
 __all__ = [
+    "COEFFICIENT_RANGES",
+    "JOINT_FORMS",
     "SEED_F_PITCH",
     "SEED_F_YAW",
     "TRUE_F_PITCH",
@@ -48,6 +50,7 @@ __all__ = [
     "FModel",
     "GravityFrictionModel",
     "ZeroModel",
+    "check_joint_coefficients",
     "model_from_dict",
     "model_from_json",
 ]
@@ -218,3 +221,72 @@ SEED_F_PITCH = GravityFrictionModel(a_g=0.4696, b_g=0.01893, c_g=1.575, a_f=0.00
                                     c_f=0.0, d_f=0.05194, e_f=0.003254)  # fmt: skip
 #: No nonlinear terms.
 ZERO_F = ZeroModel()
+
+
+JOINT_FORMS: dict[str, str] = {"yaw": "cable_friction", "pitch": "gravity_friction"}
+"""The f̂ form of each joint (the seed's §III-C forms)."""
+
+COEFFICIENT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    # Physically meaningful bounds, generous around the arm's scale (rated torque ≈ 1.3 Nm
+    # yaw, 2.4 Nm pitch); the seed's one-sided fits (b_f = −1197, b_g in 1/deg) fit inside.
+    "cable_friction": {
+        "a_c": (-10.0, 10.0),      # Nm/rad, cable spring
+        "b_c": (-5.0, 5.0),        # Nm, pretension
+        "a_f": (-5.0, 5.0),        # Nm, friction amplitude
+        "b_f": (-1e4, 1e4),        # s/rad, friction steepness
+        "c_f": (-100.0, 100.0),    # friction offset (atan argument)
+        "d_f": (-5.0, 5.0),        # Nm, constant offset
+    },
+    "gravity_friction": {
+        "a_g": (-10.0, 10.0),      # Nm, gravity amplitude
+        "b_g": (-100.0, 100.0),    # per rad (or per degree in the seed's table)
+        "c_g": (-10.0, 10.0),      # rad, phase
+        "a_f": (-5.0, 5.0),        # Nm
+        "b_f": (-1e4, 1e4),        # s/rad
+        "c_f": (-100.0, 100.0),
+        "d_f": (-10.0, 10.0),      # Nm s/rad, viscous friction
+        "e_f": (-5.0, 5.0),        # Nm, constant offset
+    },
+}
+"""Declared range (inclusive) of every coefficient of each form."""
+
+
+def check_joint_coefficients(joint: str, coeffs: Any) -> FModel:
+    """Validate one joint's coefficients (finite, complete, in range); returns the model.
+
+    Raises:
+        ConfigError: naming ``coefficients.<joint>[.<name>]`` and what is expected.
+
+    Examples:
+        >>> check_joint_coefficients("yaw", TRUE_F_YAW.coefficients()) == TRUE_F_YAW
+        True
+        >>> check_joint_coefficients("yaw", {"a_c": 0.1})  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        encbilat.errors.ConfigError: coefficients.yaw: missing coefficient(s) ['a_f', ...
+    """
+    form = JOINT_FORMS.get(joint)
+    if form is None:
+        raise ConfigError(f"coefficients.{joint}: unknown joint; expected {sorted(JOINT_FORMS)}")
+    if not isinstance(coeffs, dict):
+        raise ConfigError(f"coefficients.{joint}: expected an object of coefficients")
+    ranges = COEFFICIENT_RANGES[form]
+    given = {k: v for k, v in coeffs.items() if k != "form"}
+    if coeffs.get("form", form) != form:
+        raise ConfigError(f"coefficients.{joint}.form: expected {form!r}, got {coeffs['form']!r}")
+    unknown = sorted(set(given) - set(ranges))
+    if unknown:
+        raise ConfigError(f"coefficients.{joint}: unknown coefficient(s) {unknown}; expected "
+                          f"{sorted(ranges)}")
+    missing = sorted(set(ranges) - set(given))
+    if missing:
+        raise ConfigError(f"coefficients.{joint}: missing coefficient(s) {missing}; a model "
+                          f"needs all of {sorted(ranges)}")
+    for name, (lo, hi) in ranges.items():
+        v = given[name]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"coefficients.{joint}.{name}: expected a finite number, got {v!r}")
+        if not lo <= v <= hi:
+            raise ConfigError(f"coefficients.{joint}.{name}: {v!r} is outside the declared "
+                              f"range [{lo:g}, {hi:g}]")
+    return model_from_dict({"form": form, **given})

@@ -6,11 +6,26 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, status
 
+from encbilat.errors import ConfigError
+from encbilat.plant.nonlinear import JOINT_FORMS, check_joint_coefficients
 from server import crud
 from server.deps import CtxDep, DbDep, OperatorDep, ViewerDep
 from server.schemas import DbId, ModelCreate
 
 router = APIRouter(prefix="/models", tags=["models"])
+
+
+def check_model(coefficients: Any) -> None:
+    """Raise ConfigError naming the field unless both joints are complete and in range."""
+    if not isinstance(coefficients, dict):
+        raise ConfigError("coefficients: expected an object with 'yaw' and 'pitch'")
+    extra = sorted(set(coefficients) - set(JOINT_FORMS))
+    if extra:
+        raise ConfigError(f"coefficients: unknown joint(s) {extra}; expected {sorted(JOINT_FORMS)}")
+    for joint in JOINT_FORMS:
+        if joint not in coefficients:
+            raise ConfigError(f"coefficients.{joint}: missing")
+        check_joint_coefficients(joint, coefficients[joint])
 
 
 @router.get("")
@@ -46,7 +61,8 @@ def create_model(body: ModelCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, 
     def tx(db: Any) -> dict[str, Any]:
         if body.ident_run_id is not None and crud.get_run(db, body.ident_run_id) is None:
             raise LookupError(f"ident_run_id {body.ident_run_id} is not a run")
-        mid = crud.create_model(db, name=body.name, coefficients=body.coefficients,
+        mid = crud.create_model(db, name=body.name,
+                                coefficients=body.coefficients.model_dump(),
                                 ident_run_id=body.ident_run_id, notes=body.notes,
                                 operator=who.actor)
         if body.make_default:
@@ -65,13 +81,22 @@ def create_model(body: ModelCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, 
 def make_default(model_id: DbId, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Choose the default model for new trials."""
     def tx(db: Any) -> bool:
-        if crud.get_model(db, model_id) is None:
+        model = crud.get_model(db, model_id)
+        if model is None:
             return False
+        # A model stored before validation existed may be incomplete: it must not
+        # become the f̂ of every later trial.
+        check_model(model.get("coefficients"))
         crud.set_default_model(db, model_id)
         crud.audit(db, actor=who.actor, action="model.default", target=str(model_id))
         return True
 
-    if not ctx.storage.write(tx):
+    try:
+        found = ctx.storage.write(tx)
+    except ConfigError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
+                            detail=f"model {model_id} cannot be the default: {exc}") from None
+    if not found:
         raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"model {model_id} not found")
     return {"default_model_id": model_id}
 
