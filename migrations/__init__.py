@@ -165,6 +165,25 @@ def _m0002_sessions_state(db: Database) -> None:
     db["audit"].create_index(["at"])
 
 
+@MIGRATIONS(name="0004_security")
+def _m0004_security(db: Database) -> None:
+    """Uploaded trajectory CSVs (runs name them instead of server-side file paths)."""
+    db["trajectories"].create(
+        {
+            "id": int,
+            "created": str,
+            "name": str,
+            "operator": str,
+            "sha256": str,  # of the normalized CSV text
+            "n_rows": int,
+            "t_end_s": float,
+            "csv": str,  # normalized: header t,theta,push; θ in degrees
+        },
+        pk="id",
+    )
+    db["trajectories"].create_index(["created"])
+
+
 MIGRATION_NAMES: list[str] = [m.name for m in MIGRATIONS._migrations]
 
 

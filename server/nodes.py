@@ -191,6 +191,14 @@ class NodeBackend:
         self._stored_steps = 0
         self._stop_reason = None
         self._keys = {}
+        overrides = dict(config.get("overrides") or {})
+        if config.get("trajectory_csv"):
+            # The run's validated trajectory: a private copy in the run's 0700 dir.
+            csv_path = run_dir / "trajectory.csv"
+            with os.fdopen(os.open(csv_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
+                           "w") as fh:
+                fh.write(str(config["trajectory_csv"]))
+            overrides["csv_path"] = str(csv_path)
         nodes: dict[str, _Node] = {}
         for role in ROLES:
             peer = "follower" if role == "leader" else "leader"
@@ -200,7 +208,7 @@ class NodeBackend:
                 "local": f"{self.host}:{ports[role]}", "peer": f"{self.host}:{ports[peer]}",
                 "link_secret": "pipe", "driver": {"kind": "sim"},
                 "scenario": config.get("scenario", "free-motion"),
-                "overrides": config.get("overrides") or {}, "seed": int(config.get("seed", 0)),
+                "overrides": overrides, "seed": int(config.get("seed", 0)),
                 "gamma_c": float(config.get("gamma_c") or 1e16),
                 "gamma_p": float(config.get("gamma_p") or 1e16),
                 "f_model": config.get("f_model") or "identified",

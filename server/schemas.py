@@ -5,9 +5,17 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from fastapi import Path as FastPath
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, create_model
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    create_model,
+    field_validator,
+)
 
 from encbilat.plant.nonlinear import COEFFICIENT_RANGES, JOINT_FORMS
+from server.trajectories import FILE_NAME_PATTERN
 
 __all__ = ["MAX_DB_ID", "DbId", "LoginBody", "ModelCoefficients", "ModelCreate", "RotateBody",
            "RunCreate", "RunPatch", "ScheduleBody", "TokenCreate"]
@@ -47,8 +55,26 @@ class RunCreate(_Body):
     f_model: Literal["identified", "seed", "true", "zero"] | None = Field(
         None, description="built-in f̂ source; overrides any stored model")
     shadow: bool | None = Field(None, description="encrypted: run a plaintext shadow for δ")
+    trajectory_id: int | None = Field(
+        None, ge=0, le=MAX_DB_ID, description="an uploaded trajectory CSV "
+        "(POST /api/v1/trajectories) for the leader's target; implies trajectory 'csv'")
+    trajectory_file: str | None = Field(
+        None, pattern=FILE_NAME_PATTERN, description="a CSV file name in the server's "
+        "data_dir (a bare name, no path); implies trajectory 'csv'")
     tags: list[Tag] = Field(default_factory=list, max_length=32)
     notes: str = Field("", max_length=10_000)
+
+    @field_validator("overrides")
+    @classmethod
+    def _no_server_paths(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # The server never opens a path an API client names (it would read any file the
+        # server can read and hand its columns to every viewer).
+        if "csv_path" in v:
+            raise ValueError(
+                "overrides.csv_path: server-side file paths are not accepted; upload the "
+                "CSV (POST /api/v1/trajectories) and pass trajectory_id, or name a file in "
+                "the server's data_dir with trajectory_file")
+        return v
 
 
 class RunPatch(_Body):

@@ -147,9 +147,16 @@ class EncbilatTrialBackend:
             out.append({"name": name, "description": desc})
         return out
 
-    def _make_config(self, config: dict[str, Any], model_file: Path | None = None) -> Any:
+    def _make_config(self, config: dict[str, Any], model_file: Path | None = None,
+                     csv_file: Path | None = None) -> Any:
         trial = self._trial()
         kwargs = {k: config[k] for k in _REQUEST_TO_CONFIG if config.get(k) is not None}
+        if config.get("trajectory_csv") and csv_file is not None:
+            # The run's own copy of its (validated) trajectory, in a private temp dir:
+            # the scenario reads that file and no path ever comes from a client.
+            csv_file.write_text(str(config["trajectory_csv"]), encoding="utf-8")
+            kwargs["overrides"] = {**(kwargs.get("overrides") or {}),
+                                   "csv_path": str(csv_file)}
         model = config.get("plant_model")
         if model and "f_model" not in config and model_file is not None:
             from encbilat.plant.nonlinear import JOINT_FORMS
@@ -172,7 +179,9 @@ class EncbilatTrialBackend:
             raise ConfigError(
                 f"unknown scenario {name!r}; expected one of {sorted(trial.SCENARIOS)}"
             )
-        cfg = self._make_config(request)
+        with tempfile.TemporaryDirectory(prefix="encbilat-validate-") as tmp:
+            cfg = self._make_config(request, csv_file=Path(tmp) / "trajectory.csv")
+            cfg.resolved_scenario()
         _preflight_overflow(cfg)
         out = dict(request)
         for k in ("period_s", "duration_s", "gamma_c", "gamma_p", "group", "mode", "seed"):
@@ -191,7 +200,8 @@ class EncbilatTrialBackend:
         """Run ``encbilat.trial.run_trial`` and convert its result."""
         trial = self._trial()
         with tempfile.TemporaryDirectory(prefix="encbilat-model-") as tmp:
-            cfg = self._make_config(config, Path(tmp) / "f_model.json")
+            cfg = self._make_config(config, Path(tmp) / "f_model.json",
+                                    Path(tmp) / "trajectory.csv")
             result = trial.run_trial(cfg, progress=progress, stop=stop)
         columns, data = record_to_array(result.record)
         events = [dict(e) if isinstance(e, dict) else {

@@ -32,6 +32,9 @@ def test_from_empty_reaches_latest_and_is_recorded(tmp_path: Path) -> None:
     assert {"runs", "sample_chunks", "events", "keys", "plant_models", "tokens", "audit",
             "sessions", "app_state", "_sqlite_migrations"} <= set(db.table_names())
     assert "incomplete_reason" in db["runs"].columns_dict
+    # 0004_security: uploaded trajectories replace server-side CSV paths
+    assert {"id", "name", "sha256", "n_rows", "t_end_s", "csv"} <= set(
+        db["trajectories"].columns_dict)
     # applying again is a no-op
     before = schema(db)
     migrations.apply(db)

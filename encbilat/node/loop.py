@@ -133,6 +133,12 @@ class RealtimeNode:
         self._bumpless = False
 
     # ------------------------------------------------------------------ commands
+
+    def link_stats(self) -> dict[str, int]:
+        """Receiver counts (accepted, one per rejection reason) plus ``foreign``:
+        datagrams from a source address other than the peer's, dropped by the UDP
+        transport before the MAC check."""
+        return {**self.rx.stats(), "foreign": int(getattr(self.transport, "foreign", 0))}
     def command(self, cmd: dict) -> None:
         """Queue a supervisor command (thread-safe); e-stop takes effect next period."""
         if cmd.get("cmd") == "estop":
@@ -672,7 +678,7 @@ class RealtimeNode:
                                        droppable=True)
                     self._send_channel({"type": "heartbeat", "step": k,
                                         "state": self.monitor.state.value,
-                                        "link": self.rx.stats(),
+                                        "link": self.link_stats(),
                                         "counters": dict(self.counters)}, droppable=True)
                     batch = []
                     last_tele = k
@@ -700,7 +706,7 @@ class RealtimeNode:
                                droppable=True)
         return NodeResult(role=self.role, record=self.record.build(),
                           events=[e.to_dict() for e in self.monitor.events],
-                          link=self.rx.stats(), counters=dict(self.counters),
+                          link=self.link_stats(), counters=dict(self.counters),
                           keys=self.keys_log,
                           extra={"stop_reason": stop_reason, "preroll_steps": pre,
                                  # Step k of this node started at t0_monotonic + k·T

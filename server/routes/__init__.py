@@ -15,6 +15,7 @@ from server.routes import (
     safety,
     samples,
     tokens,
+    trajectories,
 )
 
 __all__ = ["ROUTERS"]
@@ -22,4 +23,5 @@ __all__ = ["ROUTERS"]
 ROUTERS: list[APIRouter] = [
     health.router, login.router, tokens.router, runs.router, samples.router,
     compare.router, keys.router, models.router, safety.router, live.router,
+    trajectories.router,
 ]

@@ -52,6 +52,8 @@ def _scenario_duration(config: dict[str, Any]) -> float | None:
         from encbilat.trial import TrialConfig
 
         kwargs = {k: config[k] for k in ("scenario", "overrides") if k in config}
+        if config.get("trajectory_csv"):  # the file is written only by the backend
+            kwargs["overrides"] = {**kwargs.get("overrides", {}), "csv_path": "<run copy>"}
         sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
     except Exception:  # a backend may know scenarios encbilat.trial does not
         return None
@@ -100,6 +102,44 @@ def _check_times(duration: Any, overrides: Any, scenario: Any, kind: str, s: Any
         raise _unprocessable(str(exc)) from None
 
 
+def _attach_trajectory(request: dict[str, Any], body: RunCreate, ctx: Any) -> None:
+    """Put the run's trajectory CSV (an upload or a data_dir file) into its config.
+
+    The config carries the normalized text itself (``trajectory_csv``); the backend and
+    the nodes write a private copy and point the scenario's ``csv_path`` at it.
+    """
+    from server.routes.trajectories import load_for_run
+    from server.trajectories import TrajectoryError, parse_trajectory_csv, read_data_dir_file
+
+    overrides = dict(request.get("overrides") or {})
+    if body.trajectory_id is None and body.trajectory_file is None:
+        if overrides.get("trajectory") == "csv":
+            raise _unprocessable("overrides.trajectory: 'csv' needs trajectory_id (an upload, "
+                                 "POST /api/v1/trajectories) or trajectory_file (data_dir)")
+        return
+    if body.trajectory_id is not None and body.trajectory_file is not None:
+        raise _unprocessable("trajectory_id and trajectory_file: give one of them, not both")
+    if overrides.get("trajectory", "csv") != "csv":
+        raise _unprocessable(f"overrides.trajectory: {overrides['trajectory']!r} does not use "
+                             "a trajectory CSV; drop it or drop trajectory_id/trajectory_file")
+    s = ctx.settings
+    if body.trajectory_id is not None:
+        text, source = load_for_run(ctx, body.trajectory_id)
+    else:
+        try:
+            raw = read_data_dir_file(s.data_dir, str(body.trajectory_file),
+                                     max_bytes=s.max_upload_bytes)
+            text, info = parse_trajectory_csv(raw, max_rows=s.max_trajectory_rows,
+                                              max_t_s=s.max_duration_s)
+        except TrajectoryError as exc:
+            raise _unprocessable(str(exc)) from None
+        source = {"data_dir": body.trajectory_file, "sha256": info["sha256"]}
+    overrides["trajectory"] = "csv"
+    request["overrides"] = overrides
+    request["trajectory_csv"] = text
+    request["trajectory_source"] = source
+
+
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Start a trial (batch: queued for a worker; realtime: the node processes)."""
@@ -115,8 +155,10 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
                                      "see GET /api/v1/models")
         else:
             model = crud.get_default_model(db)
-    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id"})
+    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id", "trajectory_id",
+                                       "trajectory_file"})
     request = {k: v for k, v in request.items() if v is not None}
+    _attach_trajectory(request, body, ctx)
     if body.kind == "realtime":
         _check_realtime_request(request, s)
     if model is not None:
