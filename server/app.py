@@ -66,29 +66,29 @@ class BodySizeLimit:
         self.app, self.max_bytes = app, max_bytes
         self.upload_bytes = upload_bytes if upload_bytes is not None else max_bytes
 
-    def _limit(self, scope: Scope) -> int:
+    def _limit(self, scope: Scope) -> tuple[int, bytes]:
         path = scope.get("path", "")
         if scope.get("method") in ("POST", "PUT") and path.rstrip("/") in UPLOAD_PATHS:
-            return max(self.upload_bytes, self.max_bytes)
-        return self.max_bytes
+            return self.upload_bytes, b"max_upload_bytes"
+        return self.max_bytes, b"max_body_bytes"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        limit = self._limit(scope)
+        limit, setting = self._limit(scope)
         declared = None
         for name, value in scope.get("headers", []):
             if name == b"content-length":
                 if not value.isdigit():
-                    await self._reject(send, limit, 400)
+                    await self._reject(send, limit, setting, 400)
                     return
                 declared = int(value)
         if declared is not None and declared > limit:
-            await self._reject(send, limit)
+            await self._reject(send, limit, setting)
             return
         if declared is not None:
-            await self._pass_counted(scope, receive, send, limit)
+            await self._pass_counted(scope, receive, send, limit, setting)
             return
         # No Content-Length (chunked or none): buffer up to the limit first.
         chunks: list[bytes] = []
@@ -102,7 +102,7 @@ class BodySizeLimit:
             body = msg.get("body", b"")
             seen += len(body)
             if seen > limit:
-                await self._reject(send, limit)
+                await self._reject(send, limit, setting)
                 return
             chunks.append(body)
             if not msg.get("more_body", False):
@@ -120,7 +120,7 @@ class BodySizeLimit:
         await self.app(scope, replay, send)
 
     async def _pass_counted(self, scope: Scope, receive: Receive, send: Send,
-                            limit: int) -> None:
+                            limit: int, setting: bytes) -> None:
         seen = 0
         started = False
 
@@ -143,13 +143,13 @@ class BodySizeLimit:
             await self.app(scope, limited_receive, tracking_send)
         except _TooLarge:
             if not started:
-                await self._reject(send, limit)
+                await self._reject(send, limit, setting)
 
-    async def _reject(self, send: Send, limit: int, status: int = 413) -> None:
+    async def _reject(self, send: Send, limit: int, setting: bytes,
+                      status: int = 413) -> None:
         if status == 413:
             body = (b'{"detail":"request body too large: the limit is %d bytes '
-                    b'(setting %s)"}' % (limit, b"max_upload_bytes" if limit != self.max_bytes
-                                         else b"max_body_bytes"))
+                    b'(setting %s)"}' % (limit, setting))
         else:
             body = b'{"detail":"malformed Content-Length header"}'
         await send({"type": "http.response.start", "status": status,
