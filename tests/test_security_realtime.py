@@ -189,8 +189,15 @@ def test_file_modes_and_no_secrets_anywhere(lab: LabServer, op: httpx.Client,
     assert login.status_code == 200
     session_secret = login.cookies[SESSION_COOKIE]
     secrets_known = [str(lab.admin_token), op_token, viewer, session_secret]
-    rid = int(op.post("/runs", json={"scenario": "free-motion", **RT,
-                                     "duration_s": 4}).json()["id"])
+    # The real-time run follows an uploaded trajectory (a ramp to 25° yaw in 2 s): the
+    # nodes get a private copy of it, never a client's path.
+    up = op.post("/trajectories", params={"name": "ramp"},
+                 content="t,theta\n0,0\n2,25\n4,25\n", headers={"Content-Type": "text/csv"})
+    assert up.status_code == 201, up.text
+    r = op.post("/runs", json={"scenario": "free-motion", **RT, "duration_s": 4,
+                               "trajectory_id": up.json()["id"]})
+    assert r.status_code == 201, r.text
+    rid = int(r.json()["id"])
     run_dir = lab.tmp / "nodes" / f"run-{rid}"
     pids = wait_for(lambda: (lambda p: p if len(p) == 2 else None)(_node_pids(run_dir)),
                     timeout=30)
@@ -213,7 +220,9 @@ def test_file_modes_and_no_secrets_anywhere(lab: LabServer, op: httpx.Client,
     assert _mode(run_dir) == 0o700
     files = [p for p in run_dir.rglob("*") if p.is_file()]
     assert {"leader.json", "follower.json", "leader.log", "follower.log", "leader.npz",
-            "follower.npz"} <= {p.name for p in files}
+            "follower.npz", "trajectory.csv"} <= {p.name for p in files}
+    rows = op.get(f"/runs/{rid}/samples", params={"columns": "theta_l_yaw"}).json()["rows"]
+    assert max(row[1] for row in rows) > 0.2  # the leader followed the uploaded ramp
     for p in files:
         assert _mode(p) == 0o600, (p, oct(_mode(p)))
     assert _mode(lab.recovery) == 0o700
