@@ -130,10 +130,11 @@ class Settings(BaseSettings):
         None, description="directory of trajectory CSVs that runs may name "
         "(trajectory_file); None = only uploaded trajectories")
     max_upload_bytes: int = Field(
-        1 << 20, ge=1024, le=64 << 20,
-        description="largest trajectory CSV upload (POST /api/v1/trajectories)")
+        256 * 1024, ge=1024, le=16 << 20,
+        description="largest trajectory CSV upload (POST /api/v1/trajectories); the run's "
+        "config keeps the normalized CSV, so this also bounds a run object's size")
     max_trajectory_rows: int = Field(
-        100_000, ge=2, le=10_000_000, description="most rows of one trajectory CSV")
+        50_000, ge=2, le=10_000_000, description="most rows of one trajectory CSV")
     login_lockout_max_s: float = Field(
         900.0, gt=0, description="longest per-source login backoff after repeated failures")
 
