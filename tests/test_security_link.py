@@ -26,7 +26,7 @@ N = 5  # datagrams per attack
 def test_forged_replayed_truncated_bitflipped_and_foreign_datagrams(tmp_path: Path) -> None:
     group = fresh_group_json(128)
     grp = Group.from_json(group["json"])
-    cfgs = pair_configs(tmp_path, group, duration_s=30.0, watchdog_periods=30)
+    cfgs = pair_configs(tmp_path, group, duration_s=90.0, watchdog_periods=30)
     host, port = cfgs["follower"]["local"].rsplit(":", 1)
     proxy = ImpairmentProxy(("127.0.0.1", 0), (host, int(port)), ImpairmentConfig(seed=1),
                             max_seconds=120)
@@ -56,16 +56,25 @@ def test_forged_replayed_truncated_bitflipped_and_foreign_datagrams(tmp_path: Pa
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stray:
             for d in [*captured, b"\x00" * 8, b""]:
                 stray.sendto(d, (leader_addr[0], int(leader_addr[1])))
-        time.sleep(0.5)
+        expected = {"replay": len(attacks["replay"]), "mac": len(attacks["mac"]),
+                    "length": len(attacks["length"]), "foreign": N + 2}
+
+        def settled(link: dict) -> bool:
+            # Every attack datagram was counted and genuine traffic went on after them
+            # (polled on heartbeats: no assumption about this machine's speed).
+            d = {k: link[k] - before.get(k, 0) for k in link}
+            return all(d[k] >= v for k, v in expected.items()) and d["accepted"] > 20
+
+        deadline = time.monotonic() + 60
         after = leader.latest_heartbeat()["link"]
-        time.sleep(0.3)
+        while not settled(after) and time.monotonic() < deadline:
+            after = leader.latest_heartbeat()["link"]
         pair.send_both({"cmd": "stop"})
         lrec, frec = pair.wait_done(30)
     delta = {k: after[k] - before.get(k, 0) for k in after}
-    assert delta["replay"] == len(attacks["replay"]), delta
-    assert delta["mac"] == len(attacks["mac"]), delta
-    assert delta["length"] == len(attacks["length"]), delta
-    assert delta["foreign"] == N + 2, delta  # dropped before the MAC check, but counted
+    # Exactly the attack datagrams were rejected, each under its reason; the foreign
+    # ones are dropped before the MAC check but counted.
+    assert {k: delta[k] for k in expected} == expected, delta
     assert delta["accepted"] > 20, delta  # the genuine traffic went on
     assert lrec.meta["link"]["foreign"] == N + 2  # and the record says so
     for rec in (lrec, frec):
