@@ -277,3 +277,24 @@ def test_viser_is_the_pinned_version() -> None:
     # The scene's access check hooks websockets' process_request as viser 1.1.1 calls it
     # (server.scene._gated_viser_serve); a new viser must be re-checked, not trusted.
     assert viser.__version__ == "1.1.1"
+
+
+def test_scene_fails_closed_if_viser_bypasses_the_hook(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A viser that does not start its listener through websockets' serve() (a future
+    # version) must not come up unauthenticated: the Scene refuses to start.
+    import server.scene as scene_mod
+    from encbilat.errors import ConfigError
+
+    stopped: list[bool] = []
+
+    class NoServe:
+        def __init__(self, **kwargs: Any) -> None:
+            pass
+
+        def stop(self) -> None:
+            stopped.append(True)
+
+    monkeypatch.setattr(scene_mod.viser, "ViserServer", NoServe)
+    with pytest.raises(ConfigError, match="refusing to expose an unauthenticated scene"):
+        scene_mod.Scene(port=0)
+    assert stopped == [True]
