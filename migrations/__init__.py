@@ -174,6 +174,27 @@ def _m0003_outcomes_and_run_keys(db: Database) -> None:
     db["runs"].create_index(["outcome"])
     db["keys"].create_index(["run_id", "node"])
     db["sample_chunks"].create_index(["run_id", "step0"])
+
+
+@MIGRATIONS(name="0004_security")
+def _m0004_security(db: Database) -> None:
+    """Uploaded trajectory CSVs (runs name them instead of server-side file paths)."""
+    db["trajectories"].create(
+        {
+            "id": int,
+            "created": str,
+            "name": str,
+            "operator": str,
+            "sha256": str,  # of the normalized CSV text
+            "n_rows": int,
+            "t_end_s": float,
+            "csv": str,  # normalized: header t,theta,push; θ in degrees
+        },
+        pk="id",
+    )
+    db["trajectories"].create_index(["created"])
+
+
 @MIGRATIONS(name="0006_sweeps")
 def _m0006_sweeps(db: Database) -> None:
     """Parameter sweeps: one row per sweep, its runs point back with sweep id and index."""

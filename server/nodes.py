@@ -223,7 +223,8 @@ class NodeBackend:
         from encbilat.crypto import generate_group
 
         run_dir = self.work_dir / f"run-{run_id}"
-        run_dir.mkdir(parents=True, exist_ok=True)
+        run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(run_dir, 0o700)  # owner-only whatever the umask (configs, logs, records)
         mode = config.get("mode", "encrypted")
         group: Any = config.get("group", "ffdhe2048")
         if mode == "encrypted" and isinstance(group, str) and group.startswith("safe-"):
@@ -240,6 +241,14 @@ class NodeBackend:
         self._period = period
         self._keys = {}
         self._block, self._block_axis, self._block_meta = scene_block(config)
+        overrides = dict(config.get("overrides") or {})
+        if config.get("trajectory_csv"):
+            # The run's validated trajectory: a private copy in the run's 0700 dir.
+            csv_path = run_dir / "trajectory.csv"
+            with os.fdopen(os.open(csv_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
+                           "w") as fh:
+                fh.write(str(config["trajectory_csv"]))
+            overrides["csv_path"] = str(csv_path)
         nodes: dict[str, _Node] = {}
         for role in ROLES:
             peer = "follower" if role == "leader" else "leader"
@@ -249,7 +258,7 @@ class NodeBackend:
                 "local": f"{self.host}:{ports[role]}", "peer": f"{self.host}:{ports[peer]}",
                 "link_secret": "pipe", "driver": {"kind": "sim"},
                 "scenario": config.get("scenario", "free-motion"),
-                "overrides": config.get("overrides") or {}, "seed": int(config.get("seed", 0)),
+                "overrides": overrides, "seed": int(config.get("seed", 0)),
                 "gamma_c": float(config.get("gamma_c") or 1e16),
                 "gamma_p": float(config.get("gamma_p") or 1e16),
                 "f_model": config.get("f_model") or "identified",
@@ -262,9 +271,12 @@ class NodeBackend:
             if config.get("rotate_every_s"):
                 node_cfg["rotate_every_s"] = float(config["rotate_every_s"])
             path = run_dir / f"{role}.json"
-            path.write_text(json.dumps(node_cfg, indent=2))
+            with os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
+                           "w") as fh:
+                fh.write(json.dumps(node_cfg, indent=2))
             log_path = run_dir / f"{role}.log"
-            with open(log_path, "w") as err:
+            with os.fdopen(os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
+                           "w") as err:
                 proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
                     [self.python, "-m", "encbilat.cli", "node", role, "--config", str(path),
                      "--supervised"],

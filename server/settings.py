@@ -140,6 +140,23 @@ class Settings(BaseSettings):
     preflight_budget: float = Field(
         0.9, gt=0, le=1, description="share of the control period the estimated per-period "
         "crypto cost may take in a real-time trial (the rest: plant I/O, link, jitter)")
+    forwarded_allow_ips: str | None = Field(
+        None, description="comma-separated proxy addresses whose X-Forwarded-For/-Proto "
+        "are trusted (uvicorn's forwarded_allow_ips); None = trust no forwarded header")
+    allowed_origins: list[str] = Field(
+        default_factory=list, description="extra browser origins (https://lab.example) "
+        "allowed to open WebSockets; the server's own origin always is")
+    data_dir: Path | None = Field(
+        None, description="directory of trajectory CSVs that runs may name "
+        "(trajectory_file); None = only uploaded trajectories")
+    max_upload_bytes: int = Field(
+        256 * 1024, ge=1024, le=16 << 20,
+        description="largest trajectory CSV upload (POST /api/v1/trajectories); the run's "
+        "config keeps the normalized CSV, so this also bounds a run object's size")
+    max_trajectory_rows: int = Field(
+        50_000, ge=2, le=10_000_000, description="most rows of one trajectory CSV")
+    login_lockout_max_s: float = Field(
+        900.0, gt=0, description="longest per-source login backoff after repeated failures")
 
     @field_validator("host")
     @classmethod

@@ -17,6 +17,7 @@ from server.routes import (
     samples,
     sweeps,
     tokens,
+    trajectories,
 )
 
 __all__ = ["ROUTERS"]
@@ -26,4 +27,5 @@ ROUTERS: list[APIRouter] = [
     compare.router, keys.router, models.router, safety.router, live.router,
     preflight.router,
     sweeps.router,
+    trajectories.router,
 ]

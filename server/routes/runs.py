@@ -53,6 +53,8 @@ def _scenario_duration(config: dict[str, Any]) -> float | None:
         from encbilat.trial import TrialConfig
 
         kwargs = {k: config[k] for k in ("scenario", "overrides") if k in config}
+        if config.get("trajectory_csv"):  # the file is written only by the backend
+            kwargs["overrides"] = {**kwargs.get("overrides", {}), "csv_path": "<run copy>"}
         sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
     except Exception:  # a backend may know scenarios encbilat.trial does not
         return None
@@ -105,13 +107,72 @@ def _preflight(config: dict[str, Any], s: Any, *, force: bool) -> dict[str, Any]
     return est
 
 
+def _duration_limit(kind: str, s: Any) -> tuple[float, str]:
+    """The duration limit that applies to this kind of trial, and its setting's name."""
+    if kind == "realtime" and s.realtime_max_duration_s <= s.max_duration_s:
+        return float(s.realtime_max_duration_s), "setting realtime_max_duration_s"
+    return float(s.max_duration_s), "setting max_duration_s"
+
+
+def _check_times(duration: Any, overrides: Any, scenario: Any, kind: str, s: Any) -> float | None:
+    """The one duration check (top-level and overrides alike, via the library's
+    :func:`encbilat.trial.config.check_time_limits`); 422 naming the field."""
+    from encbilat.errors import ConfigError
+    from encbilat.trial.config import check_time_limits
+
+    limit, name = _duration_limit(kind, s)
+    try:
+        return check_time_limits(duration, overrides, max_duration_s=limit,
+                                 scenario=scenario, limit_name=name)
+    except ConfigError as exc:
+        raise _unprocessable(str(exc)) from None
+
+
+def _attach_trajectory(request: dict[str, Any], body: RunCreate, ctx: Any) -> None:
+    """Put the run's trajectory CSV (an upload or a data_dir file) into its config.
+
+    The config carries the normalized text itself (``trajectory_csv``); the backend and
+    the nodes write a private copy and point the scenario's ``csv_path`` at it.
+    """
+    from server.routes.trajectories import load_for_run
+    from server.trajectories import TrajectoryError, parse_trajectory_csv, read_data_dir_file
+
+    overrides = dict(request.get("overrides") or {})
+    if body.trajectory_id is None and body.trajectory_file is None:
+        if overrides.get("trajectory") == "csv":
+            raise _unprocessable("overrides.trajectory: 'csv' needs trajectory_id (an upload, "
+                                 "POST /api/v1/trajectories) or trajectory_file (data_dir)")
+        return
+    if body.trajectory_id is not None and body.trajectory_file is not None:
+        raise _unprocessable("trajectory_id and trajectory_file: give one of them, not both")
+    if overrides.get("trajectory", "csv") != "csv":
+        raise _unprocessable(f"overrides.trajectory: {overrides['trajectory']!r} does not use "
+                             "a trajectory CSV; drop it or drop trajectory_id/trajectory_file")
+    s = ctx.settings
+    if body.trajectory_id is not None:
+        text, source = load_for_run(ctx, body.trajectory_id)
+    else:
+        try:
+            raw = read_data_dir_file(s.data_dir, str(body.trajectory_file),
+                                     max_bytes=s.max_upload_bytes)
+            text, info = parse_trajectory_csv(raw, max_rows=s.max_trajectory_rows,
+                                              max_t_s=s.max_duration_s)
+        except TrajectoryError as exc:
+            raise _unprocessable(str(exc)) from None
+        source = {"data_dir": body.trajectory_file, "sha256": info["sha256"]}
+    overrides["trajectory"] = "csv"
+    request["overrides"] = overrides
+    request["trajectory_csv"] = text
+    request["trajectory_source"] = source
+
+
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Start a trial (batch: queued for a worker; realtime: the node processes)."""
     s = ctx.settings
-    if body.duration_s is not None and body.duration_s > s.max_duration_s:
-        raise _unprocessable(f"duration_s={body.duration_s} is too long: expected at most "
-                             f"{s.max_duration_s} s (setting max_duration_s)")
+    # Before anything else: no time in the request (top-level or override) may exceed
+    # the limit, whatever the backend later makes of it.
+    _check_times(body.duration_s, body.overrides, body.scenario, body.kind, s)
     with ctx.storage.reader() as db:
         if body.model_id is not None:
             model = crud.get_model(db, body.model_id)
@@ -120,8 +181,10 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
                                      "see GET /api/v1/models")
         else:
             model = crud.get_default_model(db)
-    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id", "force"})
+    request = body.model_dump(exclude={"tags", "notes", "kind", "model_id", "force",
+                                       "trajectory_id", "trajectory_file"})
     request = {k: v for k, v in request.items() if v is not None}
+    _attach_trajectory(request, body, ctx)
     if body.kind == "realtime":
         _check_realtime_request(request, s)
     if model is not None:
@@ -136,10 +199,19 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
         est = _preflight(config, s, force=body.force)
     # The verdict's threshold is recorded with the run (its outcome is judged by it).
     config["degraded_share"] = s.degraded_share
+    # Again on what the backend normalized (it may have filled the duration in), and
+    # store the duration the trial will really run, never 0.
+    effective = _check_times(config.get("duration_s"), config.get("overrides"),
+                             config.get("scenario", body.scenario), body.kind, s)
+    if effective is None:
+        effective = _scenario_duration(config)
+    if effective is not None:
+        limit, name = _duration_limit(body.kind, s)
+        if effective > limit:
+            raise _unprocessable(f"duration_s: the scenario's duration {effective} s exceeds "
+                                 f"the limit {limit} s ({name}); pass duration_s")
+        config["duration_s"] = float(effective)
     duration = config.get("duration_s")
-    if isinstance(duration, int | float) and duration > s.max_duration_s:
-        raise _unprocessable(f"the scenario's duration {duration} s exceeds the limit "
-                             f"{s.max_duration_s} s (setting max_duration_s); pass duration_s")
     ctx.supervisor.check_can_start(body.kind)
 
     if not duration:

@@ -17,6 +17,7 @@ from pydantic import Field, ValidationError
 from server import crud
 from server import sweeps as sw
 from server.deps import CtxDep, DbDep, OperatorDep, ViewerDep
+from server.routes.runs import _attach_trajectory, _check_times
 from server.schemas import MAX_DB_ID, DbId, OverrideValue, RunCreate, Tag, _Body
 from server.storage import utcnow
 from server.supervisor import Conflict
@@ -96,12 +97,7 @@ def _validate_points(body: SweepCreate, ctx: Any) -> tuple[
                                    "msg": f"point {i} {point}: {e.get('msg', '')}"})
                 raise RequestValidationError(errors) from None
             first = first or run
-            if run.duration_s is not None and run.duration_s > s.max_duration_s:
-                where = ("grid", "duration_s") if "duration_s" in point else (
-                    "base", "duration_s")
-                raise _invalid(where, f"point {i} {point}: duration_s={run.duration_s} is too "
-                               f"long: expected at most {s.max_duration_s} s (setting "
-                               "max_duration_s)")
+            _point_times(run.duration_s, run.overrides, run.scenario, point, i, s)
             if run.model_id is not None:
                 if run.model_id not in models:
                     models[run.model_id] = crud.get_model(db, run.model_id)
@@ -113,8 +109,13 @@ def _validate_points(body: SweepCreate, ctx: Any) -> tuple[
                                    "exist; see GET /api/v1/models")
             else:
                 model = default_model
-            request = run.model_dump(exclude={"tags", "notes", "kind", "model_id"})
+            request = run.model_dump(exclude={"tags", "notes", "kind", "model_id", "force",
+                                              "trajectory_id", "trajectory_file"})
             request = {k: v for k, v in request.items() if v is not None}
+            try:
+                _attach_trajectory(request, run, ctx)
+            except HTTPException as exc:
+                raise _invalid(("base",), f"point {i} {point}: {exc.detail}") from None
             if model is not None:
                 request["plant_model"] = {"id": model["id"],
                                           "coefficients": model["coefficients"]}
@@ -124,14 +125,26 @@ def _validate_points(body: SweepCreate, ctx: Any) -> tuple[
                 raise _invalid(("grid", *point.keys()) if point else ("base",),
                                f"point {i} {point}: invalid trial configuration: {exc}"
                                ) from None
-            duration = config.get("duration_s")
-            if isinstance(duration, int | float) and duration > s.max_duration_s:
-                raise _invalid(("base", "duration_s"), (
-                    f"point {i} {point}: the scenario's duration {duration} s exceeds the "
-                    f"limit {s.max_duration_s} s (setting max_duration_s); pass duration_s"))
+            # Again on what the backend normalized (it may have filled the duration in).
+            effective = _point_times(config.get("duration_s"), config.get("overrides"),
+                                     config.get("scenario", run.scenario), point, i, s)
+            if effective is not None:
+                config["duration_s"] = float(effective)
             configs.append(config)
     assert first is not None  # count_points refused an empty grid
     return points, configs, first
+
+
+def _point_times(duration: Any, overrides: Any, scenario: Any, point: dict[str, Any],
+                 i: int, s: Any) -> float | None:
+    """POST /runs' one duration check for a sweep point, with the 422 naming the grid field."""
+    try:
+        return _check_times(duration, overrides, scenario, "batch", s)
+    except HTTPException as exc:
+        timed = [k for k in point
+                 if k == "duration_s" or (k.startswith("overrides.") and k.endswith("_s"))]
+        where = ("grid", timed[0]) if timed else ("base", "duration_s")
+        raise _invalid(where, f"point {i} {point}: {exc.detail}") from None
 
 
 def _live(ctx: Any) -> dict[int, float]:
