@@ -407,14 +407,16 @@ class Supervisor:
         try:
             self._finish(act, result, error)
         finally:
+            # The record is stored: the run is no longer active (a stop now is a 409),
+            # even while its worker process is still exiting.
+            with self._cv:
+                self._active.pop(act.run_id, None)
+                self._cv.notify_all()
             try:
                 act.conn.close()
             except OSError:
                 pass
             act.process.join(10.0)
-            with self._cv:
-                self._active.pop(act.run_id, None)
-                self._cv.notify_all()
             self.hub.publish_batch(act.run_id, None)
             self.hub.publish({"last_finished": act.run_id})
 
