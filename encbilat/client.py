@@ -12,6 +12,7 @@ Example::
                               period_s=0.005, duration_s=4)
         run = lab.wait(run["id"], progress=lambda f: print(f"{f:.0%}", end="\\r"))
         data = lab.samples(run["id"], every=5)        # dict[str, ndarray]
+        df = lab.samples(run["id"], as_="pandas")      # or "polars", "arrow"
         print(run["metrics"], data["theta_f_yaw"].max())
 """
 
@@ -26,9 +27,36 @@ import numpy as np
 
 from encbilat.errors import EncbilatError
 
-__all__ = ["FINAL_STATUSES", "Lab", "LabError"]
+__all__ = ["FINAL_STATUSES", "SAMPLE_KINDS", "Lab", "LabError"]
 
 FINAL_STATUSES = frozenset({"completed", "stopped", "failed", "aborted", "cancelled"})
+#: what :meth:`Lab.samples` can return (``as_=``)
+SAMPLE_KINDS = ("numpy", "arrow", "pandas", "polars")
+
+
+def _need(module: str, extra: str) -> Any:
+    """Import an optional dependency or say which extra installs it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ImportError(f"Lab.samples(as_={extra!r}) needs {module}, which is not "
+                          f"installed; install the extra: pip install 'encbilat[{extra}]'"
+                          ) from e
+
+
+def _arrow_meta(table: Any) -> dict[str, Any]:
+    """The ``encbilat.*`` schema metadata of an export, JSON-decoded, without the prefix."""
+    import json
+
+    meta = table.schema.metadata or {}
+    out: dict[str, Any] = {}
+    for k, v in meta.items():
+        key = k.decode()
+        if key.startswith("encbilat."):
+            out[key.removeprefix("encbilat.")] = json.loads(v)
+    return out
 
 
 class LabError(EncbilatError, RuntimeError):
@@ -137,17 +165,51 @@ class Lab:
 
     def samples(self, run_id: int, *, t0: float | None = None, t1: float | None = None,
                 every: int = 1, buckets: int | None = None,
-                columns: Iterable[str] | None = None) -> dict[str, np.ndarray]:
-        """A run's samples as ``{column: 1-D float64 array}`` (fetched as ``.npz``)."""
-        params: dict[str, Any] = {"format": "npz", "every": every}
+                columns: Iterable[str] | None = None, as_: str = "numpy") -> Any:
+        """A run's samples, windowed (``t0``/``t1``, s), decimated (``every`` or ``buckets``).
+
+        ``as_`` picks the result: ``"numpy"`` (default) ``{column: 1-D float64 array}``;
+        ``"arrow"`` a ``pyarrow.Table``; ``"pandas"`` a ``DataFrame``; ``"polars"`` a
+        polars ``DataFrame``. The last three carry the run's metadata (config, outcome,
+        units): Arrow in ``table.schema.metadata`` (``encbilat.*`` keys, JSON), pandas
+        in ``df.attrs`` (``run``, ``config``, ``outcome``, ``units``). Data comes as an
+        Arrow IPC stream (NumPy falls back to ``.npz`` if pyarrow is not installed).
+
+        Raises:
+            ValueError: ``as_`` is not one of the four kinds.
+            ImportError: the kind needs an extra that is not installed (the message
+                names it, e.g. ``pip install 'encbilat[pandas]'``).
+        """
+        if as_ not in SAMPLE_KINDS:
+            raise ValueError(f"as_={as_!r}; expected one of {list(SAMPLE_KINDS)}")
+        params: dict[str, Any] = {"every": every}
         for k, v in (("t0", t0), ("t1", t1), ("buckets", buckets)):
             if v is not None:
                 params[k] = v
         if columns is not None:
             params["columns"] = ",".join(columns)
-        raw = self._request("GET", f"/runs/{run_id}/samples", params=params)
-        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
-            return {str(c): np.asarray(z[str(c)]) for c in z["columns"]}
+        path = f"/runs/{run_id}/samples"
+        if as_ == "numpy":
+            try:
+                import pyarrow  # noqa: F401
+            except ImportError:  # the library's own dependencies suffice for NumPy
+                raw = self._request("GET", path, params={**params, "format": "npz"})
+                with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+                    return {str(c): np.asarray(z[str(c)]) for c in z["columns"]}
+        pa = _need("pyarrow", "arrow" if as_ in ("numpy", "arrow") else as_)
+        raw = self._request("GET", path, params={**params, "format": "arrow"})
+        table = pa.ipc.open_stream(raw).read_all()
+        if as_ == "numpy":
+            return {c: table.column(c).to_numpy() for c in table.column_names}
+        if as_ == "arrow":
+            return table
+        if as_ == "pandas":
+            _need("pandas", "pandas")
+            df = table.to_pandas()
+            df.attrs.update(_arrow_meta(table))
+            return df
+        pl = _need("polars", "polars")
+        return pl.from_arrow(table)
 
     # -- keys, safety, status ------------------------------------------------------------
     def keys(self) -> dict[str, Any]:

@@ -10,6 +10,6 @@ fi
 stamp=.venv/.encbilat-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ constraints.txt -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -c constraints.txt -e ".[server,test]"
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[server,test,pandas,polars]"
   touch "$stamp"
 fi

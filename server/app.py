@@ -205,6 +205,9 @@ def create_app(settings: Settings | None = None, *,
             print("encbilat serve: shutting down; stopping trials and storing records",
                   file=sys.stderr, flush=True)
             supervisor.shutdown()
+            exporter = ctx.extra.get("exporter")
+            if exporter is not None:  # export workers (server.export), if any started
+                exporter.close()
             if bridge is not None:
                 try:
                     bridge.close()

@@ -119,6 +119,15 @@ class Settings(BaseSettings):
         description="least role whose scene drags/clicks (target, E-STOP) reach the arm; "
         "lower roles only watch",
     )
+    export_workers: int = Field(2, ge=1, le=16, description="sample-export worker processes "
+                                "(exports beyond this many wait their turn slice by slice)")
+    export_nice: int = Field(10, ge=0, le=19, description="CPU niceness of the export workers "
+                             "(the API and the real-time nodes go first)")
+    export_chunk_bytes: int = Field(8 << 20, ge=64 << 10, le=256 << 20, description="raw "
+                                    "float64 bytes per export slice: one request's memory bound "
+                                    "for streamed formats (json, csv, arrow, parquet)")
+    export_max_bytes: int = Field(512 << 20, ge=64 << 10, description="largest selection an "
+                                  "in-memory export (npz) may hold; larger ones get 413")
     log_level: str = Field("info", description="uvicorn log level")
 
     @field_validator("host")

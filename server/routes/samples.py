@@ -1,107 +1,89 @@
-"""A run's samples as JSON, CSV or NumPy ``.npz``, windowed and decimated, streamed.
+"""A run's samples as JSON, CSV, NumPy ``.npz``, Parquet or Arrow IPC; windowed, decimated.
 
-Decimation: ``every=n`` keeps every n-th step (counted from the run's first step, so
-windows line up); ``buckets=N`` splits the window into N equal time buckets and gives
-two rows per non-empty bucket — first the bucket's first time with each column's
-minimum, then its last time with each column's maximum (envelope for plotting).
-JSON and CSV are streamed chunk by chunk; NPZ is built in memory (zip needs the size).
+The work happens in :mod:`server.export`: this route validates the request and plans
+the export in a thread, then awaits the export worker processes slice by slice, so the
+event loop and the other requests never wait for formatting. JSON, CSV and Arrow are
+streamed as the slices are encoded; Parquet and NPZ are sent as a file once written.
 """
 
 from __future__ import annotations
 
-import io
-import json
-import math
-from collections.abc import Iterator
+import asyncio
+import contextlib
+import os
+from collections.abc import AsyncIterator
 from typing import Annotated, Literal
 
-import numpy as np
-from fastapi import APIRouter, HTTPException, Query, status
-from fastapi.responses import Response, StreamingResponse
+from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import FileResponse, Response, StreamingResponse
+from starlette.background import BackgroundTask
+from starlette.concurrency import run_in_threadpool
 
-from server import crud
-from server.deps import CtxDep, ViewerDep
+from server.deps import AppContext, CtxDep, ViewerDep
+from server.export import (
+    FILE_FORMATS,
+    MEDIA_TYPES,
+    Exporter,
+    ExportError,
+    ExportPlan,
+    Framer,
+    encode_slice,
+    encode_whole,
+    plan_export,
+)
 from server.schemas import DbId
-from server.storage import Storage
 
 router = APIRouter(prefix="/runs", tags=["samples"])
 
 
-def _pick_columns(cols: list[str], wanted: list[str] | None) -> list[int]:
-    if not wanted:
-        return list(range(len(cols)))
-    missing = [w for w in wanted if w not in cols]
-    if missing:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
-                            detail=f"unknown columns {missing}; this run has {cols}")
-    if "t" not in wanted:
-        wanted = ["t", *wanted]
-    return [cols.index(w) for w in wanted]
+def exporter(ctx: AppContext) -> Exporter:
+    """The app's export pool (created on first use, closed by the app's lifespan)."""
+    ex = ctx.extra.get("exporter")
+    if ex is None:
+        s = ctx.settings
+        ex = ctx.extra.setdefault("exporter", Exporter(s.export_workers, nice=s.export_nice))
+    return ex  # type: ignore[no-any-return]
 
 
-def _minmax(arr: np.ndarray, ti: int, buckets: int) -> np.ndarray:
-    if arr.shape[0] <= 2 * buckets:
-        return arr
-    t = arr[:, ti]
-    edges = np.linspace(t[0], t[-1], buckets + 1)
-    idx = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, buckets - 1)
-    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
-    ends = np.r_[starts[1:], arr.shape[0]]
-    out = np.empty((2 * len(starts), arr.shape[1]))
-    with np.errstate(invalid="ignore"):
-        mins = np.fmin.reduceat(arr, starts, axis=0)
-        maxs = np.fmax.reduceat(arr, starts, axis=0)
-    out[0::2], out[1::2] = mins, maxs
-    out[0::2, ti] = t[starts]
-    out[1::2, ti] = t[ends - 1]
-    return out
+def _plan(ctx: AppContext, run_id: int, **kw: object) -> ExportPlan:
+    s = ctx.settings
+    with ctx.storage.reader() as db:
+        return plan_export(db, ctx.storage.path, run_id,
+                           chunk_bytes=s.export_chunk_bytes, max_bytes=s.export_max_bytes,
+                           **kw)  # type: ignore[arg-type]
 
 
-def _iter_selected(storage: Storage, run_id: int, *, t0: float | None, t1: float | None,
-                   every: int, buckets: int | None, columns: list[str] | None
-                   ) -> tuple[list[str], Iterator[np.ndarray]]:
-    with storage.reader() as db:
-        run = crud.get_run(db, run_id)
-    if run is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found")
-    all_cols = list(run["sample_columns"])
-    if not all_cols:
-        return list(columns or ["t"]), iter(())
-    sel = _pick_columns(all_cols, columns)
-    out_cols = [all_cols[i] for i in sel]
-    ti = all_cols.index("t")
-
-    def gen() -> Iterator[np.ndarray]:
-        with storage.reader() as db:
-            if buckets is not None:
-                _, arr = crud.read_samples(db, run_id, t0=t0, t1=t1)
-                if arr.shape[0]:
-                    yield _minmax(arr, ti, buckets)[:, sel]
-                return
-            seen = 0
-            for _, arr in crud.iter_sample_chunks(db, run_id, t0=t0, t1=t1):
-                if every > 1:
-                    first = (-seen) % every
-                    part = arr[first::every]
-                    seen += arr.shape[0]
-                    arr = part
-                if arr.shape[0]:
-                    yield arr[:, sel]
-
-    return out_cols, gen()
+async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes]:
+    # one task of this request in flight at a time: that is its memory bound, and
+    # concurrent exports queue for the pool fairly, slice by slice
+    f = Framer(plan)
+    yield f.head()
+    if plan.buckets is not None:  # the envelope is small: one task builds and encodes it
+        body = await asyncio.wrap_future(ex.submit(encode_whole, plan, None))
+        if body:
+            yield f.body(body)
+    else:
+        for s in plan.slices:
+            body = await asyncio.wrap_future(
+                ex.submit(encode_slice, s, plan.format, plan.columns, plan.metadata))
+            if body:
+                yield f.body(body)
+    tail = f.tail()
+    if tail:
+        yield tail
 
 
-def _fmt(v: float) -> str:
-    return repr(float(v)) if math.isfinite(v) else ("nan" if math.isnan(v) else
-                                                     ("inf" if v > 0 else "-inf"))
+def _unlink(path: str) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(path)
 
 
 @router.get("/{run_id}/samples", response_model=None)
-def get_samples(
+async def get_samples(
     run_id: DbId,
     ctx: CtxDep,
     _: ViewerDep,
-    format: Literal["json", "csv", "npz"] = "json",
+    format: Literal["json", "csv", "npz", "parquet", "arrow"] = "json",
     t0: Annotated[float | None, Query(description="window start, s")] = None,
     t1: Annotated[float | None, Query(description="window end, s")] = None,
     every: Annotated[int, Query(ge=1, le=1_000_000, description="keep every n-th step")] = 1,
@@ -110,44 +92,29 @@ def get_samples(
     columns: Annotated[str | None, Query(max_length=2000,
                                          description="comma-separated subset")] = None,
 ) -> Response:
-    """Samples of a run (``format`` = json | csv | npz)."""
-    if t0 is not None and t1 is not None and t1 < t0:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
-                            detail=f"t1={t1} is before t0={t0}; expected t0 <= t1")
-    if buckets is not None and every != 1:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
-                            detail="use either every=n or buckets=N, not both")
-    wanted = [c.strip() for c in columns.split(",") if c.strip()] if columns else None
-    cols, chunks = _iter_selected(ctx.storage, run_id, t0=t0, t1=t1, every=every,
-                                  buckets=buckets, columns=wanted)
-    fname = f"run-{run_id}"
-    if format == "npz":
-        parts = list(chunks)
-        arr = np.concatenate(parts) if parts else np.empty((0, len(cols)))
-        buf = io.BytesIO()
-        np.savez(buf, columns=np.array(cols, dtype=str), **{c: arr[:, i] for i, c in
-                                                            enumerate(cols)})
-        return Response(buf.getvalue(), media_type="application/octet-stream",
-                        headers={"Content-Disposition": f'attachment; filename="{fname}.npz"'})
-    if format == "csv":
-        def csv_gen() -> Iterator[bytes]:
-            yield (",".join(cols) + "\n").encode()
-            for arr in chunks:
-                # repr of a Python float is _fmt's output (shortest round-trip, nan, inf,
-                # -inf), without a Python call per value.
-                yield "".join(",".join(map(repr, row)) + "\n"
-                              for row in arr.tolist()).encode()
-        return StreamingResponse(csv_gen(), media_type="text/csv", headers={
-            "Content-Disposition": f'attachment; filename="{fname}.csv"'})
+    """Samples of a run (``format`` = json | csv | npz | parquet | arrow).
 
-    def json_gen() -> Iterator[bytes]:
-        yield (f'{{"run_id":{run_id},"columns":{json.dumps(cols)},"rows":[').encode()
-        first = True
-        for arr in chunks:
-            rows = [[v if math.isfinite(v) else None for v in row] for row in arr.tolist()]
-            body = json.dumps(rows, separators=(",", ":"))[1:-1]
-            if body:
-                yield (("" if first else ",") + body).encode()
-                first = False
-        yield b"]}"
-    return StreamingResponse(json_gen(), media_type="application/json")
+    Parquet and Arrow carry the run's config, outcome and column units in the schema
+    metadata (``encbilat.*`` keys).
+    """
+    wanted = [c.strip() for c in columns.split(",") if c.strip()] if columns else None
+    try:
+        plan = await run_in_threadpool(_plan, ctx, run_id, format=format, t0=t0, t1=t1,
+                                       every=every, buckets=buckets, columns=wanted)
+    except ExportError as e:
+        raise HTTPException(e.status, detail=e.detail) from None
+    ex = exporter(ctx)
+    if plan.format in FILE_FORMATS:
+        path = ex.spool_path("." + plan.format)
+        try:
+            await asyncio.wrap_future(ex.submit(encode_whole, plan, path))
+        except BaseException:
+            _unlink(path)
+            raise
+        return FileResponse(path, media_type=MEDIA_TYPES[plan.format],
+                            filename=plan.filename, background=BackgroundTask(_unlink, path))
+    headers = {}
+    if plan.format != "json":
+        headers["Content-Disposition"] = f'attachment; filename="{plan.filename}"'
+    return StreamingResponse(_stream(ex, plan), media_type=MEDIA_TYPES[plan.format],
+                             headers=headers)

@@ -1,0 +1,593 @@
+"""Sample exports (JSON, CSV, NPZ, Parquet, Arrow IPC) formatted in worker processes.
+
+Why processes: formatting 10⁵ rows × 50 columns is CPU work; in the server process it
+would hold the GIL and stall every other request (and, on a 2-core machine, compete
+with the real-time nodes at equal priority). Here the server process only plans an
+export (which stored chunks it covers, in slices of at most ``chunk_bytes`` of raw
+float64) and the worker processes — a bounded pool, started lazily, at a lower CPU
+priority (``nice``) — read the slices straight from SQLite and encode them:
+
+* JSON / CSV / Arrow: one task per slice; the response streams each slice as soon as it
+  is encoded, so a request never holds more than one slice (its memory bound) and at
+  most one of its tasks is queued at a time (fair to concurrent exports).
+* Parquet / NPZ / ``buckets=N``: one task writes a spool file (Parquet one row group per
+  slice; NPZ needs whole columns, so its selection is refused above ``max_bytes``).
+
+Number formats: JSON and CSV values are the shortest decimal strings that parse back to
+the same float64 (orjson's ryu, as Python's ``repr``); CSV writes ``nan``, ``inf``,
+``-inf``; JSON writes ``null`` for all three (JSON has no non-finite numbers). Parquet,
+Arrow and NPZ carry the float64 bits as stored.
+
+Decimation ``every=n`` keeps the rows whose step index (counted from the run's first
+stored row) is a multiple of n, so decimated windows of one run line up. ``buckets=N``
+gives a min/max envelope: two rows per non-empty time bucket (the bucket's first time
+with each column's minimum, then its last time with each column's maximum).
+
+Columnar files carry the run in their schema metadata: ``encbilat.run`` (id, scenario,
+mode, group, status, outcome, ...), ``encbilat.config``, ``encbilat.outcome``,
+``encbilat.units`` (column -> unit) and ``encbilat.query`` (window, decimation,
+columns), all JSON; each field also has ``unit`` metadata.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import sqlite3
+import tempfile
+import threading
+from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "EXPORT_FORMATS",
+    "MEDIA_TYPES",
+    "ExportError",
+    "ExportPlan",
+    "Exporter",
+    "column_units",
+    "plan_export",
+    "unit_of",
+]
+
+Format = Literal["json", "csv", "npz", "parquet", "arrow"]
+EXPORT_FORMATS: tuple[str, ...] = ("json", "csv", "npz", "parquet", "arrow")
+MEDIA_TYPES: dict[str, str] = {
+    "json": "application/json",
+    "csv": "text/csv",
+    "npz": "application/octet-stream",
+    "parquet": "application/vnd.apache.parquet",
+    "arrow": "application/vnd.apache.arrow.stream",
+}
+#: formats written to a spool file by one task (the others stream slice by slice)
+FILE_FORMATS = frozenset({"npz", "parquet"})
+#: end-of-stream marker of the Arrow IPC stream format (continuation token, length 0)
+ARROW_EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"
+
+
+class ExportError(Exception):
+    """An export request that cannot be served; ``status`` is the HTTP code to answer."""
+
+    def __init__(self, status: int, detail: str) -> None:
+        self.status, self.detail = status, detail
+        super().__init__(detail)
+
+
+# -- units (local table until encbilat.trial.record.column_meta lands) ------------------
+_UNIT_PREFIXES: tuple[tuple[str, str], ...] = (
+    # longest prefixes first: i_cmd_ before i_, tau_d_ before tau_
+    ("i_cmd_", "A"), ("tau_d_", "N·m"), ("f_hat_", "N·m"), ("theta_", "rad"),
+    ("omega_", "rad/s"), ("target_", "rad"), ("delta_", "A"), ("tau_", "N·m"),
+    ("i_", "A"), ("compute_ms_", "ms"), ("jitter_ms_", "ms"), ("sat_", "1"),
+    ("deadline_miss_", "1"), ("stale_input_", "1"), ("key_epoch_", "1"),
+)
+_UNIT_NAMES = {"t": "s", "step": "1", "push_nm": "N·m", "contact": "1", "sink_deg": "deg"}
+
+
+def unit_of(column: str) -> str:
+    """SI unit of a record column (``"1"`` for counts and flags, ``""`` if unknown)."""
+    if column in _UNIT_NAMES:
+        return _UNIT_NAMES[column]
+    for prefix, unit in _UNIT_PREFIXES:
+        if column.startswith(prefix):
+            return unit
+    return ""
+
+
+def column_units(columns: Sequence[str]) -> dict[str, str]:
+    """``{column: unit}`` for the given columns."""
+    return {c: unit_of(c) for c in columns}
+
+
+# -- the plan (server process) ---------------------------------------------------------
+@dataclass(frozen=True)
+class Slice:
+    """Consecutive stored chunks ``chunk_lo..chunk_hi`` of one run and what to keep."""
+
+    db_path: str
+    run_id: int
+    n_cols: int
+    sel: tuple[int, ...]
+    ti: int
+    t0: float | None
+    t1: float | None
+    every: int
+    chunk_lo: int
+    chunk_hi: int
+
+
+@dataclass
+class ExportPlan:
+    """What one export request reads: its columns, slices and file metadata."""
+
+    run_id: int
+    format: str
+    columns: list[str]
+    slices: list[Slice]
+    rows_upper: int  # rows in the overlapping chunks (before the exact window and every)
+    buckets: int | None
+    metadata: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def filename(self) -> str:
+        """Download name, e.g. ``run-7.parquet``."""
+        return f"run-{self.run_id}.{self.format}"
+
+
+def _run_metadata(run: dict[str, Any], columns: list[str], query: dict[str, Any]
+                  ) -> dict[str, str]:
+    outcome = run.get("outcome") or run.get("status")
+    summary = {k: run.get(k) for k in ("id", "kind", "scenario", "mode", "group", "period_s",
+                                       "duration_s", "status", "created", "operator",
+                                       "n_samples", "tags")}
+    summary["outcome"] = outcome
+    return {
+        "encbilat.run": json.dumps(summary, default=str),
+        "encbilat.config": json.dumps(run.get("config") or {}, default=str),
+        "encbilat.outcome": json.dumps(outcome),
+        "encbilat.units": json.dumps(column_units(columns), ensure_ascii=False),
+        "encbilat.query": json.dumps(query),
+    }
+
+
+def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "json",
+                t0: float | None = None, t1: float | None = None, every: int = 1,
+                buckets: int | None = None, columns: Sequence[str] | None = None,
+                chunk_bytes: int = 8 << 20, max_bytes: int = 512 << 20) -> ExportPlan:
+    """Validate a request against the stored run and split it into slices.
+
+    ``db`` is a reader (sqlite-utils database); the run row and the chunk index are
+    read here, the sample data only by the workers.
+
+    Raises:
+        ExportError: unknown run (404), unknown columns or a bad window (422), an
+            in-memory format over ``max_bytes`` (413).
+    """
+    from server import crud  # the server's data layer; not needed in the workers
+
+    if format not in EXPORT_FORMATS:
+        raise ExportError(422, f"format={format!r}; expected one of {list(EXPORT_FORMATS)}")
+    if t0 is not None and t1 is not None and t1 < t0:
+        raise ExportError(422, f"t1={t1} is before t0={t0}; expected t0 <= t1")
+    if buckets is not None and every != 1:
+        raise ExportError(422, "use either every=n or buckets=N, not both")
+    run = crud.get_run(db, run_id)
+    if run is None:
+        raise ExportError(404, f"run {run_id} not found")
+    all_cols = list(run["sample_columns"])
+    wanted = list(columns) if columns else None
+    if wanted:
+        missing = [w for w in wanted if w not in all_cols]
+        if missing:
+            raise ExportError(422, f"unknown columns {missing}; this run has {all_cols}")
+        if "t" not in wanted:
+            wanted = ["t", *wanted]
+        wanted = list(dict.fromkeys(wanted))  # a column asked twice is exported once
+    query = {"t0": t0, "t1": t1, "every": every, "buckets": buckets, "columns": wanted}
+    if not all_cols:
+        out_cols = wanted or ["t"]
+        return ExportPlan(run_id, format, out_cols, [], 0, buckets,
+                          _run_metadata(run, out_cols, query))
+    sel = tuple(all_cols.index(w) for w in wanted) if wanted else tuple(range(len(all_cols)))
+    out_cols = [all_cols[i] for i in sel]
+    where, params = ["run_id = ?"], [run_id]
+    if t0 is not None:
+        where.append("t1 >= ?")
+        params.append(t0)
+    if t1 is not None:
+        where.append("t0 <= ?")
+        params.append(t1)
+    index = db.execute(
+        "SELECT chunk, n FROM sample_chunks WHERE " + " AND ".join(where)  # noqa: S608
+        + " ORDER BY chunk", params).fetchall()
+    slice_rows = max(1, chunk_bytes // (8 * len(all_cols)))
+    slices: list[Slice] = []
+    lo, rows, total = None, 0, 0
+    prev = None
+    for chunk, n in index:
+        # a slice covers consecutive chunk numbers only (the window may skip none, but
+        # chunk numbers are the key; a gap would make BETWEEN read chunks outside it)
+        if lo is not None and (rows + n > slice_rows or chunk != prev + 1):
+            slices.append(Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"),
+                                t0, t1, every, lo, prev))
+            lo, rows = None, 0
+        if lo is None:
+            lo = chunk
+        rows += n
+        total += n
+        prev = chunk
+    if lo is not None:
+        slices.append(Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"),
+                            t0, t1, every, lo, prev))
+    if format == "npz" and buckets is None:
+        need = -(-total // every) * len(sel) * 8
+        if need > max_bytes:
+            raise ExportError(413, (
+                f"this selection is {need / 2**20:.2f} MiB of samples, more than the "
+                f"{max_bytes / 2**20:.2f} MiB an in-memory npz export may hold "
+                "(export_max_bytes); use format=parquet or format=arrow (streamed), or "
+                "narrow it with t0/t1, columns or every"))
+    return ExportPlan(run_id, format, out_cols, slices, total, buckets,
+                      _run_metadata(run, out_cols, query))
+
+
+# -- the workers ------------------------------------------------------------------------
+_CONNS: dict[str, sqlite3.Connection] = {}
+
+
+def _worker_init(nice: int) -> None:
+    # exports are background work: let the API and the real-time nodes go first
+    if nice and hasattr(os, "nice"):
+        with contextlib.suppress(OSError):
+            os.nice(nice)
+
+
+def _conn(db_path: str) -> sqlite3.Connection:
+    conn = _CONNS.get(db_path)
+    if conn is None:
+        conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=30.0,
+                               check_same_thread=False)
+        conn.execute("PRAGMA query_only = ON")
+        _CONNS[db_path] = conn
+    return conn
+
+
+def read_slice(s: Slice) -> np.ndarray:
+    """The slice's rows in the window, decimated, with the selected columns (float64)."""
+    rows = _conn(s.db_path).execute(
+        "SELECT step0, n, data FROM sample_chunks WHERE run_id = ? AND chunk BETWEEN ? AND ?"
+        " ORDER BY chunk", (s.run_id, s.chunk_lo, s.chunk_hi)).fetchall()
+    if not rows:
+        return np.empty((0, len(s.sel)))
+    arr = np.frombuffer(b"".join(r[2] for r in rows), dtype="<f8").reshape(-1, s.n_cols)
+    keep: np.ndarray | None = None
+    if s.t0 is not None or s.t1 is not None:
+        t = arr[:, s.ti]
+        keep = np.ones(t.shape, bool)
+        if s.t0 is not None:
+            keep &= t >= s.t0
+        if s.t1 is not None:
+            keep &= t <= s.t1
+    if s.every > 1:
+        steps = np.concatenate([np.arange(step0, step0 + n) for step0, n, _ in rows])
+        on = steps % s.every == 0
+        keep = on if keep is None else keep & on
+    if keep is not None:
+        arr = arr[keep]
+    if s.sel != tuple(range(s.n_cols)):
+        arr = arr[:, list(s.sel)]
+    return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+def _envelope(slices: Sequence[Slice], buckets: int) -> np.ndarray:
+    """Min/max envelope over all slices, reading one slice at a time."""
+    first = last = None
+    for s in slices:  # the window's first and last time (the bucket edges)
+        a = read_slice(s)
+        if a.shape[0]:
+            first = a
+            break
+    if first is None:
+        return np.empty((0, len(slices[0].sel) if slices else 1))
+    for s in reversed(slices):
+        a = read_slice(s)
+        if a.shape[0]:
+            last = a
+            break
+    assert last is not None
+    ti = slices[0].sel.index(slices[0].ti)
+    k = first.shape[1]
+    edges = np.linspace(first[0, ti], last[-1, ti], buckets + 1)
+    mins = np.full((buckets, k), np.nan)
+    maxs = np.full((buckets, k), np.nan)
+    t_first = np.full(buckets, np.nan)
+    t_last = np.full(buckets, np.nan)
+    seen = np.zeros(buckets, bool)
+    raw: list[np.ndarray] | None = []  # kept while the window has at most 2N rows
+    n_raw = 0
+    for s in slices:
+        arr = read_slice(s)
+        if not arr.shape[0]:
+            continue
+        if raw is not None:
+            n_raw += arr.shape[0]
+            if n_raw <= 2 * buckets:
+                raw.append(arr)
+            else:
+                raw = None
+        t = arr[:, ti]
+        idx = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, buckets - 1)
+        starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+        ends = np.r_[starts[1:], arr.shape[0]]
+        b = idx[starts]
+        with np.errstate(invalid="ignore"):
+            gmin = np.fmin.reduceat(arr, starts, axis=0)
+            gmax = np.fmax.reduceat(arr, starts, axis=0)
+        # a bucket can span slices (and, with unsorted t, recur): merge, never overwrite
+        np.fmin.at(mins, b, gmin)
+        np.fmax.at(maxs, b, gmax)
+        new = ~seen[b]
+        t_first[b[new]] = t[starts[new]]
+        t_last[b] = t[ends - 1]
+        seen[b] = True
+    if raw is not None:
+        return np.concatenate(raw)
+    out = np.empty((2 * int(seen.sum()), k))
+    out[0::2], out[1::2] = mins[seen], maxs[seen]
+    out[0::2, ti] = t_first[seen]
+    out[1::2, ti] = t_last[seen]
+    return out
+
+
+def _csv_body(arr: np.ndarray) -> bytes:
+    """Rows as CSV lines: shortest round-trip floats, ``nan``/``inf``/``-inf``."""
+    import orjson
+
+    if not arr.shape[0]:
+        return b""
+    text = orjson.dumps(arr, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2].replace(b"],[", b"\n")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        # orjson writes every non-finite value as null, in row-major order; put the
+        # right token back at each one
+        vals = arr[bad]
+        if np.isnan(vals).all():
+            text = text.replace(b"null", b"nan")
+        else:
+            parts = text.split(b"null")
+            tokens = [b"nan" if np.isnan(v) else (b"inf" if v > 0 else b"-inf")
+                      for v in vals.tolist()]
+            out = [parts[0]]
+            for tok, part in zip(tokens, parts[1:]):
+                out += (tok, part)
+            text = b"".join(out)
+    return text + b"\n"
+
+
+def _json_body(arr: np.ndarray) -> bytes:
+    """Rows as the inside of a JSON list (``[..],[..]``), non-finite as ``null``."""
+    import orjson
+
+    if not arr.shape[0]:
+        return b""
+    return orjson.dumps(arr, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1]
+
+
+def arrow_schema(columns: Sequence[str], metadata: dict[str, str]) -> Any:
+    """The Arrow schema of an export: float64 fields with ``unit`` metadata."""
+    import pyarrow as pa
+
+    return pa.schema([pa.field(c, pa.float64(), nullable=False,
+                               metadata={"unit": unit_of(c)}) for c in columns],
+                     metadata=metadata)
+
+
+def _record_batch(arr: np.ndarray, schema: Any) -> Any:
+    import pyarrow as pa
+
+    cols = np.ascontiguousarray(arr.T)  # one contiguous row per column: zero-copy arrays
+    return pa.RecordBatch.from_arrays([pa.array(c) for c in cols], schema=schema)
+
+
+def encode_slice(s: Slice, fmt: str, columns: Sequence[str], metadata: dict[str, str]
+                 ) -> bytes:
+    """Worker task: one slice as CSV lines, JSON rows or an Arrow IPC batch message."""
+    arr = read_slice(s)
+    if fmt == "csv":
+        return _csv_body(arr)
+    if fmt == "json":
+        return _json_body(arr)
+    if fmt == "arrow":
+        if not arr.shape[0]:
+            return b""
+        batch = _record_batch(arr, arrow_schema(columns, metadata))
+        return bytes(batch.serialize())
+    raise ValueError(f"slice encoding of {fmt!r} is not streamed")
+
+
+def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
+    """Worker task: the whole export in one go (files, envelopes).
+
+    Parquet and NPZ are written to ``path`` (Parquet one row group per slice, so memory
+    stays at one slice); with ``plan.buckets`` the envelope is built first and encoded
+    in the requested format (returned as bytes unless it is a file format).
+    """
+    fmt, cols = plan.format, plan.columns
+    env = _envelope(plan.slices, plan.buckets) if plan.buckets is not None else None
+    if fmt == "parquet":
+        import pyarrow.parquet as pq
+
+        schema = arrow_schema(cols, plan.metadata)
+        assert path is not None
+        with pq.ParquetWriter(path, schema, compression="snappy", use_dictionary=False,
+                              write_statistics=True) as w:
+            parts = [env] if env is not None else (read_slice(s) for s in plan.slices)
+            wrote = False
+            for arr in parts:
+                if arr.shape[0]:
+                    w.write_batch(_record_batch(arr, schema))
+                    wrote = True
+            if not wrote:
+                w.write_batch(_record_batch(np.empty((0, len(cols))), schema))
+        return None
+    if fmt == "npz":
+        assert path is not None
+        if env is None:
+            parts = [read_slice(s) for s in plan.slices]
+            env = np.concatenate(parts) if parts else np.empty((0, len(cols)))
+        with open(path, "wb") as fh:
+            np.savez(fh, columns=np.array(cols, dtype=str),
+                     **{c: env[:, i] for i, c in enumerate(cols)})
+        return None
+    assert env is not None, "streamed formats without buckets go slice by slice"
+    if fmt == "csv":
+        return _csv_body(env)
+    if fmt == "json":
+        return _json_body(env)
+    if not env.shape[0]:
+        return b""
+    return bytes(_record_batch(env, arrow_schema(cols, plan.metadata)).serialize())
+
+
+def _ping() -> int:
+    return os.getpid()
+
+
+# -- the pool (server process) ---------------------------------------------------------
+class Exporter:
+    """A bounded pool of export worker processes (started on first use).
+
+    Args:
+        workers: worker processes (at most this many exports are encoding at once;
+            others wait their turn slice by slice).
+        nice: CPU niceness added in the workers (0 = same priority as the server).
+        spool_dir: where Parquet/NPZ files are written before they are sent (a private
+            temporary directory by default, removed on :meth:`close`).
+    """
+
+    def __init__(self, workers: int = 2, *, nice: int = 10,
+                 spool_dir: str | Path | None = None) -> None:
+        self.workers, self.nice = workers, nice
+        self._spool_arg = spool_dir
+        self._spool: Path | None = None
+        self._pool: ProcessPoolExecutor | None = None
+        self._lock = threading.Lock()
+
+    def _executor(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                # spawn, not fork: the server process has threads (writer, uvicorn, nodes)
+                self._pool = ProcessPoolExecutor(
+                    self.workers, mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_worker_init, initargs=(self.nice,))
+            return self._pool
+
+    def submit(self, fn: Any, *args: Any) -> Future[Any]:
+        """Run ``fn(*args)`` in a worker; a dead pool is replaced once."""
+        try:
+            return self._executor().submit(fn, *args)
+        except BrokenProcessPool:
+            log.warning("export worker pool broke (a worker died); starting a new one")
+            with self._lock:
+                self._pool = None
+            return self._executor().submit(fn, *args)
+
+    def spool_path(self, suffix: str) -> str:
+        """A new private file (mode 0600) in the spool directory for one export."""
+        with self._lock:
+            if self._spool is None:
+                if self._spool_arg is not None:
+                    self._spool = Path(self._spool_arg)
+                    self._spool.mkdir(parents=True, exist_ok=True)
+                else:
+                    self._spool = Path(tempfile.mkdtemp(prefix="encbilat-export-"))
+        fd, path = tempfile.mkstemp(dir=self._spool, suffix=suffix)
+        os.close(fd)
+        return path
+
+    def warm(self) -> None:
+        """Start every worker now (the first export otherwise pays the start-up)."""
+        futs = [self.submit(_ping) for _ in range(self.workers)]
+        for f in futs:
+            f.result(timeout=60)
+
+    def close(self) -> None:
+        """Stop the workers (queued tasks are cancelled) and remove the spool directory."""
+        with self._lock:
+            pool, self._pool = self._pool, None
+            spool, self._spool = self._spool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        if spool is not None and self._spool_arg is None:
+            shutil.rmtree(spool, ignore_errors=True)
+
+
+def iter_local(plan: ExportPlan) -> Iterator[bytes]:
+    """The export's bytes computed in this process (tests, tools without a pool)."""
+    if plan.format in FILE_FORMATS:
+        fd, path = tempfile.mkstemp(suffix="." + plan.format)
+        os.close(fd)
+        try:
+            encode_whole(plan, path)
+            yield Path(path).read_bytes()
+        finally:
+            os.unlink(path)
+        return
+    yield from _frame(plan, (encode_whole(plan, None) if plan.buckets is not None
+                             else encode_slice(s, plan.format, plan.columns, plan.metadata)
+                             for s in plan.slices))
+
+
+class Framer:
+    """Header, separators and footer around the encoded bodies of a streamed format."""
+
+    def __init__(self, plan: ExportPlan) -> None:
+        if plan.format not in ("csv", "json", "arrow"):
+            raise ValueError(f"{plan.format!r} is not a streamed format")
+        self.plan = plan
+        self._first = True
+
+    def head(self) -> bytes:
+        """What comes before the first body."""
+        p = self.plan
+        if p.format == "csv":
+            return (",".join(p.columns) + "\n").encode()
+        if p.format == "json":
+            import orjson
+
+            return (b'{"run_id":' + str(p.run_id).encode() + b',"columns":'
+                    + orjson.dumps(p.columns) + b',"rows":[')
+        return bytes(arrow_schema(p.columns, p.metadata).serialize())
+
+    def body(self, b: bytes) -> bytes:
+        """One encoded body as it goes on the wire (JSON rows get their comma)."""
+        if self.plan.format == "json" and b and not self._first:
+            return b"," + b
+        if b:
+            self._first = False
+        return b
+
+    def tail(self) -> bytes:
+        """What comes after the last body."""
+        return {"csv": b"", "json": b"]}", "arrow": ARROW_EOS}[self.plan.format]
+
+
+def _frame(plan: ExportPlan, bodies: Iterator[bytes | None]) -> Iterator[bytes]:
+    f = Framer(plan)
+    yield f.head()
+    for b in bodies:
+        if b:
+            yield f.body(b)
+    yield f.tail()
