@@ -10,12 +10,21 @@ shared and noisy):
   with the server otherwise idle — its deadline-miss rate;
 * **load**: the same trial while 20 concurrent clients call ``GET /api/v1/runs`` and
   export the 10⁵-sample run as CSV — latency p50/p99 per endpoint, request rate, and
-  the trial's deadline-miss rate.
+  the trial's deadline-miss rate;
+* **exports** (issue 15, :func:`export_cases`): one CSV and one Parquet export of the
+  10⁵-row run alone, a 6×10⁵-row Parquet export, 20 concurrent exports (CSV and
+  Parquet alternating) with a ``GET /runs`` probe, and a real-time ffdhe2048 trial at
+  T = 10 ms idle vs. with the 20 exports running (deadline misses).
+
+The JSON starts with ``calibration`` (``encbilat.crypto.bench.calibration()`` if the
+library has it, else a local gmpy2 2048-bit modmul timer; ``calibration.source`` says
+which).
 
 Usage::
 
     .venv/bin/python bench/server.py --json                 # defaults: 8 s trials
     .venv/bin/python bench/server.py --json --duration 20 --clients 20
+    .venv/bin/python bench/server.py --json --cases export      # only the export cases
 """
 
 from __future__ import annotations
@@ -205,6 +214,167 @@ def load(srv: Server, clients: int, stop: threading.Event, export_id: int
     return lat
 
 
+# -- issue 15: export cases ------------------------------------------------------------
+def calibration() -> dict[str, Any]:
+    """The library's calibration object if it has one, else a local modmul timer."""
+    try:
+        from encbilat.crypto.bench import calibration as lib_calibration  # type: ignore[attr-defined]
+    except ImportError:
+        lib_calibration = None
+    if lib_calibration is not None:
+        return {"source": "encbilat.crypto.bench.calibration", **lib_calibration()}
+    import gmpy2
+
+    from encbilat.crypto.group import get_group
+
+    p = get_group("ffdhe2048").p
+    a, b = gmpy2.mpz(3) ** 1000 % p, gmpy2.mpz(5) ** 1000 % p
+    runs = []
+    for _ in range(5):
+        x = a
+        t0 = time.thread_time_ns()
+        for _ in range(2000):
+            x = x * b % p
+        runs.append((time.thread_time_ns() - t0) / 2000 / 1e3)
+    return {"source": "bench/server.py local modmul timer",
+            "modmul_2048_us": round(float(np.median(runs)), 4)}
+
+
+def build_big_run(db: Path, n_samples: int) -> int:
+    """Add a completed run of ``n_samples`` rows × all record columns (bulk ingest)."""
+    from server import crud
+    from server.storage import Storage
+
+    cols = _trial_columns()
+    rng = np.random.default_rng(1)
+    storage = Storage(db, batch_interval_s=0.05).open()
+    try:
+        rid = storage.write(lambda d: crud.create_run(
+            d, kind="batch", scenario="free-motion", mode="plain", group="ffdhe2048",
+            period_s=0.001, duration_s=n_samples * 0.001, config={}, operator="bench",
+            status="completed"))
+        for i in range(0, n_samples, 20_000):
+            chunk = rng.standard_normal((min(20_000, n_samples - i), len(cols)))
+            chunk[:, cols.index("t")] = (i + np.arange(chunk.shape[0])) * 0.001
+            storage.write(lambda d, c=chunk: crud.append_samples(d, rid, cols, c))
+        return int(rid)
+    finally:
+        storage.close()
+
+
+def _export_once(c: httpx.Client, rid: int, fmt: str) -> tuple[float, int]:
+    """Time one export to its last byte (the body is counted, not parsed)."""
+    t0 = time.perf_counter()
+    n = 0
+    with c.stream("GET", f"/runs/{rid}/samples", params={"format": fmt}) as r:
+        r.raise_for_status()
+        for part in r.iter_raw():
+            n += len(part)
+    return time.perf_counter() - t0, n
+
+
+def _timed(c: httpx.Client, rid: int, fmt: str, repeats: int) -> dict[str, Any]:
+    runs = [_export_once(c, rid, fmt) for _ in range(repeats)]
+    secs = [r[0] for r in runs]
+    return {"format": fmt, "repeats": repeats, "bytes": runs[0][1],
+            "median_s": round(float(np.median(secs)), 4), "min_s": round(min(secs), 4)}
+
+
+def concurrent_exports(srv: Server, rid: int, clients: int, stop: threading.Event,
+                       formats: tuple[str, ...] = ("csv", "parquet")) -> dict[str, Any]:
+    """Start ``clients`` threads exporting in a loop and one ``GET /runs`` probe."""
+    lat: dict[str, Any] = {"export": {f: [] for f in formats}, "list_runs": [], "errors": []}
+    lock = threading.Lock()
+
+    def exporter(i: int) -> None:
+        fmt = formats[i % len(formats)]
+        with srv.client() as c:
+            while not stop.is_set():
+                try:
+                    dt, _ = _export_once(c, rid, fmt)
+                except httpx.HTTPError as e:
+                    with lock:
+                        lat["errors"].append(repr(e)[:200])
+                    continue
+                with lock:
+                    lat["export"][fmt].append(dt)
+
+    def probe() -> None:
+        with srv.client() as c:
+            while not stop.is_set():
+                t0 = time.perf_counter()
+                r = c.get("/runs", params={"limit": 50})
+                dt = time.perf_counter() - t0
+                with lock:
+                    (lat["list_runs"] if r.status_code == 200 else lat["errors"]).append(dt)
+                time.sleep(0.02)
+
+    threads = [threading.Thread(target=exporter, args=(i,), daemon=True)
+               for i in range(clients)]
+    threads.append(threading.Thread(target=probe, daemon=True))
+    for t in threads:
+        t.start()
+    lat["_threads"] = threads
+    return lat
+
+
+def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clients: int,
+                 duration: float, period: float, repeats: int = 3) -> dict[str, Any]:
+    """Issue 15's targets: single exports, a large Parquet, 20 concurrent, deadline misses."""
+    out: dict[str, Any] = {}
+    with srv.client() as c:
+        _export_once(c, rid_1e5, "parquet")  # start the export workers, warm the cache
+        _export_once(c, rid_1e5, "csv")
+        out["single_1e5"] = {f: _timed(c, rid_1e5, f, repeats)
+                             for f in ("csv", "parquet", "arrow", "json")}
+        _export_once(c, rid_big, "parquet")
+        out["parquet_big"] = {"rows": big_rows, **_timed(c, rid_big, "parquet", repeats)}
+
+        idle = miss_stats(finish(c, _rt_trial(c, duration, period)["id"], duration + 60))
+        rt = _rt_trial(c, duration, period)
+        stop = threading.Event()
+        lat = concurrent_exports(srv, rid_1e5, clients, stop)
+        t_load = time.perf_counter()
+        loaded = miss_stats(finish(c, rt["id"], duration + 120))
+        stop.set()
+        for t in lat.pop("_threads"):
+            t.join(300)
+        load_s = time.perf_counter() - t_load
+    all_exports = [x for xs in lat["export"].values() for x in xs]
+    out["concurrent"] = {
+        "clients": clients, "seconds": round(load_s, 2), "errors": len(lat["errors"]),
+        "error_samples": lat["errors"][:3],
+        "list_runs": percentiles(lat["list_runs"]),
+        "export_all": percentiles(all_exports),
+        **{f"export_{f}_1e5": percentiles(v) for f, v in lat["export"].items()},
+    }
+    out["deadline_misses"] = {
+        "trial": {"group": "ffdhe2048", "mode": "encrypted", "period_s": period,
+                  "duration_s": duration},
+        "idle": idle, "with_exports": loaded,
+        "increase": None if idle["miss_rate"] is None or loaded["miss_rate"] is None
+        else round(float(loaded["miss_rate"] - idle["miss_rate"]), 5),
+    }
+    out["targets"] = {
+        "csv_single_le_0.3s": out["single_1e5"]["csv"]["median_s"] <= 0.3,
+        "parquet_single_le_0.1s": out["single_1e5"]["parquet"]["median_s"] <= 0.1,
+        "parquet_6e5_le_1s": out["parquet_big"]["median_s"] <= 1.0,
+        "list_runs_p99_le_150ms": out["concurrent"]["list_runs"].get("p99_ms", 1e9) <= 150,
+        "export_p99_le_5s": out["concurrent"]["export_all"].get("p99_ms", 1e9) <= 5000,
+        "no_miss_increase": out["deadline_misses"]["increase"] is not None
+        and out["deadline_misses"]["increase"] <= 0,
+    }
+    return out
+
+
+def _rt_trial(c: httpx.Client, duration: float, period: float) -> dict[str, Any]:
+    r = c.post("/runs", json={"scenario": "free-motion", "kind": "realtime",
+                              "mode": "encrypted", "group": "ffdhe2048",
+                              "period_s": period, "duration_s": duration})
+    r.raise_for_status()
+    return dict(r.json())
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench/server.py", description=__doc__.split("\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -212,12 +382,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=0.01, help="control period T, s")
     p.add_argument("--clients", type=int, default=20, help="concurrent API clients")
     p.add_argument("--samples", type=int, default=100_000, help="rows of the export run")
+    p.add_argument("--big-samples", type=int, default=600_000,
+                   help="rows of the large Parquet export run (export cases)")
+    p.add_argument("--repeats", type=int, default=3, help="single exports timed per format")
+    p.add_argument("--cases", choices=("all", "export"), default="all",
+                   help="'export': only the issue-15 export cases")
     args = p.parse_args(argv)
+    calib = calibration()
+    if args.cases == "export":
+        return export_main(args, calib)
 
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-server-") as tmp_s:
         tmp = Path(tmp_s)
         db = tmp / "bench.db"
         ingest = build_db(db, args.samples)
+        big_id = build_big_run(db, args.big_samples)
         srv = Server(tmp, db)
         try:
             with srv.client() as c:
@@ -243,11 +422,15 @@ def main(argv: list[str] | None = None) -> int:
                 loaded = miss_stats(loaded_run)
                 idle2_run = realtime_trial(c, args.duration, args.period)
                 idle2 = miss_stats(finish(c, idle2_run["id"], args.duration + 60))
+            exports = export_cases(srv, ingest["export_run_id"], big_id, args.big_samples,
+                                   clients=args.clients, duration=args.duration,
+                                   period=args.period, repeats=args.repeats)
         finally:
             srv.stop()
     n_req = len(lat["list_runs"]) + len(lat["csv_export"])
     idle_rate = np.mean([x["miss_rate"] or 0.0 for x in (idle, idle2)])
     result = {
+        "calibration": calib,
         "bench": "server",
         "machine_cpus": os.cpu_count(),
         "trial": {"group": "safe-128", "mode": "encrypted", "period_s": args.period,
@@ -268,11 +451,35 @@ def main(argv: list[str] | None = None) -> int:
             "increase": None if loaded["miss_rate"] is None
             else round(float(loaded["miss_rate"] - idle_rate), 5),
         },
+        "exports": exports,
     }
     if args.json:
         print(json.dumps(result))
     else:
         print(json.dumps(result, indent=2))
+    return 0
+
+
+def export_main(args: argparse.Namespace, calib: dict[str, Any]) -> int:
+    """``--cases export``: a database with the two export runs, then :func:`export_cases`."""
+    with tempfile.TemporaryDirectory(prefix="encbilat-bench-export-") as tmp_s:
+        tmp = Path(tmp_s)
+        db = tmp / "bench.db"
+        t0 = time.perf_counter()
+        ingest = build_db(db, args.samples)
+        big_id = build_big_run(db, args.big_samples)
+        build_s = time.perf_counter() - t0
+        srv = Server(tmp, db)
+        try:
+            exports = export_cases(srv, ingest["export_run_id"], big_id, args.big_samples,
+                                   clients=args.clients, duration=args.duration,
+                                   period=args.period, repeats=args.repeats)
+        finally:
+            srv.stop()
+    result = {"calibration": calib, "bench": "server", "cases": "export",
+              "machine_cpus": os.cpu_count(), "columns": ingest["columns"],
+              "build_db_s": round(build_s, 2), "exports": exports}
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 
 

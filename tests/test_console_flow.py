@@ -281,6 +281,14 @@ def test_run_detail_plots_and_csv_window(page: Any, lab: Any) -> None:
                                                                     abs_tol=1e-300)
     ti = ref["columns"].index("t")
     assert t0 <= ref["rows"][0][ti] and ref["rows"][-1][ti] <= t1
+    # the Parquet button gives the same window, same values (issue 15)
+    import pyarrow.parquet as pq
+
+    with page.expect_download() as dl:
+        page.locator("#parquet-download").click()
+    table = pq.read_table(dl.value.path())
+    assert table.column_names == ref["columns"] and table.num_rows == len(ref["rows"])
+    assert table.column("t").to_pylist() == [r[ti] for r in ref["rows"]]
     # tags and notes
     page.fill("#run-tags", "console-test, free")
     page.fill("#run-notes", "checked in the browser")

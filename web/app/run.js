@@ -61,6 +61,8 @@ export async function render(main, { parts }) {
   // ---- layout ----------------------------------------------------------------------
   const plotsEl = h("div.plots.plots-wide#run-plots", { dataset: { points: "0" } });
   const csvLink = h("a.btn#csv-download", { href: api.samplesUrl(id, { format: "csv" }), download: `run-${id}.csv` }, "Download CSV (visible window)");
+  const parquetLink = h("a.btn#parquet-download", { href: api.samplesUrl(id, { format: "parquet" }), download: `run-${id}.parquet`,
+    title: "Parquet with the run's config, outcome and units (pandas, polars, MATLAB)" }, "Parquet (visible window)");
   const windowInfo = h("span.muted#window-info", "full run");
   const npzLink = h("a.btn", { href: api.samplesUrl(id, { format: "npz" }), download: `run-${id}.npz` }, "NPZ (all)");
   const pngBtn = h("button.btn#png-export", { type: "button", on: { click: () => exportPngs() } }, "Save plots as PNG");
@@ -78,7 +80,7 @@ export async function render(main, { parts }) {
         h("details", h("summary", "configuration"), h("pre.config", JSON.stringify(run.config, null, 2))))),
     h("section.card",
       h("div.card-head", h("h2", "Signals ", h("small.muted", "drag to zoom · wheel zooms · shift-drag pans · double-click resets")),
-        h("div.actions", windowInfo, resetBtn, csvLink, npzLink, pngBtn)),
+        h("div.actions", windowInfo, resetBtn, csvLink, parquetLink, npzLink, pngBtn)),
       plotsEl),
     h("section.card", h("h2", `Events (${events.length})`), timeline));
 
@@ -98,6 +100,7 @@ export async function render(main, { parts }) {
     const full = Math.abs(min - tMin) < 1e-9 && Math.abs(max - tMax) < 1e-9;
     csvLink.href = full ? api.samplesUrl(id, { format: "csv" }) : api.samplesUrl(id, { format: "csv", t0: min, t1: max });
     csvLink.dataset.t0 = String(min); csvLink.dataset.t1 = String(max);
+    parquetLink.href = full ? api.samplesUrl(id, { format: "parquet" }) : api.samplesUrl(id, { format: "parquet", t0: min, t1: max });
     windowInfo.textContent = full ? "full run" : `window ${fmt(min)}–${fmt(max)} s`;
   }
   link.onChange(setWindow);
