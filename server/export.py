@@ -7,9 +7,10 @@ export (which stored chunks it covers, in slices of at most ``chunk_bytes`` of r
 float64) and the worker processes — a bounded pool, started lazily, at a lower CPU
 priority (``nice``) — read the slices straight from SQLite and encode them:
 
-* JSON / CSV / Arrow: one task per slice; the response streams each slice as soon as it
-  is encoded, so a request never holds more than one slice (its memory bound) and at
-  most one of its tasks is queued at a time (fair to concurrent exports).
+* JSON / CSV / Arrow: one task per slice; the response streams the slices in order as
+  they are encoded, with at most ``workers`` (default 2) of a request's tasks queued or
+  running at a time: one export uses every worker, a request holds at most that many
+  slices (its memory bound), and concurrent exports share the pool fairly.
 * Parquet / NPZ / ``buckets=N``: one task writes a spool file (Parquet one row group per
   slice; NPZ needs whole columns, so its selection is refused above ``max_bytes``).
 
@@ -291,6 +292,23 @@ def read_slice(s: Slice) -> np.ndarray:
     return np.ascontiguousarray(arr, dtype=np.float64)
 
 
+def _read_ahead(slices: Sequence[Slice]) -> Iterator[np.ndarray]:
+    """``read_slice`` of each slice, the next one read in a thread while this one is
+    being encoded (SQLite, numpy copies and pyarrow release the GIL: two cores)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if len(slices) < 2:
+        yield from (read_slice(s) for s in slices)
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="export-read") as pool:
+        nxt = pool.submit(read_slice, slices[0])
+        for i in range(len(slices)):
+            arr = nxt.result()
+            if i + 1 < len(slices):
+                nxt = pool.submit(read_slice, slices[i + 1])
+            yield arr
+
+
 def _envelope(slices: Sequence[Slice], buckets: int) -> np.ndarray:
     """Min/max envelope over all slices, reading one slice at a time."""
     first = last = None
@@ -317,8 +335,7 @@ def _envelope(slices: Sequence[Slice], buckets: int) -> np.ndarray:
     seen = np.zeros(buckets, bool)
     raw: list[np.ndarray] | None = []  # kept while the window has at most 2N rows
     n_raw = 0
-    for s in slices:
-        arr = read_slice(s)
+    for arr in _read_ahead(slices):
         if not arr.shape[0]:
             continue
         if raw is not None:
@@ -433,7 +450,7 @@ def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
         assert path is not None
         with pq.ParquetWriter(path, schema, compression="snappy", use_dictionary=False,
                               write_statistics=True) as w:
-            parts = [env] if env is not None else (read_slice(s) for s in plan.slices)
+            parts = [env] if env is not None else _read_ahead(plan.slices)
             wrote = False
             for arr in parts:
                 if arr.shape[0]:
@@ -445,7 +462,7 @@ def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
     if fmt == "npz":
         assert path is not None
         if env is None:
-            parts = [read_slice(s) for s in plan.slices]
+            parts = list(_read_ahead(plan.slices))
             env = np.concatenate(parts) if parts else np.empty((0, len(cols)))
         with open(path, "wb") as fh:
             np.savez(fh, columns=np.array(cols, dtype=str),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+from collections import deque
 from collections.abc import AsyncIterator
 from typing import Annotated, Literal
 
@@ -54,8 +55,8 @@ def _plan(ctx: AppContext, run_id: int, **kw: object) -> ExportPlan:
 
 
 async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes]:
-    # one task of this request in flight at a time: that is its memory bound, and
-    # concurrent exports queue for the pool fairly, slice by slice
+    # at most ex.workers tasks of this request in flight: one export keeps every worker
+    # busy, its memory stays bounded, and concurrent exports share the pool fairly
     f = Framer(plan)
     yield f.head()
     if plan.buckets is not None:  # the envelope is small: one task builds and encodes it
@@ -63,11 +64,24 @@ async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes]:
         if body:
             yield f.body(body)
     else:
-        for s in plan.slices:
-            body = await asyncio.wrap_future(
-                ex.submit(encode_slice, s, plan.format, plan.columns, plan.metadata))
-            if body:
-                yield f.body(body)
+        pending: deque[asyncio.Future[bytes]] = deque()
+        todo = iter(plan.slices)
+        try:
+            for s in todo:
+                pending.append(asyncio.wrap_future(
+                    ex.submit(encode_slice, s, plan.format, plan.columns, plan.metadata)))
+                if len(pending) < ex.workers:
+                    continue
+                body = await pending.popleft()
+                if body:
+                    yield f.body(body)
+            while pending:
+                body = await pending.popleft()
+                if body:
+                    yield f.body(body)
+        finally:  # client gone or error: queued slices are not encoded for nobody
+            for fut in pending:
+                fut.cancel()
     tail = f.tail()
     if tail:
         yield tail
