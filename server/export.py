@@ -369,12 +369,16 @@ def _envelope(slices: Sequence[Slice], buckets: int) -> np.ndarray:
 
 
 def _csv_body(arr: np.ndarray) -> bytes:
-    """Rows as CSV lines: shortest round-trip floats, ``nan``/``inf``/``-inf``."""
+    """Rows as CSV lines: shortest round-trip floats, ``nan``/``inf``/``-inf``.
+
+    The result keeps orjson's outer ``[[`` and ``]]`` (cutting them would copy the
+    whole body once more); :class:`Framer` sends the inside and the final newline.
+    """
     import orjson
 
     if not arr.shape[0]:
         return b""
-    text = orjson.dumps(arr, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2].replace(b"],[", b"\n")
+    text = orjson.dumps(arr, option=orjson.OPT_SERIALIZE_NUMPY).replace(b"],[", b"\n")
     bad = ~np.isfinite(arr)
     if bad.any():
         # orjson writes every non-finite value as null, in row-major order; put the
@@ -390,16 +394,17 @@ def _csv_body(arr: np.ndarray) -> bytes:
             for tok, part in zip(tokens, parts[1:]):
                 out += (tok, part)
             text = b"".join(out)
-    return text + b"\n"
+    return text
 
 
 def _json_body(arr: np.ndarray) -> bytes:
-    """Rows as the inside of a JSON list (``[..],[..]``), non-finite as ``null``."""
+    """Rows as a JSON list of lists (``[[..],[..]]``), non-finite as ``null``;
+    :class:`Framer` sends the inside."""
     import orjson
 
     if not arr.shape[0]:
         return b""
-    return orjson.dumps(arr, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1]
+    return orjson.dumps(arr, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def arrow_schema(columns: Sequence[str], metadata: dict[str, str]) -> Any:
@@ -588,13 +593,19 @@ class Framer:
                     + orjson.dumps(p.columns) + b',"rows":[')
         return bytes(arrow_schema(p.columns, p.metadata).serialize())
 
-    def body(self, b: bytes) -> bytes:
-        """One encoded body as it goes on the wire (JSON rows get their comma)."""
-        if self.plan.format == "json" and b and not self._first:
-            return b"," + b
-        if b:
-            self._first = False
-        return b
+    def body(self, b: bytes) -> list[bytes | memoryview]:
+        """The wire chunks of one encoded body (views into it, no copies): CSV lines
+        without orjson's brackets plus a newline; JSON rows with a separating comma."""
+        if not b:
+            return []
+        fmt = self.plan.format
+        first, self._first = self._first, False
+        if fmt == "csv":
+            return [memoryview(b)[2:-2], b"\n"]
+        if fmt == "json":
+            inner = memoryview(b)[1:-1]
+            return [inner] if first else [b",", inner]
+        return [b]
 
     def tail(self) -> bytes:
         """What comes after the last body."""
@@ -606,5 +617,5 @@ def _frame(plan: ExportPlan, bodies: Iterator[bytes | None]) -> Iterator[bytes]:
     yield f.head()
     for b in bodies:
         if b:
-            yield f.body(b)
+            yield from (bytes(x) for x in f.body(b))
     yield f.tail()

@@ -54,15 +54,15 @@ def _plan(ctx: AppContext, run_id: int, **kw: object) -> ExportPlan:
                            **kw)  # type: ignore[arg-type]
 
 
-async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes]:
+async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes | memoryview]:
     # at most ex.workers tasks of this request in flight: one export keeps every worker
     # busy, its memory stays bounded, and concurrent exports share the pool fairly
     f = Framer(plan)
     yield f.head()
     if plan.buckets is not None:  # the envelope is small: one task builds and encodes it
         body = await asyncio.wrap_future(ex.submit(encode_whole, plan, None))
-        if body:
-            yield f.body(body)
+        for part in f.body(body):
+            yield part
     else:
         pending: deque[asyncio.Future[bytes]] = deque()
         todo = iter(plan.slices)
@@ -73,12 +73,12 @@ async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes]:
                 if len(pending) < ex.workers:
                     continue
                 body = await pending.popleft()
-                if body:
-                    yield f.body(body)
+                for part in f.body(body):
+                    yield part
             while pending:
                 body = await pending.popleft()
-                if body:
-                    yield f.body(body)
+                for part in f.body(body):
+                    yield part
         finally:  # client gone or error: queued slices are not encoded for nobody
             for fut in pending:
                 fut.cancel()
