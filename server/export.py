@@ -191,7 +191,7 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
     wanted = list(columns) if columns else None
     if wanted:
         missing = [w for w in wanted if w not in all_cols]
-        if missing:
+        if missing and all_cols:  # no samples yet (queued, starting): nothing to check
             raise ExportError(422, f"unknown columns {missing}; this run has {all_cols}")
         if "t" not in wanted:
             wanted = ["t", *wanted]

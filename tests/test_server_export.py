@@ -288,6 +288,10 @@ def test_empty_run_and_bad_requests(c: httpx.Client, stored: Any) -> None:
     cols, got, _ = arrow_rows(get(c, empty, format="arrow").content)
     assert cols == ["t"] and got.size == 0
     assert pq.read_table(io.BytesIO(get(c, empty, format="parquet").content)).num_rows == 0
+    # a run without samples yet (queued, starting) answers any columns with no rows
+    js = get(c, empty, columns="theta_l_yaw").json()
+    assert js["columns"] == ["t", "theta_l_yaw"] and js["rows"] == []
+    assert get(c, empty, format="csv", columns="theta_l_yaw").text == "t,theta_l_yaw\n"
     for params, status, needle in [
         ({"format": "parquet", "columns": "nope"}, 422, "unknown columns"),
         ({"format": "arrow", "t0": 2, "t1": 1}, 422, "before t0"),
