@@ -86,19 +86,21 @@ class ExportError(Exception):
         super().__init__(detail)
 
 
-# -- units (local table until encbilat.trial.record.column_meta lands) ------------------
+# -- units ------------------------------------------------------------------------------
+# A local table until the shared one (encbilat.trial.record.column_meta, issue 13) is on
+# main; it mirrors that table's units (as stored: SI or ms; "" for flags and counters).
 _UNIT_PREFIXES: tuple[tuple[str, str], ...] = (
     # longest prefixes first: i_cmd_ before i_, tau_d_ before tau_
-    ("i_cmd_", "A"), ("tau_d_", "N·m"), ("f_hat_", "N·m"), ("theta_", "rad"),
-    ("omega_", "rad/s"), ("target_", "rad"), ("delta_", "A"), ("tau_", "N·m"),
-    ("i_", "A"), ("compute_ms_", "ms"), ("jitter_ms_", "ms"), ("sat_", "1"),
-    ("deadline_miss_", "1"), ("stale_input_", "1"), ("key_epoch_", "1"),
+    ("i_cmd_", "A"), ("tau_d_", "Nm"), ("tau_e_", "Nm"), ("f_hat_", "Nm"), ("theta_", "rad"),
+    ("omega_", "rad/s"), ("target_", "rad"), ("delta_", "A"), ("tau_", "Nm"),
+    ("i_", "A"), ("compute_ms_", "ms"), ("jitter_ms_", "ms"), ("sat_", ""),
+    ("deadline_miss_", ""), ("stale_input_", ""), ("key_epoch_", ""), ("safety_state_", ""),
 )
-_UNIT_NAMES = {"t": "s", "step": "1", "push_nm": "N·m", "contact": "1", "sink_deg": "deg"}
+_UNIT_NAMES = {"t": "s", "step": "", "push_nm": "Nm", "contact": "", "sink_deg": "°"}
 
 
 def unit_of(column: str) -> str:
-    """SI unit of a record column (``"1"`` for counts and flags, ``""`` if unknown)."""
+    """Unit of a record column as stored (``""`` for flags, counters and unknown names)."""
     if column in _UNIT_NAMES:
         return _UNIT_NAMES[column]
     for prefix, unit in _UNIT_PREFIXES:
@@ -108,8 +110,12 @@ def unit_of(column: str) -> str:
 
 
 def column_units(columns: Sequence[str]) -> dict[str, str]:
-    """``{column: unit}`` for the given columns."""
-    return {c: unit_of(c) for c in columns}
+    """``{column: unit}``, from the shared column table when the library has it."""
+    try:
+        from encbilat.trial.record import column_meta  # type: ignore[attr-defined]
+    except ImportError:
+        return {c: unit_of(c) for c in columns}
+    return {m["name"]: str(m.get("unit") or "") for m in column_meta(list(columns))}
 
 
 # -- the plan (server process) ---------------------------------------------------------
@@ -411,8 +417,9 @@ def arrow_schema(columns: Sequence[str], metadata: dict[str, str]) -> Any:
     """The Arrow schema of an export: float64 fields with ``unit`` metadata."""
     import pyarrow as pa
 
+    units = column_units(columns)
     return pa.schema([pa.field(c, pa.float64(), nullable=False,
-                               metadata={"unit": unit_of(c)}) for c in columns],
+                               metadata={"unit": units[c]}) for c in columns],
                      metadata=metadata)
 
 

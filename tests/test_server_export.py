@@ -27,7 +27,7 @@ from test_server_fakes import LabServer
 
 from encbilat.client import Lab
 from server import crud
-from server.export import unit_of
+from server.export import column_units, unit_of
 from server.storage import Storage
 
 COLS = ["t", "theta_l_yaw", "theta_f_yaw", "tau_l_yaw", "delta_l_yaw", "compute_ms_l",
@@ -266,9 +266,9 @@ def test_schema_metadata_has_config_outcome_and_units(c: httpx.Client, stored: A
         # issue-10 outcome when the server has it, else the status (shared contract)
         assert meta["outcome"] == "completed" and meta["run"]["outcome"] == "completed"
         assert meta["run"]["id"] == rid and meta["run"]["scenario"] == "free-motion"
-        assert meta["units"] == {"t": "s", "tau_l_yaw": "N·m"}
+        assert meta["units"] == {"t": "s", "tau_l_yaw": "Nm"}
         assert schema.field("t").metadata == {b"unit": b"s"}
-        assert schema.field("tau_l_yaw").metadata[b"unit"] == "N·m".encode()
+        assert schema.field("tau_l_yaw").metadata[b"unit"] == b"Nm"
 
 
 def test_units_of_record_columns() -> None:
@@ -276,11 +276,15 @@ def test_units_of_record_columns() -> None:
 
     cols = run_trial(TrialConfig(scenario="free-motion", mode="plain",
                                  duration_s=0.05)).record.columns
-    units = {col: unit_of(col) for col in cols}
-    assert units["theta_f_pitch"] == "rad" and units["omega_l_yaw"] == "rad/s"
-    assert units["i_cmd_f_yaw"] == "A" and units["tau_d_l_pitch"] == "N·m"
-    assert units["compute_ms_l"] == "ms" and units["sink_deg"] == "deg"
-    assert [col for col, u in units.items() if u == ""] == []
+    units = column_units(cols)
+    assert units["t"] == "s" and units["theta_f_pitch"] == "rad"
+    assert units["omega_l_yaw"] == "rad/s" and units["i_cmd_f_yaw"] == units["i_l_yaw"] == "A"
+    assert units["tau_d_l_pitch"] == units["tau_f_yaw"] == units["f_hat_l_yaw"] == "Nm"
+    assert units["compute_ms_l"] == units["jitter_ms_f"] == "ms"
+    assert units["delta_l_yaw"] == "A" and units["sink_deg"] == "°"
+    assert units["sat_l_yaw"] == units["step"] == units["contact"] == ""
+    # the local table and the shared one (once merged) agree
+    assert {c: unit_of(c) for c in cols} == units
 
 
 def test_empty_run_and_bad_requests(c: httpx.Client, stored: Any) -> None:
