@@ -65,9 +65,8 @@ async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes | memor
             yield part
     else:
         pending: deque[asyncio.Future[bytes]] = deque()
-        todo = iter(plan.slices)
         try:
-            for s in todo:
+            for s in plan.slices:
                 pending.append(asyncio.wrap_future(
                     ex.submit(encode_slice, s, plan.format, plan.columns, plan.metadata)))
                 if len(pending) < ex.workers:
@@ -79,7 +78,7 @@ async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes | memor
                 body = await pending.popleft()
                 for part in f.body(body):
                     yield part
-        finally:  # client gone or error: queued slices are not encoded for nobody
+        finally:  # client gone or an error: do not encode the queued slices
             for fut in pending:
                 fut.cancel()
     tail = f.tail()
@@ -125,6 +124,7 @@ async def get_samples(
         except BaseException:
             _unlink(path)
             raise
+        # removed once sent; if the client leaves early, Exporter.close removes it
         return FileResponse(path, media_type=MEDIA_TYPES[plan.format],
                             filename=plan.filename, background=BackgroundTask(_unlink, path))
     headers = {}
