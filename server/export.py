@@ -315,8 +315,8 @@ def _read_ahead(slices: Sequence[Slice]) -> Iterator[np.ndarray]:
             yield arr
 
 
-def _envelope(slices: Sequence[Slice], buckets: int) -> np.ndarray:
-    """Min/max envelope over all slices, reading one slice at a time."""
+def _envelope(slices: Sequence[Slice], buckets: int, n_out: int) -> np.ndarray:
+    """Min/max envelope over all slices (``n_out`` columns), one slice at a time."""
     first = last = None
     for s in slices:  # the window's first and last time (the bucket edges)
         a = read_slice(s)
@@ -324,7 +324,7 @@ def _envelope(slices: Sequence[Slice], buckets: int) -> np.ndarray:
             first = a
             break
     if first is None:
-        return np.empty((0, len(slices[0].sel) if slices else 1))
+        return np.empty((0, n_out))
     for s in reversed(slices):
         a = read_slice(s)
         if a.shape[0]:
@@ -454,7 +454,8 @@ def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
     in the requested format (returned as bytes unless it is a file format).
     """
     fmt, cols = plan.format, plan.columns
-    env = _envelope(plan.slices, plan.buckets) if plan.buckets is not None else None
+    env = (_envelope(plan.slices, plan.buckets, len(cols)) if plan.buckets is not None
+           else None)
     if fmt == "parquet":
         import pyarrow.parquet as pq
 

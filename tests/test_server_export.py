@@ -292,6 +292,10 @@ def test_empty_run_and_bad_requests(c: httpx.Client, stored: Any) -> None:
     cols, got, _ = arrow_rows(get(c, empty, format="arrow").content)
     assert cols == ["t"] and got.size == 0
     assert pq.read_table(io.BytesIO(get(c, empty, format="parquet").content)).num_rows == 0
+    for fmt in ("json", "csv", "npz", "parquet", "arrow"):   # the envelope of no rows
+        get(c, empty, format=fmt, buckets=3, columns="a,b")
+    assert arrow_rows(get(c, empty, format="arrow", buckets=1, columns="x").content)[0] == [
+        "t", "x"]
     # a run without samples yet (queued, starting) answers any columns with no rows
     js = get(c, empty, columns="theta_l_yaw").json()
     assert js["columns"] == ["t", "theta_l_yaw"] and js["rows"] == []
