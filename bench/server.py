@@ -319,13 +319,18 @@ def concurrent_exports(srv: Server, rid: int, clients: int, stop: threading.Even
 
 
 def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clients: int,
-                 duration: float, period: float, repeats: int = 3) -> dict[str, Any]:
-    """Issue 15's targets: single exports, a large Parquet, 20 concurrent, deadline misses."""
-    out: dict[str, Any] = {}
+                 duration: float, period: float, repeats: int = 3,
+                 rows: int = 100_000) -> dict[str, Any]:
+    """Issue 15's targets: single exports, a large Parquet, 20 concurrent, deadline misses.
+
+    ``rid_1e5`` is the ``rows``-row run (10⁵ by default) used for single and concurrent
+    exports; ``rid_big`` the ``big_rows``-row run for the large Parquet export.
+    """
+    out: dict[str, Any] = {"rows": rows}
     with srv.client() as c:
         _export_once(c, rid_1e5, "parquet")  # start the export workers, warm the cache
         _export_once(c, rid_1e5, "csv")
-        out["single_1e5"] = {f: _timed(c, rid_1e5, f, repeats)
+        out["single"] = {f: _timed(c, rid_1e5, f, repeats)
                              for f in ("csv", "parquet", "arrow", "json")}
         _export_once(c, rid_big, "parquet")
         out["parquet_big"] = {"rows": big_rows, **_timed(c, rid_big, "parquet", repeats)}
@@ -346,7 +351,7 @@ def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clie
         "error_samples": lat["errors"][:3],
         "list_runs": percentiles(lat["list_runs"]),
         "export_all": percentiles(all_exports),
-        **{f"export_{f}_1e5": percentiles(v) for f, v in lat["export"].items()},
+        **{f"export_{f}": percentiles(v) for f, v in lat["export"].items()},
     }
     out["deadline_misses"] = {
         "trial": {"group": "ffdhe2048", "mode": "encrypted", "period_s": period,
@@ -356,8 +361,8 @@ def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clie
         else round(float(loaded["miss_rate"] - idle["miss_rate"]), 5),
     }
     out["targets"] = {
-        "csv_single_le_0.3s": out["single_1e5"]["csv"]["median_s"] <= 0.3,
-        "parquet_single_le_0.1s": out["single_1e5"]["parquet"]["median_s"] <= 0.1,
+        "csv_single_le_0.3s": out["single"]["csv"]["median_s"] <= 0.3,
+        "parquet_single_le_0.1s": out["single"]["parquet"]["median_s"] <= 0.1,
         "parquet_6e5_le_1s": out["parquet_big"]["median_s"] <= 1.0,
         "list_runs_p99_le_150ms": out["concurrent"]["list_runs"].get("p99_ms", 1e9) <= 150,
         "export_p99_le_5s": out["concurrent"]["export_all"].get("p99_ms", 1e9) <= 5000,
@@ -424,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
                 idle2 = miss_stats(finish(c, idle2_run["id"], args.duration + 60))
             exports = export_cases(srv, ingest["export_run_id"], big_id, args.big_samples,
                                    clients=args.clients, duration=args.duration,
-                                   period=args.period, repeats=args.repeats)
+                                   period=args.period, repeats=args.repeats,
+                                   rows=args.samples)
         finally:
             srv.stop()
     n_req = len(lat["list_runs"]) + len(lat["csv_export"])
@@ -473,7 +479,8 @@ def export_main(args: argparse.Namespace, calib: dict[str, Any]) -> int:
         try:
             exports = export_cases(srv, ingest["export_run_id"], big_id, args.big_samples,
                                    clients=args.clients, duration=args.duration,
-                                   period=args.period, repeats=args.repeats)
+                                   period=args.period, repeats=args.repeats,
+                                   rows=args.samples)
         finally:
             srv.stop()
     result = {"calibration": calib, "bench": "server", "cases": "export",
