@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Generator
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,15 +79,36 @@ class _KeyedSides:
         return int(self.plant.epoch)
 
 
+#: Window width of the table for the *peer's* key (4 encryptions per period under it):
+#: narrow, so a rotated peer key's table builds in the slack of a few periods.
+PEER_TABLE_WIDTH = 8
+
+
 def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
                  xi_bound: np.ndarray) -> _KeyedSides:
+    gen = _build_sides_steps(keypair, phi, gamma_c, gamma_p, xi_bound, chunk=0)
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value
+
+
+def _build_sides_steps(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
+                       xi_bound: np.ndarray, chunk: int = 128
+                       ) -> Generator[None, None, _KeyedSides]:
     from encbilat.crypto import ControllerSide, EncryptedMatrix, PlantSide
 
     # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
-    plant = PlantSide(keypair, phi, gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound,
-                      foreign_columns=_FOREIGN)
+    kw = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound, foreign_columns=_FOREIGN)
+    if chunk:
+        plant = yield from PlantSide.build_steps(keypair, phi, chunk=chunk, **kw)
+    else:
+        plant = PlantSide(keypair, phi, **kw)
     # The controller side only ever sees bytes a remote party could have received.
     public_bytes = plant.encrypted_matrix().to_bytes()
+    if chunk:
+        yield
     controller = ControllerSide(EncryptedMatrix.from_bytes(public_bytes))
     return _KeyedSides(plant=plant, controller=controller)
 
@@ -124,15 +146,18 @@ class EncryptedJointController:
         gamma_p: float = 1e16,
         xi_bound: np.ndarray,
         shadow: bool = True,
+        joint: str = "",
     ) -> None:
-        from encbilat.crypto import Encryptor
-
         phi = np.asarray(phi, dtype=float)
         if phi.shape != (7, N_XI):
             raise ConfigError(f"phi must have shape (7, 11); got {phi.shape}")
         if role not in ("leader", "follower"):
             raise ConfigError(f"role must be 'leader' or 'follower'; got {role!r}")
+        if joint not in ("", "yaw", "pitch"):
+            raise ConfigError(f"joint must be 'yaw', 'pitch' or ''; got {joint!r}")
         self.role: Role = role
+        self._peer_role: Role = "follower" if role == "leader" else "leader"
+        self.joint = joint
         self._phi = phi
         self._gamma_c = float(gamma_c)
         self._gamma_p = float(gamma_p)
@@ -143,8 +168,20 @@ class EncryptedJointController:
         self._old: _KeyedSides | None = None
         self._next: _KeyedSides | None = None
         self._lock = threading.Lock()
-        self._to_peer = Encryptor(peer_public_key, self._gamma_p)
+        # Cross values: keys shared with the peer per (own epoch, peer epoch); the
+        # peer's public keys seen (newest two: the sender switches at its own time).
+        self._cross: dict[tuple[int, int], Any] = {}
+        self._peer_keys: dict[int, Any] = {}
+        self._peer_ok = int(peer_public_key.epoch)
+        self._to_peer = self._peer_encryptor(peer_public_key)
         self._peer_epoch = int(peer_public_key.epoch)
+        self._note_peer_key(peer_public_key)
+        self._seq = -1  # last cross-value index used (when the caller gives no step)
+        self._pre: tuple[int, int, int, list[Any]] | None = None
+        #: cross-value randomizer pairs computed inside :meth:`outgoing` (not ready)
+        self.cross_misses = 0
+        #: peer values whose sender key had to be searched (a rotation in progress)
+        self.cross_retries = 0
         # Plaintext state as the plant side knows it (decrypted at the previous step).
         self._x = np.zeros(5)
         self._tau_e_own = 0.0
@@ -152,6 +189,35 @@ class EncryptedJointController:
         # and their plaintext values (the plant side may decrypt them; used by the shadow).
         self._foreign: dict[int, Any] = {}
         self._peer_values = np.zeros(2)
+
+    def _peer_encryptor(self, peer_public_key: Any) -> Any:
+        from encbilat.crypto import Encryptor
+
+        return Encryptor(peer_public_key, self._gamma_p, pool_capacity=0,
+                         table_width=self._peer_width(peer_public_key))
+
+    @staticmethod
+    def _peer_width(pk: Any) -> int | None:
+        return PEER_TABLE_WIDTH if pk.group.bits >= 1536 else None
+
+    def _note_peer_key(self, pk: Any) -> None:
+        self._peer_keys[int(pk.epoch)] = pk
+        for e in sorted(self._peer_keys)[:-2]:
+            del self._peer_keys[e]
+        keep = set(self._peer_keys)
+        for key in [k for k in self._cross if k[1] not in keep]:
+            del self._cross[key]
+
+    def _cross_key(self, sides: _KeyedSides, peer_pk: Any) -> Any:
+        from encbilat.crypto.cross import CrossKey
+
+        key = (sides.epoch, int(peer_pk.epoch))
+        ck = self._cross.get(key)
+        if ck is None:
+            ck = CrossKey.derive(sides.plant._kp, peer_pk, self.role,
+                                 exponent_bits=sides.plant.exponent_bits)
+            self._cross[key] = ck
+        return ck
 
     # -- keys -------------------------------------------------------------------------
     @property
@@ -169,16 +235,36 @@ class EncryptedJointController:
         """Epoch of the peer key :meth:`outgoing` encrypts under."""
         return self._peer_epoch
 
+    @property
+    def pool_misses(self) -> int:
+        """Randomizers computed inside a step (plant pool empty or cross pair not ready)."""
+        return int(self._sides.plant.pool_misses) + self.cross_misses
+
     def prepare_rotation(self, new_keypair: Any) -> None:
         """Build Enc(Φ) and the fast-path tables for ``new_keypair`` (background-safe)."""
+        gen = self.prepare_rotation_steps(new_keypair, chunk=0)
+        for _ in gen:
+            pass
+
+    def prepare_rotation_steps(self, new_keypair: Any, chunk: int = 128
+                               ) -> Generator[None, None, None]:
+        """:meth:`prepare_rotation` in slices: a generator yielding every ~``chunk`` mulmods.
+
+        A real-time loop runs it in the slack of its periods, so the new key's table
+        and Enc(Φ) never hold the step thread (or the GIL) for more than one slice.
+        """
         if new_keypair.public.group != self._sides.plant.public_key.group:
             raise ConfigError("a rotated key must stay in the same group (no new primes)")
         if int(new_keypair.epoch) <= self.epoch:
             raise ConfigError(
                 f"new key epoch {new_keypair.epoch} must be greater than current {self.epoch}"
             )
-        sides = _build_sides(new_keypair, self._phi, self._gamma_c, self._gamma_p,
-                             self._xi_bound)
+        sides = yield from _build_sides_steps(new_keypair, self._phi, self._gamma_c,
+                                              self._gamma_p, self._xi_bound, chunk)
+        for pk in list(self._peer_keys.values()):
+            if chunk:
+                yield
+            self._cross_key(sides, pk)
         with self._lock:
             self._next = sides
 
@@ -196,6 +282,7 @@ class EncryptedJointController:
             if self._next is None:
                 raise KeyEpochError("no rotated key prepared; call prepare_rotation first")
             self._old, self._sides, self._next = self._sides, self._next, None
+        self._pre = None
         # Move the latest peer inputs to the new key (same integer plaintexts).
         self._foreign = {j: self._reencrypt_from(self._old, fi) for j, fi in
                          self._foreign.items()}
@@ -203,14 +290,43 @@ class EncryptedJointController:
 
     def retire_old_key(self) -> None:
         """Drop the previous secret; later values under its epoch are refused."""
-        self._old = None
+        old, self._old = self._old, None
+        if old is not None:
+            for key in [k for k in self._cross if k[0] == old.epoch]:
+                del self._cross[key]
 
-    def set_peer_key(self, peer_public_key: Any) -> None:
-        """Encrypt what we send under the peer's new key from now on."""
-        from encbilat.crypto import Encryptor
+    def prepare_peer_key_steps(self, peer_public_key: Any, chunk: int = 128
+                               ) -> Generator[None, None, Any]:
+        """Get ready to encrypt under the peer's rotated key, in slices (see above).
 
-        self._to_peer = Encryptor(peer_public_key, self._gamma_p)
+        Builds the key's (narrow) table and the shared cross keys; returns a handle
+        for :meth:`set_peer_key` (which is then instantaneous). The peer key is
+        accepted for *decryption* (its cross key) at once.
+        """
+        from encbilat.crypto.fastexp import key_table_steps
+
+        self._note_peer_key(peer_public_key)
+        grp = peer_public_key.group
+        table = yield from key_table_steps(peer_public_key.h, grp.p,
+                                           self._sides.plant.exponent_bits,
+                                           self._peer_width(peer_public_key), chunk)
+        for sides in (self._sides, self._next):
+            if sides is not None:
+                yield
+                self._cross_key(sides, peer_public_key)
+        return table
+
+    def set_peer_key(self, peer_public_key: Any, ready: Any = None) -> None:
+        """Encrypt what we send under the peer's new key from now on.
+
+        ``ready`` is the handle :meth:`prepare_peer_key_steps` returned (its table);
+        without it the table is built here, at once.
+        """
+        self._note_peer_key(peer_public_key)
+        self._to_peer = self._peer_encryptor(peer_public_key)
         self._peer_epoch = int(peer_public_key.epoch)
+        self._pre = None
+        del ready  # the key-table cache now holds it through the new Encryptor
 
     def _reencrypt_from(self, old: _KeyedSides | None, foreign: Any) -> Any:
         if old is None:
@@ -218,41 +334,112 @@ class EncryptedJointController:
         m = old.plant.decrypt_foreign(foreign)
         return self._sides.plant.prepare_own_int(m)
 
+    # -- cross values -----------------------------------------------------------------
+    def _sending_sides(self) -> _KeyedSides:
+        # The sender's half of the shared key: the OLDEST own key still held. The peer
+        # may not know a just-switched key yet (lock-step: it learns it a few steps
+        # later); it knows the old one until that is retired, after the grace window.
+        return self._old if self._old is not None else self._sides
+
+    def _cross_pairs(self, index: int) -> list[Any]:
+        ck = self._cross_key(self._sending_sides(), self._to_peer.public_key)
+        rs = [ck.exponent(self.role, index, self.joint, c) for c in (0, 1)]
+        return self._to_peer.randomizer_pairs(rs)
+
+    def _sent_index(self, step: int | None) -> int:
+        index = self._seq + 1 if step is None else int(step)
+        self._seq = index
+        return index
+
     # -- interface --------------------------------------------------------------------
-    def outgoing(self, theta_own: float) -> PeerMessage:
-        """θ_own,k and τ̂_e,own,k−1, each encrypted under the peer's public key."""
+    def outgoing(self, theta_own: float, step: int | None = None) -> PeerMessage:
+        """θ_own,k and τ̂_e,own,k−1, each encrypted under the peer's public key.
+
+        Their randomizers come from the key this side shares with the peer
+        (:class:`~encbilat.crypto.cross.CrossKey`), indexed by ``step`` (default: one
+        more than the last index used); an index is never used twice per key pair.
+        Pairs prepared by :meth:`refill` for this index make it one mulmod per value.
+        """
+        index = self._sent_index(step)
+        sending = self._sending_sides()
+        ck = self._cross_key(sending, self._to_peer.public_key)
+        ck.claim(self.role, self.joint, index)
+        pre = self._pre
+        self._pre = None
+        if pre is not None and pre[:3] == (index, sending.epoch, self._peer_epoch):
+            pairs = pre[3]
+        else:
+            self.cross_misses += 1
+            pairs = self._cross_pairs(index)
         enc = self._to_peer
-        return PeerMessage(theta=enc.encrypt(theta_own), tau_e=enc.encrypt(self._tau_e_own),
-                           epoch=self._peer_epoch)
+        return PeerMessage(theta=enc.encrypt_with(theta_own, pairs[0]),
+                           tau_e=enc.encrypt_with(self._tau_e_own, pairs[1]),
+                           epoch=self._peer_epoch, step=index)
 
     def incoming(self, msg: PeerMessage) -> None:
-        """Validate and pre-decrypt the peer's ciphertexts (done when the packet arrives)."""
+        """Validate and unmask the peer's ciphertexts (done when the packet arrives).
+
+        The masks ``h^r`` come from the randomizers the shared key derives for the
+        message's step; a ciphertext made without that key decodes out of bounds.
+
+        Raises:
+            KeyEpochError: under an epoch this side no longer (or not yet) holds.
+            DecodeBoundError: a value beyond its bound (see above).
+            ConfigError: the message has no step index.
+        """
+        from encbilat.crypto.encoding import int_to_real
+        from encbilat.errors import DecodeBoundError
+
         epoch = int(msg.epoch)
+        if msg.step is None:
+            raise ConfigError(
+                "peer message without its step: the link must deliver the sender's step "
+                "(PeerMessage.step), which indexes the ciphertexts' randomizers"
+            )
+        index = int(msg.step)
         current = self._sides
-        if epoch == current.epoch:
-            # both unmasked in one GIL-free call; the column masks are ready for step()
-            plant = current.plant
-            fis = plant.prepare_foreign_many((msg.theta, msg.tau_e), _FOREIGN)
+        sides = current if epoch == current.epoch else next(
+            (sd for sd in (self._old, self._next) if sd is not None and sd.epoch == epoch),
+            None)
+        if sides is None:
+            accepted = [current.epoch] + [s_.epoch for s_ in (self._old, self._next)
+                                          if s_ is not None]
+            raise KeyEpochError(
+                f"peer message under key epoch {epoch}; this side accepts {accepted}")
+        plant = sides.plant
+        cols = _FOREIGN if sides is current else (None, None)
+        bounds = (float(self._xi_bound[XI_THETA_PEER]), float(self._xi_bound[XI_TAU_PEER]))
+        cts = (msg.theta, msg.tau_e)
+        error: Exception | None = None
+        fis: list[Any] = []
+        ints: list[int] = []
+        # The sender's key that worked last first; the other one while a switch is under
+        # way (a wrong guess costs one fixed-base exponentiation per value).
+        order = sorted(self._peer_keys, key=lambda e: (e != self._peer_ok, -e))
+        for n, peer_epoch in enumerate(order):
+            ck = self._cross_key(sides, self._peer_keys[peer_epoch])
+            rs = [ck.exponent(self._peer_role, index, self.joint, c) for c in (0, 1)]
+            fis = plant.prepare_foreign_known(cts, rs, cols)
+            try:
+                ints = [plant.decrypt_foreign_int(fi, b) for fi, b in zip(fis, bounds)]
+            except DecodeBoundError as exc:
+                error = exc
+                continue
+            if n:
+                self.cross_retries += 1
+            self._peer_ok = peer_epoch
+            break
+        else:
+            raise error if error is not None else DecodeBoundError("no peer key known")
+        if sides is current:
             prepared = dict(zip(_FOREIGN, fis))
-            values = [plant.decrypt_foreign_real(fi) for fi in fis]
         else:
             # Under the previous key (in flight during the grace window) or under the
-            # announced next key (the peer switched before we did): decrypt with that
-            # key and re-encrypt the same integer under the current one.
-            other = next((sides for sides in (self._old, self._next)
-                          if sides is not None and sides.epoch == epoch), None)
-            if other is None:
-                accepted = [current.epoch] + [s_.epoch for s_ in (self._old, self._next)
-                                              if s_ is not None]
-                raise KeyEpochError(
-                    f"peer message under key epoch {epoch}; this side accepts {accepted}")
-            prepared, values = {}, []
-            for j, ct in ((XI_THETA_PEER, msg.theta), (XI_TAU_PEER, msg.tau_e)):
-                fi = other.plant.prepare_foreign(ct)
-                prepared[j] = self._reencrypt_from(other, fi)
-                values.append(other.plant.decrypt_foreign_real(fi))
+            # announced next key (the peer switched before we did): re-encrypt the same
+            # integer under the current one.
+            prepared = {j: self._reencrypt_from(sides, fi) for j, fi in zip(_FOREIGN, fis)}
         self._foreign = prepared
-        self._peer_values[:] = values
+        self._peer_values[:] = [int_to_real(v, plant.encoder_p.gamma) for v in ints]
 
     def step(self, theta_own: float, omega: float, f_hat: float) -> JointOutput:
         """Encrypt ξ_k, run the encrypted product, decrypt ψ_k; returns the outputs."""
@@ -304,10 +491,21 @@ class EncryptedJointController:
         q, z, i = (float(v) for v in observers)
         self._x = np.array([self._peer_values[0] - float(theta_own), 0.0, q, z, i])
 
-    def refill(self) -> None:
-        """Refill randomizer pools between periods (off the critical path)."""
+    def refill(self, next_step: int | None = None) -> None:
+        """Refill randomizer pools between periods (off the critical path).
+
+        Also prepares the cross-value randomizer pairs for the next :meth:`outgoing`
+        (index ``next_step``, default one more than the last index used).
+        """
         self._sides.plant.refill()
-        self._to_peer.refill()
+        index = self._seq + 1 if next_step is None else int(next_step)
+        pre = self._pre
+        key = (index, self._sending_sides().epoch, self._peer_epoch)
+        if pre is None or pre[:3] != key:
+            self._pre = (*key, self._cross_pairs(index))
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        raise TypeError("EncryptedJointController holds secret keys; it cannot be pickled")
 
     def __repr__(self) -> str:
         return (f"EncryptedJointController(role={self.role!r}, epoch={self.epoch}, "

@@ -107,5 +107,6 @@ def build_side_controllers(
             gamma_p=gamma_p,
             xi_bound=None if xi_bounds is None else xi_bounds[j],
             shadow=shadow,
+            joint=j,
         )
     return ctrls

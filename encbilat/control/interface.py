@@ -24,7 +24,7 @@ objects under the *receiver's* public key; in plaintext mode they are floats.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
 __all__ = [
@@ -70,11 +70,15 @@ class PeerMessage:
         theta: θ_own,k — float (plaintext mode) or Ciphertext under the receiver's key.
         tau_e: τ̂_e,own,k−1 — float or Ciphertext under the receiver's key.
         epoch: key epoch of the receiver's key the ciphertexts are under (0 in plaintext).
+        step: the sender's step k (None if unknown). In encrypted mode it indexes the
+            ciphertexts' randomizers (:class:`~encbilat.crypto.cross.CrossKey`), so the
+            link must deliver it (the packet header's step field).
     """
 
     theta: Any
     tau_e: Any
     epoch: int = 0
+    step: int | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,7 +107,7 @@ class JointController(Protocol):
 
     role: Role
 
-    def outgoing(self, theta_own: float) -> PeerMessage:
+    def outgoing(self, theta_own: float, step: int | None = None) -> PeerMessage:
         """The message for the peer at step k: θ_own,k and the latest τ̂_e,own."""
         ...
 

@@ -107,9 +107,9 @@ class PlainJointController:
         """τ̂_e,own of the last step (what :meth:`outgoing` sends next)."""
         return self._tau_own
 
-    def outgoing(self, theta_own: float) -> PeerMessage:
+    def outgoing(self, theta_own: float, step: int | None = None) -> PeerMessage:
         """The message for the peer at step k: θ_own,k and τ̂_e,own,k−1."""
-        return PeerMessage(float(theta_own), self._tau_own, 0)
+        return PeerMessage(float(theta_own), self._tau_own, 0, step)
 
     def incoming(self, msg: PeerMessage) -> None:
         """Accept the peer's message for this step."""

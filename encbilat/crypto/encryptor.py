@@ -51,10 +51,13 @@ class Encryptor:
         exponent_bits: randomizer length; None = the group's default (short for RFC
             groups, full for fresh groups).
         pool_capacity: how many randomizers :meth:`refill` keeps ready by default.
+        table_width: window width of the key's table (None = the default; a narrow
+            table builds in a fraction of the time, e.g. for a peer's rotated key).
     """
 
     def __init__(self, public_key: PublicKey, gamma: float, *,
-                 exponent_bits: int | None = None, pool_capacity: int = 32) -> None:
+                 exponent_bits: int | None = None, pool_capacity: int = 32,
+                 table_width: int | None = None) -> None:
         grp = public_key.group
         self.public_key = public_key
         self.group = grp
@@ -62,7 +65,7 @@ class Encryptor:
         self.exponent_bits = _resolve_bits(grp, exponent_bits)
         self.pool_capacity = int(pool_capacity)
         self._g_table = table_for(grp.g, grp.p, self.exponent_bits)
-        self._h_table = key_table(public_key.h, grp.p, self.exponent_bits)
+        self._h_table = key_table(public_key.h, grp.p, self.exponent_bits, table_width)
         self._pool: deque[tuple[Any, Any]] = deque()
         self.pool_misses = 0
 
@@ -92,6 +95,14 @@ class Encryptor:
             rs = random_exponents(self.group, self.exponent_bits, added)
             pool.extend(zip(self._g_table.pow_many(rs), self._h_table.pow_many(rs)))
         return added
+
+    def randomizer_pairs(self, exponents: list[int]) -> list[tuple[Any, Any]]:
+        """``(g^r, h^r)`` for given randomizers (e.g. derived by a CrossKey), from the tables."""
+        return list(zip(self._g_table.pow_many(exponents), self._h_table.pow_many(exponents)))
+
+    def encrypt_with(self, x: float, pair: tuple[Any, Any]) -> Ciphertext:
+        """``Enc(encode(x))`` with the randomizer pair ``(g^r, h^r)`` given (one mulmod)."""
+        return Ciphertext(pair[0], self.encoder.encode(x) * pair[1] % self.group.p)
 
     def encrypt_plaintext(self, m: Any) -> Ciphertext:
         """Encrypt an already-encoded plaintext ``m`` (a QR in ``[1, p)``)."""

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import threading
 import weakref
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from typing import Any
 
 import gmpy2
@@ -58,6 +58,7 @@ __all__ = [
     "batch_invert",
     "default_width",
     "key_table",
+    "key_table_steps",
     "table_for",
 ]
 
@@ -121,6 +122,24 @@ class FixedBaseTable:
     __slots__ = ("__weakref__", "_rows", "_width", "max_bits", "p")
 
     def __init__(self, base: Any, p: Any, max_bits: int, width: int | None = None) -> None:
+        for _ in self._build(base, p, max_bits, width, 0):
+            pass
+
+    @classmethod
+    def build_steps(cls, base: Any, p: Any, max_bits: int, width: int | None = None,
+                    chunk: int = 128) -> Generator[None, None, FixedBaseTable]:
+        """Build a table in slices: a generator that yields after every ``chunk`` entries.
+
+        Lets a real-time loop build a key's table in the slack of its periods (each
+        ``next()`` costs about ``chunk`` modular multiplications); the table is the
+        generator's return value (``table = yield from FixedBaseTable.build_steps(...)``).
+        """
+        table = cls.__new__(cls)
+        yield from table._build(base, p, max_bits, width, max(1, int(chunk)))
+        return table
+
+    def _build(self, base: Any, p: Any, max_bits: int, width: int | None,
+               chunk: int) -> Generator[None, None, None]:
         if max_bits < 1:
             raise ValueError(f"max_bits: expected >= 1, got {max_bits}")
         pm = mpz(p)
@@ -133,6 +152,7 @@ class FixedBaseTable:
         nrows = -(-self.max_bits // w)
         rows: list[list[Any]] = []
         b = mpz(base) % pm
+        done = 0
         for i in range(nrows):
             # the last window only needs the digits a max_bits exponent can reach
             size = 1 << min(w, self.max_bits - w * i)
@@ -141,6 +161,9 @@ class FixedBaseTable:
             for _d in range(2, size):
                 acc = acc * b % pm
                 row.append(acc)
+                done += 1
+                if chunk and done % chunk == 0:
+                    yield
             rows.append(row[:size])
             if i + 1 < nrows:
                 b = acc * b % pm  # b^(2^w) relative to this row's base
@@ -278,3 +301,25 @@ def key_table(h: Any, p: Any, max_bits: int, width: int | None = None) -> FixedB
     :class:`~encbilat.crypto.encryptor.Encryptor` that used it.
     """
     return _cached(_key_tables, h, p, max_bits, width)
+
+
+def key_table_steps(h: Any, p: Any, max_bits: int, width: int | None = None,
+                    chunk: int = 128) -> Generator[None, None, FixedBaseTable]:
+    """:func:`key_table` built in slices (see :meth:`FixedBaseTable.build_steps`).
+
+    A table already cached for ``h`` is returned at once; otherwise the generator
+    yields every ``chunk`` entries and caches the finished table.
+    """
+    pm = mpz(p)
+    w = default_width(int(max_bits), int(pm.bit_length())) if width is None else int(width)
+    key = (int(h), int(pm), int(max_bits), w)
+    with _tables_lock:
+        t = _key_tables.get(key)
+    if t is not None:
+        return t
+    built = yield from FixedBaseTable.build_steps(h, pm, max_bits, w, chunk)
+    with _tables_lock:
+        t = _key_tables.get(key)
+        if t is None:
+            _key_tables[key] = t = built
+    return t

@@ -54,7 +54,7 @@ Example:
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Collection, Generator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -65,8 +65,8 @@ from gmpy2 import mpz
 
 from encbilat.crypto import reference
 from encbilat.crypto.ciphertext import Ciphertext
-from encbilat.crypto.encoding import Encoder, int_to_real, signed_decode
-from encbilat.crypto.fastexp import batch_invert, key_table, table_for
+from encbilat.crypto.encoding import QR_MAX_STEP, Encoder, int_to_real, signed_decode
+from encbilat.crypto.fastexp import batch_invert, key_table, key_table_steps, table_for
 from encbilat.crypto.keys import (
     KeyPair,
     PublicKey,
@@ -129,6 +129,31 @@ class PlantSide:
                  gamma_p: float, xi_bound: npt.ArrayLike, exponent_bits: int | None = None,
                  pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None,
                  foreign_columns: Collection[int] = ()) -> None:
+        for _ in self._init(keypair, phi, gamma_c=gamma_c, gamma_p=gamma_p,
+                            xi_bound=xi_bound, exponent_bits=exponent_bits,
+                            pool_steps=pool_steps, encrypted_phi=encrypted_phi,
+                            foreign_columns=foreign_columns, chunk=0):
+            pass
+
+    @classmethod
+    def build_steps(cls, keypair: KeyPair, phi: npt.ArrayLike, *, chunk: int = 128,
+                    **kwargs: Any) -> Generator[None, None, PlantSide]:
+        """Construct a PlantSide in slices (same arguments as the constructor).
+
+        A generator that yields after about ``chunk`` modular multiplications (table
+        entries, Enc(Φ) entries, pooled step sets); the PlantSide is its return value.
+        Used by key rotation in a real-time loop: the new key's tables and Enc(Φ) are
+        built in the slack of the periods instead of in one long stall.
+        """
+        obj = cls.__new__(cls)
+        yield from obj._init(keypair, phi, chunk=max(1, int(chunk)), **kwargs)
+        return obj
+
+    def _init(self, keypair: KeyPair, phi: npt.ArrayLike, *, gamma_c: float,
+              gamma_p: float, xi_bound: npt.ArrayLike, exponent_bits: int | None = None,
+              pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None,
+              foreign_columns: Collection[int] = (), chunk: int = 0
+              ) -> Generator[None, None, None]:
         if not isinstance(keypair, KeyPair):
             raise ConfigError(f"keypair: expected a KeyPair, got {type(keypair).__name__}")
         grp = keypair.group
@@ -161,19 +186,32 @@ class PlantSide:
         ends = np.cumsum(counts)
         self._row_slices = [(int(e - c), int(e)) for c, e in zip(counts, ends)]
         self.foreign_columns: frozenset[int] = self._foreign_set(foreign_columns)
-        self._own_cols = [j for j in range(self.shape[1]) if j not in self.foreign_columns]
+        # Columns of Φ without a nonzero entry are never multiplied: no randomizer for
+        # them (e.g. ė at T = 10 ms, where the pseudo-derivative's a = 0).
+        self._own_cols = [j for j in range(self.shape[1])
+                          if j not in self.foreign_columns and self._col_entries[j]]
         phi_bar = {(i, j): self.encoder_c.quantize(float(phi_a[i, j])) for i, j in self._entries}
         bounds = product_bounds(phi_bar, self.encoder_p.gamma, bound)
         self._bounds = [bounds[e] for e in self._entries]
         p = grp.p
         self._g_table = table_for(grp.g, p, self.exponent_bits)
-        self._h_table = key_table(keypair.public.h, p, self.exponent_bits)
+        if chunk:
+            self._h_table = yield from key_table_steps(keypair.public.h, p,
+                                                       self.exponent_bits, chunk=chunk)
+        else:
+            self._h_table = key_table(keypair.public.h, p, self.exponent_bits)
         plain = [mpz(phi_bar[e]) % p for e in self._entries]
         if encrypted_phi is None:
             rs = random_exponents(grp, self.exponent_bits, len(plain))
-            hrs = self._h_table.pow_many(rs)
-            cts = [Ciphertext(c1, m * hr % p)
-                   for c1, m, hr in zip(self._g_table.pow_many(rs), plain, hrs)]
+            hrs: list[Any] = []
+            c1s: list[Any] = []
+            per = max(1, chunk // (2 * self._h_table.multiplications)) if chunk else len(rs)
+            for a in range(0, len(rs), per):
+                hrs += self._h_table.pow_many(rs[a:a + per])
+                c1s += self._g_table.pow_many(rs[a:a + per])
+                if chunk:
+                    yield
+            cts = [Ciphertext(c1, m * hr % p) for c1, m, hr in zip(c1s, plain, hrs)]
             masks = batch_invert(hrs, p)
         else:
             cts, masks = self._adopt(encrypted_phi, mask, plain)
@@ -189,7 +227,10 @@ class PlantSide:
         self.pool_misses = 0
         self.last_decoded_ints: tuple[int, ...] = ()
         self.last_row_sums: tuple[int, ...] = ()
-        self.refill()
+        while len(self._pool) < self.pool_steps:
+            self._pool.append(self._step_set())
+            if chunk:
+                yield
 
     def _adopt(self, em: EncryptedMatrix, mask: npt.NDArray[np.bool_],
                plain: list[Any]) -> tuple[list[Ciphertext], list[Any]]:
@@ -389,6 +430,79 @@ class PlantSide:
         return [self._foreign(ct, n_inv, col)
                 for ct, n_inv, col in zip(checked, batch_invert(pw, p), cols)]
 
+    def prepare_foreign_known(self, cts: Sequence[Ciphertext], exponents: Sequence[int],
+                              columns: Sequence[int | None] | None = None, *,
+                              checked: bool = False) -> list[ForeignInput]:
+        """:meth:`prepare_foreign_many` for ciphertexts whose randomizers ``r`` we know.
+
+        The peer derived ``r`` from the key both plant sides share
+        (:class:`~encbilat.crypto.cross.CrossKey`), so the mask is ``h^r`` from this
+        key's fixed-base table (≈ 22 multiplications at ffdhe2048) instead of the
+        variable-base ``c1^s`` (≈ 200). If ``c1 = g^r`` the result is bit for bit the
+        one of :meth:`prepare_foreign`; a ciphertext made with another ``r`` (a sender
+        without the shared key) decrypts to garbage, which the caller's bound check
+        (:meth:`decrypt_foreign_int`) refuses.
+
+        Args:
+            cts: the peer's ciphertexts under our key.
+            exponents: their randomizers, one per ciphertext.
+            columns: per ciphertext the ξ column (or None), as in :meth:`prepare_foreign`.
+            checked: the components were validated for this group already (parsed by
+                :meth:`Ciphertext.from_bytes`); skips a second Jacobi symbol each.
+
+        Raises:
+            CiphertextError: a component is not in the group.
+            ConfigError: lengths differ or a bad column.
+        """
+        cts = list(cts)
+        exps = [int(r) for r in exponents]
+        cols: list[int | None] = [None] * len(cts) if columns is None else list(columns)
+        if not len(cols) == len(exps) == len(cts):
+            raise ConfigError(
+                f"prepare_foreign_known: expected one exponent and column per ciphertext "
+                f"({len(cts)}), got {len(exps)} and {len(cols)}"
+            )
+        grp = self.group
+        for ct in cts:
+            if not isinstance(ct, Ciphertext):
+                raise CiphertextError(
+                    f"prepare_foreign_known: expected Ciphertexts, got {type(ct)!r}"
+                )
+        if not checked:
+            cts = [ct.validated(grp) for ct in cts]
+        if not cts:
+            return []
+        hr = self._h_table.pow_many(exps)
+        return [self._foreign(ct, n_inv, col)
+                for ct, n_inv, col in zip(cts, batch_invert(hr, grp.p), cols)]
+
+    def decrypt_foreign_int(self, fi: ForeignInput, bound: float | None = None) -> int:
+        """The peer's value as the signed integer ``γ_p x`` (exact), bound-checked.
+
+        Args:
+            fi: a prepared foreign input.
+            bound: the declared bound on ``|x|``; None = the bound of ``fi.column``
+                (no check when neither is known).
+
+        Raises:
+            DecodeBoundError: ``|x|`` beyond the bound: not encrypted with the shared
+                cross-value key (or with another key), or tampered with.
+        """
+        m = self.decrypt_foreign(fi)
+        q = self.group.q
+        v = int(m) if m <= q else int(m - self.group.p)
+        if bound is None and fi.column is not None:
+            bound = self._bound_list[fi.column]
+        if bound is not None:
+            limit = int(bound * self.encoder_p.gamma) + QR_MAX_STEP + 1
+            if not -limit <= v <= limit:
+                raise DecodeBoundError(
+                    f"peer value decoded to {v.bit_length()} bits, beyond its declared "
+                    f"bound {bound:.6g}: not encrypted with the key this side shares with "
+                    "its peer, under another key, or tampered with; refused"
+                )
+        return v
+
     def decrypt_foreign(self, fi: ForeignInput) -> Any:
         """Plaintext ``m`` (QR in ``[1, p)``) of a prepared foreign input (one mulmod)."""
         self._check_owner(fi, "decrypt_foreign")
@@ -465,8 +579,11 @@ class PlantSide:
         p = self.group.p
         encode = self.encoder_p.encode
         out: list[Ciphertext | None] = [None] * ncols
+        col_entries = self._col_entries
         for j in own:
             if grs[j] is None:
+                if not col_entries[j]:
+                    continue  # no product uses this column: nothing to encrypt (None)
                 self._fallback_column(j, grs, hrs, d)
             out[j] = Ciphertext(grs[j], encode(xl[j]) * hrs[j] % p)
         for j, fi in fmap.items():
