@@ -295,6 +295,10 @@ class EncryptedJointController:
             for key in [k for k in self._cross if k[0] == old.epoch]:
                 del self._cross[key]
 
+    def note_peer_key(self, peer_public_key: Any) -> None:
+        """Accept values the peer encrypts with its (announced) key from now on."""
+        self._note_peer_key(peer_public_key)
+
     def prepare_peer_key_steps(self, peer_public_key: Any, chunk: int = 128
                                ) -> Generator[None, None, Any]:
         """Get ready to encrypt under the peer's rotated key, in slices (see above).

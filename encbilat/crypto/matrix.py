@@ -234,7 +234,8 @@ class ControllerSide:
 
         Args:
             enc_xi: one ciphertext per column of Φ, all under this key (already
-                validated when they were received).
+                validated when they were received); None for a column without a
+                nonzero entry.
         """
         ncols = self.enc_matrix.shape[1]
         if len(enc_xi) != ncols:
@@ -243,8 +244,9 @@ class ControllerSide:
                 f"got {len(enc_xi)}"
             )
         p = self._p
-        x1 = [ct.c1 for ct in enc_xi]
-        x2 = [ct.c2 for ct in enc_xi]
+        # a column no nonzero entry uses may be None (the plant side skips it)
+        x1 = [None if ct is None else ct.c1 for ct in enc_xi]
+        x2 = [None if ct is None else ct.c2 for ct in enc_xi]
         cols = self._cols
         c1 = [a * x1[j] % p for a, j in zip(self._a1, cols)]
         c2 = [a * x2[j] % p for a, j in zip(self._a2, cols)]

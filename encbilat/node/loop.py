@@ -33,7 +33,6 @@ import gc
 import math
 import os
 import select
-import sys
 import threading
 import time
 from collections import Counter
@@ -53,6 +52,7 @@ __all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
 
 JOINTS = ("yaw", "pitch")
 _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
+_MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
 
 
 @dataclass
@@ -131,6 +131,14 @@ class RealtimeNode:
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
         self._bumpless = False
+        # Work done in the slack of the periods, a slice at a time (key rotation: the new
+        # key's tables and Enc(Φ); a peer's rotated key): (name, generator, on_done).
+        self._slack: list[tuple[str, Any, Any]] = []
+        self._slice_ns = 300_000  # running estimate of one slice's CPU time
+        #: CPU time (ns, this thread) per phase of the stepping loop; see :meth:`run`
+        self.phase_ns: Counter[str] = Counter()
+        self._pool_misses_seen = 0
+        self._pool_miss_events = 0
 
     # ------------------------------------------------------------------ commands
     def command(self, cmd: dict) -> None:
@@ -255,30 +263,54 @@ class RealtimeNode:
         epoch = self._keypair.epoch + 1
         kp = self._new_keypair(epoch)
         state: dict[str, Any] = {"keypair": kp, "ready": threading.Event(), "error": None}
+        ctrls = list(self._ctrl.values())
 
-        def prepare() -> None:
-            # Background work: below the loop's real-time priority (a thread inherits
-            # its creator's policy), but still above ordinary processes, so it is never
-            # preempted while it holds the GIL the loop is waiting for.
-            prio = self.cfg.realtime_priority
-            if prio is not None:
-                _set_scheduler(max(1, prio - 1))
-            # Building Enc(Φ) is ~40 ms of pure Python holding the GIL; a short switch
-            # interval keeps the control thread's start jitter small meanwhile.
-            previous = sys.getswitchinterval()
-            sys.setswitchinterval(2e-4)
-            try:
-                for ctrl in self._ctrl.values():
-                    ctrl.prepare_rotation(kp)  # type: ignore[attr-defined]
-            except Exception as exc:  # reported on the loop thread
-                state["error"] = exc
-            finally:
-                sys.setswitchinterval(previous)
+        def build() -> Any:
+            # The new key's table (≈ 86k mulmods at ffdhe2048) and Enc(Φ) are built a
+            # slice at a time in the slack of the periods, on this thread: no helper
+            # thread competes for the GIL while a period runs.
+            for ctrl in ctrls:
+                yield from ctrl.prepare_rotation_steps(kp)  # type: ignore[attr-defined]
+
+        def done(exc: BaseException | None) -> None:
+            state["error"] = exc
             state["ready"].set()
 
-        threading.Thread(target=prepare, daemon=True, name="key-rotation").start()
+        self._add_slack("key_rotation", build(), done)
         self._rotation = state
         self._event("key_rotation_started", f"epoch {epoch}")
+
+    def _add_slack(self, name: str, gen: Any, on_done: Any) -> None:
+        self._slack.append((name, gen, on_done))
+
+    def _run_slack(self, until: float) -> int:
+        """Advance the slack work by slices while ``until`` (perf_counter) is not near.
+
+        Returns the number of slices run (0: none fits before ``until``).
+        """
+        ran = 0
+        while self._slack:
+            # a slice must end well before the deadline: three times the estimate
+            if time.perf_counter() + 3e-9 * self._slice_ns > until:
+                break
+            ran += 1
+            _name, gen, on_done = self._slack[0]
+            t0 = time.thread_time_ns()
+            exc: BaseException | None = None
+            finished = False
+            try:
+                next(gen)
+            except StopIteration:
+                finished = True
+            except Exception as err:  # reported through on_done, on this thread
+                exc, finished = err, True
+            dt = time.thread_time_ns() - t0
+            self.phase_ns["rotation"] += dt
+            self._slice_ns = max(50_000, int(0.8 * self._slice_ns + 0.2 * dt))
+            if finished:
+                self._slack.pop(0)
+                on_done(exc)
+        return ran
 
     def _rotation_tick(self) -> None:
         rot = self._rotation
@@ -326,6 +358,33 @@ class RealtimeNode:
             self._next_rotation_k = k + max(1, round(self.cfg.rotate_every_s / self.cfg.period_s))
             self._start_rotation()
 
+    def _prepare_peer_key(self, pk: Any) -> None:
+        """Start encrypting under the peer's rotated key once its table is built.
+
+        Its values are decrypted with it at once (the peer may switch first); what we
+        send stays under the previous peer key (accepted by the peer for its grace
+        window) until the table is ready, built in slack slices.
+        """
+        ctrls = list(self._ctrl.values())
+        for ctrl in ctrls:
+            ctrl.note_peer_key(pk)  # type: ignore[attr-defined]
+
+        def build() -> Any:
+            for ctrl in ctrls:
+                yield from ctrl.prepare_peer_key_steps(pk)  # type: ignore[attr-defined]
+
+        def done(exc: BaseException | None) -> None:
+            if exc is not None:
+                self._event("peer_key_failed", str(exc))
+                return
+            if pk is not self._peer_pk:
+                return  # superseded by a newer announce meanwhile
+            for ctrl in self._ctrl.values():
+                ctrl.set_peer_key(pk)  # type: ignore[attr-defined]
+            self._event("peer_key_in_use", f"peer epoch {pk.epoch}")
+
+        self._add_slack("peer_key", build(), done)
+
     # ------------------------------------------------------------------ receive
     def _receive(self) -> None:
         from encbilat.link import PacketType
@@ -335,7 +394,9 @@ class RealtimeNode:
             data = self.transport.recv()
             if data is None:
                 break
+            t_acc = time.thread_time_ns()
             pkt = self.rx.accept(data)
+            self.phase_ns["validation"] += time.thread_time_ns() - t_acc
             if pkt is None:
                 continue
             self._last_peer_rx_k = self._k
@@ -351,8 +412,7 @@ class RealtimeNode:
                 pay = pkt.payload
                 if self._peer_pk is None or pay.epoch > self._peer_pk.epoch:
                     self._peer_pk = pay.public_key
-                    for ctrl in self._ctrl.values():
-                        ctrl.set_peer_key(pay.public_key)  # type: ignore[attr-defined]
+                    self._prepare_peer_key(pay.public_key)
                     self._event("peer_key", f"peer epoch {pay.epoch}")
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=pay.epoch))
             elif t == PacketType.KEY_ACK:
@@ -366,8 +426,9 @@ class RealtimeNode:
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=0))
         if newest is not None:
             values = newest.payload.values
-            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch),
-                    "pitch": PeerMessage(values[2], values[3], newest.epoch)}
+            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch, newest.step),
+                    "pitch": PeerMessage(values[2], values[3], newest.epoch, newest.step)}
+            t_in = time.thread_time_ns()
             try:
                 for joint, msg in msgs.items():
                     self._ctrl[joint].incoming(msg)
@@ -379,6 +440,8 @@ class RealtimeNode:
             except EncbilatError as exc:
                 self.counters["peer_input_fault"] += 1
                 self._fault(f"peer input rejected by the plant side: {exc}")
+            finally:
+                self.phase_ns["unmask"] += time.thread_time_ns() - t_in
 
     # ------------------------------------------------------------------ safety
     def _fault(self, reason: str) -> None:
@@ -537,6 +600,9 @@ class RealtimeNode:
         gap_periods = 1  # periods since the previous executed step (1 without a skip)
         last_theta: np.ndarray | None = None
         stop_reason = "duration reached"
+        self.phase_ns.clear()
+        k_first = self._k
+        cpu0, wall0 = time.process_time(), time.perf_counter()
         try:
             while n_steps is None or self._k < n_steps:
                 k = self._k
@@ -562,6 +628,7 @@ class RealtimeNode:
                 deadline = t0 + k * T
                 self._wait_until(deadline)
                 t_start = time.perf_counter()
+                c_start = time.thread_time_ns()
                 jitter = t_start - deadline
                 theta = np.asarray(self.arm.read_angles(), dtype=float)
                 if gap_periods > 1 and last_theta is not None:
@@ -613,6 +680,8 @@ class RealtimeNode:
                 applied, saturated = self._limits(theta, cmd)
                 self.arm.write_currents(float(applied[0]), float(applied[1]))
                 t_written = time.perf_counter()
+                c_written = time.thread_time_ns()
+                self.phase_ns["online"] += c_written - c_start
                 compute = t_written - t_start
                 # A miss: the current of step k was not applied within period k, or
                 # periods right before it were skipped.
@@ -622,13 +691,16 @@ class RealtimeNode:
                 if state == SafetyState.RUNNING and self._ctrl:
                     values: list[Any] = []
                     for j, joint in enumerate(JOINTS):
-                        msg = self._ctrl[joint].outgoing(float(theta[j]))
+                        msg = self._ctrl[joint].outgoing(float(theta[j]), k)
                         values += [msg.theta, msg.tau_e]
-                    epoch = self._peer_pk.epoch if self._peer_pk is not None else 0
+                    # the epoch of the peer key the values are under (the controllers
+                    # move to a rotated peer key once its table is ready)
+                    epoch = int(msg.epoch)
                     self.transport.send(self.tx.pack_data(k, values, epoch=epoch))
                 elif k % 5 == 0:
                     self.transport.send(self.tx.pack_heartbeat(
                         k, state=_STATE_CODE[state], epoch=self._epoch()))
+                self.phase_ns["send"] += time.thread_time_ns() - c_written
                 if simulated:
                     self.arm.advance(T)
                 if late_step:  # (skipped periods were counted when they were skipped)
@@ -662,10 +734,7 @@ class RealtimeNode:
                 if self._peer_stopped:
                     stop_reason = "peer stopped"
                     break
-                for ctrl in self._ctrl.values():
-                    refill = getattr(ctrl, "refill", None)
-                    if refill is not None:
-                        refill()
+                self._refill(k + 1)
                 if (k - last_tele) * T >= cfg.telemetry_period_s:
                     self._send_channel({"type": "samples", "columns": columns, "rows": batch,
                                         "wall_time": time.time()},
@@ -685,6 +754,7 @@ class RealtimeNode:
                         break
                 self._k += 1
         finally:
+            cpu1, wall1 = time.process_time(), time.perf_counter()
             self.arm.write_currents(0.0, 0.0)
             self.arm.disable()
             gc.unfreeze()
@@ -706,7 +776,50 @@ class RealtimeNode:
                                  # Step k of this node started at t0_monotonic + k·T
                                  # (time.perf_counter, CLOCK_MONOTONIC on Linux): lets
                                  # two nodes' records be aligned in real time.
-                                 "t0_monotonic": t0, "t0_wall": t0_wall})
+                                 "t0_monotonic": t0, "t0_wall": t0_wall,
+                                 "rt_stats": self._rt_stats(k_first, cpu1 - cpu0,
+                                                            wall1 - wall0)})
+
+    def _rt_stats(self, k_first: int, cpu_s: float, wall_s: float) -> dict[str, Any]:
+        """CPU use of the stepping phase: totals and per-phase CPU time of the loop thread.
+
+        ``cpu_fraction`` is the process's CPU time (all threads) over the wall time of
+        the stepping phase; ``phase_ns`` the loop thread's CPU time per phase: online
+        (sense → current written), send (encrypt θ, τ̂_e for the peer, pack, send),
+        refill, unmask (peer values), validation (packet check and group-element
+        validation), rotation (slack slices), spin (busy wait before a deadline).
+        """
+        periods = max(1, self._k - k_first)
+        return {"periods": periods, "cpu_s": cpu_s, "wall_s": wall_s,
+                "cpu_fraction": cpu_s / wall_s if wall_s > 0 else None,
+                "spin_fraction": self.phase_ns["spin"] * 1e-9 / wall_s if wall_s > 0 else None,
+                "phase_ns": dict(self.phase_ns), "pool_misses": self.counters["pool_misses"]}
+
+    def _refill(self, next_step: int) -> None:
+        """Top the randomizer pools up (what one period consumes) and count misses.
+
+        Runs right after the current is written and the data sent; ``next_step`` is the
+        step whose cross values the prepared pairs are for.
+        """
+        t0 = time.thread_time_ns()
+        misses = 0
+        for ctrl in self._ctrl.values():
+            refill = getattr(ctrl, "refill", None)
+            if refill is not None:
+                refill(next_step)
+                misses += int(getattr(ctrl, "pool_misses", 0))
+        self.phase_ns["refill"] += time.thread_time_ns() - t0
+        if misses > self._pool_misses_seen:
+            # (rebuilt controllers start from zero again: only increases count)
+            new = misses - self._pool_misses_seen
+            self.counters["pool_misses"] += new
+            self._pool_miss_events += 1
+            if self._pool_miss_events <= _MAX_MISS_EVENTS:
+                self._event("pool_miss", f"{new} randomizer(s) computed inside step "
+                            f"{self._k}" + (" (further misses only counted)"
+                                            if self._pool_miss_events == _MAX_MISS_EVENTS
+                                            else ""))
+        self._pool_misses_seen = misses
 
     def _wait_until(self, deadline: float) -> None:
         """Sleep on the socket until just before ``deadline``, then spin.
@@ -727,6 +840,16 @@ class RealtimeNode:
             remaining = deadline - time.perf_counter() - self._spin_s
             if remaining <= 0:
                 break
+            if self._slack and self._run_slack(deadline - self._spin_s):
+                # packets that came in meanwhile, without blocking; then more slices
+                if fd is not None:
+                    try:
+                        readable, _, _ = select.select([fd], [], [], 0)
+                    except (OSError, ValueError):
+                        readable = []
+                    if readable:
+                        self._receive()
+                continue
             if fd is not None:
                 try:
                     readable, _, _ = select.select([fd], [], [], remaining)
@@ -738,8 +861,10 @@ class RealtimeNode:
                 readable = [True]
             if readable:
                 self._receive()
+        t_spin = time.thread_time_ns()
         while time.perf_counter() < deadline:
             pass
+        self.phase_ns["spin"] += time.thread_time_ns() - t_spin
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0

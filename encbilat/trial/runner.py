@@ -127,13 +127,21 @@ class SideCore:
         # encrypted controllers: randomizer pools refilled between steps (off the clock)
         self._refills = [c.refill for c in (self.ctrl_yaw, self.ctrl_pitch)  # type: ignore[attr-defined]
                          if callable(getattr(c, "refill", None))]  # fmt: skip
+        #: CPU time (ns) per phase: online (outgoing + steps), unmask (incoming), refill
+        self.phase_ns: dict[str, int] = {"online": 0, "unmask": 0, "refill": 0}
 
-    def refill(self) -> None:
-        """Between steps: top up the encrypted controllers' randomizer pools (no-op in plain)."""
+    def refill(self, next_step: int | None = None) -> None:
+        """Between steps: top up the encrypted controllers' randomizer pools (no-op in plain).
+
+        ``next_step`` is the step the next :meth:`sense` sends (its cross-value
+        randomizers are prepared now).
+        """
+        t0 = _cpu_ns()
         for fn in self._refills:
-            fn()
+            fn(next_step)
+        self.phase_ns["refill"] += _cpu_ns() - t0
 
-    def sense(self) -> dict[str, PeerMessage]:
+    def sense(self, step: int | None = None) -> dict[str, PeerMessage]:
         """Steps 1–2: read θ_k, compute ω_k and f̂_k, return the outgoing messages."""
         th_y, th_p = self.arm.read_angles()
         w_y = self.pd_yaw.step(th_y)
@@ -141,7 +149,11 @@ class SideCore:
         f_y = self.f_yaw(th_y, w_y)
         f_p = self.f_pitch(th_p, w_p)
         self._sense = (th_y, th_p, w_y, w_p, f_y, f_p)
-        return {"yaw": self.ctrl_yaw.outgoing(th_y), "pitch": self.ctrl_pitch.outgoing(th_p)}
+        t0 = _cpu_ns()
+        out = {"yaw": self.ctrl_yaw.outgoing(th_y, step),
+               "pitch": self.ctrl_pitch.outgoing(th_p, step)}
+        self.phase_ns["online"] += _cpu_ns() - t0
+        return out
 
     def actuate(self, step: int, peer: dict[str, PeerMessage] | None) -> tuple[Any, ...]:
         """Steps 3–4: feed the peer's messages, step the controllers, write currents.
@@ -160,10 +172,14 @@ class SideCore:
         self._last_peer = peer
         th_y, th_p, w_y, w_p, f_y, f_p = self._sense
         cy, cp = self.ctrl_yaw, self.ctrl_pitch
+        t0 = _cpu_ns()
         cy.incoming(peer["yaw"])
         cp.incoming(peer["pitch"])
+        t1 = _cpu_ns()
         oy = cy.step(th_y, w_y, f_y)
         op = cp.step(th_p, w_p, f_p)
+        self.phase_ns["unmask"] += t1 - t0
+        self.phase_ns["online"] += _cpu_ns() - t1
         iy, ip = oy.current, op.current
         my, mp = self.imax_yaw, self.imax_pitch
         sy = sp = 0
@@ -286,6 +302,10 @@ def _resolve_endpoints(
     return pair
 
 
+def _cpu_ns() -> int:
+    return time.thread_time_ns()
+
+
 def _recv_step(ep: Endpoint, step: int) -> dict[str, PeerMessage] | None:
     """The peer's messages for ``step``: older ones are skipped; None if absent."""
     while True:
@@ -405,16 +425,16 @@ def run_trial(
     for arm_ in (arm_l, arm_f):
         arm_.set_brake(True)
     for k in range(-n_pre, 0):
-        ml = leader.sense()
-        mf = follower.sense()
+        ml = leader.sense(k)
+        mf = follower.sense(k)
         ep_l.send(k, ml)
         ep_f.send(k, mf)
         leader.actuate(k, _recv_step(ep_l, k))
         follower.actuate(k, _recv_step(ep_f, k))
         arm_l.advance(T)
         arm_f.advance(T)
-        leader.refill()
-        follower.refill()
+        leader.refill(k + 1)
+        follower.refill(k + 1)
     for arm_ in (arm_l, arm_f):
         arm_.set_brake(False)
         arm_.t = 0.0
@@ -432,8 +452,8 @@ def run_trial(
                 for ev in rotation.before_step(k):
                     ev["t"] = k * T
                     events.append(ev)
-            ml = leader.sense()
-            mf = follower.sense()
+            ml = leader.sense(k)
+            mf = follower.sense(k)
             ep_l.send(k, ml)
             ep_f.send(k, mf)
             row_l = leader.actuate(k, _recv_step(ep_l, k))
@@ -467,8 +487,8 @@ def run_trial(
                 sat_prev = sat
             if progress is not None and k % every == 0:
                 progress(k / n)
-            leader.refill()
-            follower.refill()
+            leader.refill(k + 1)
+            follower.refill(k + 1)
     finally:
         arm_l.disable()
         arm_f.disable()
@@ -490,6 +510,9 @@ def run_trial(
         "config": config.to_dict(),
         "wall_s": wall,
         "realtime_factor": (len(node_l) * T / wall) if wall > 0 else None,
+        # CPU time per side and phase over the whole trial (pre-roll included)
+        "phase_ns": {"leader": dict(leader.phase_ns), "follower": dict(follower.phase_ns)},
+        "phase_steps": n_pre + len(node_l),
         "block": None if block is None else {
             "axis": sc.block_axis, "theta_contact": block.theta_contact,
             "stiffness": block.stiffness, "direction": block.direction,
