@@ -85,8 +85,9 @@ PEER_TABLE_WIDTH = 8
 
 
 def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
-                 xi_bound: np.ndarray) -> _KeyedSides:
-    gen = _build_sides_steps(keypair, phi, gamma_c, gamma_p, xi_bound, chunk=0)
+                 xi_bound: np.ndarray, pool_steps: int = 4) -> _KeyedSides:
+    gen = _build_sides_steps(keypair, phi, gamma_c, gamma_p, xi_bound, chunk=0,
+                             pool_steps=pool_steps)
     while True:
         try:
             next(gen)
@@ -95,12 +96,13 @@ def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
 
 
 def _build_sides_steps(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
-                       xi_bound: np.ndarray, chunk: int = 128
+                       xi_bound: np.ndarray, chunk: int = 128, pool_steps: int = 4
                        ) -> Generator[None, None, _KeyedSides]:
     from encbilat.crypto import ControllerSide, EncryptedMatrix, PlantSide
 
     # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
-    kw = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound, foreign_columns=_FOREIGN)
+    kw = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound, foreign_columns=_FOREIGN,
+              pool_steps=pool_steps)
     if chunk:
         plant = yield from PlantSide.build_steps(keypair, phi, chunk=chunk, **kw)
     else:
@@ -133,6 +135,11 @@ class EncryptedJointController:
         :class:`~encbilat.errors.OverflowRiskError`) and the run-time decode bound.
     shadow : bool
         Also evaluate Φ ξ in plaintext to report δ_k.
+    joint : {"yaw", "pitch", ""}
+        Which joint (part of the cross values' randomizer index: the two joints of a
+        side share keys).
+    pool_steps : int
+        Randomizer step sets the plant side keeps ready (the refill tops up to it).
     """
 
     def __init__(
@@ -147,6 +154,7 @@ class EncryptedJointController:
         xi_bound: np.ndarray,
         shadow: bool = True,
         joint: str = "",
+        pool_steps: int = 4,
     ) -> None:
         phi = np.asarray(phi, dtype=float)
         if phi.shape != (7, N_XI):
@@ -163,8 +171,9 @@ class EncryptedJointController:
         self._gamma_p = float(gamma_p)
         self._xi_bound = np.asarray(xi_bound, dtype=float)
         self._shadow = bool(shadow)
+        self._pool_steps = int(pool_steps)
         self._sides = _build_sides(own_keypair, phi, self._gamma_c, self._gamma_p,
-                                   self._xi_bound)
+                                   self._xi_bound, self._pool_steps)
         self._old: _KeyedSides | None = None
         self._next: _KeyedSides | None = None
         self._lock = threading.Lock()
@@ -260,7 +269,8 @@ class EncryptedJointController:
                 f"new key epoch {new_keypair.epoch} must be greater than current {self.epoch}"
             )
         sides = yield from _build_sides_steps(new_keypair, self._phi, self._gamma_c,
-                                              self._gamma_p, self._xi_bound, chunk)
+                                              self._gamma_p, self._xi_bound, chunk,
+                                              self._pool_steps)
         for pk in list(self._peer_keys.values()):
             if chunk:
                 yield
@@ -423,7 +433,7 @@ class EncryptedJointController:
         for n, peer_epoch in enumerate(order):
             ck = self._cross_key(sides, self._peer_keys[peer_epoch])
             rs = [ck.exponent(self._peer_role, index, self.joint, c) for c in (0, 1)]
-            fis = plant.prepare_foreign_known(cts, rs, cols)
+            fis = plant.prepare_foreign_known(cts, rs, cols, checked=bool(msg.checked))
             try:
                 ints = [plant.decrypt_foreign_int(fi, b) for fi, b in zip(fis, bounds)]
             except DecodeBoundError as exc:

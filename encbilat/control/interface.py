@@ -79,6 +79,8 @@ class PeerMessage:
     tau_e: Any
     epoch: int = 0
     step: int | None = field(default=None, repr=False, compare=False)
+    #: the ciphertexts were parsed and validated as group elements by the link already
+    checked: bool = field(default=False, repr=False, compare=False)
 
 
 @dataclass(frozen=True, slots=True)

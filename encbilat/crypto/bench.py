@@ -26,6 +26,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import gmpy2
 import numpy as np
 
 from encbilat.crypto import reference
@@ -38,11 +39,105 @@ from encbilat.crypto.matrix import ControllerSide, EncryptedMatrix
 from encbilat.crypto.overflow import check_overflow
 from encbilat.crypto.plant import PlantSide
 
-__all__ = ["bench_group", "main", "run"]
+__all__ = ["bench_group", "calibration", "main", "run", "table_width_cache"]
 
 DEFAULT_GROUPS = ("safe-128", "ffdhe2048", "ffdhe3072")
 _STEPS = {"safe-128": 1000, "ffdhe2048": 300, "ffdhe3072": 150, "ffdhe4096": 60}
 _REF_STEPS = {"safe-128": 50, "ffdhe2048": 10, "ffdhe3072": 5, "ffdhe4096": 3}
+
+
+def calibration(*, repeats: int = 5) -> dict[str, Any]:
+    """How fast this machine is right now: every bench JSON starts with this object.
+
+    Measures, on the calling thread's CPU clock (``time.thread_time_ns``, so time the
+    process spent descheduled does not count), the median over ``repeats`` runs of
+
+    - ``modmul_2048_us``: one 2048-bit modular multiplication ``a·b mod p``
+      (ffdhe2048, a chain of 2000);
+    - ``fixed_base_exp_us``: one fixed-base exponentiation ``g^r`` with a 256-bit
+      exponent from the window table (the path every randomizer takes; the table is
+      the process-wide one for ``g``, built here if needed).
+
+    Figures in "modmul-times" elsewhere divide CPU time by ``modmul_2048_us``; they
+    compare across hours and days of a machine whose speed varies (2× measured).
+
+    Example:
+        >>> c = calibration(repeats=1)
+        >>> c["modmul_2048_us"] > 0 and c["fixed_base_exp_us"] > c["modmul_2048_us"]
+        True
+    """
+    import os
+    from datetime import UTC, datetime
+
+    from encbilat.crypto.fastexp import table_for
+
+    grp = get_group("ffdhe2048")
+    p = grp.p
+    table = table_for(grp.g, p, grp.default_exponent_bits)
+    rng = np.random.default_rng()
+    a = gmpy2.mpz(int(rng.integers(1, 2**62))) ** 40 % p
+    b = gmpy2.mpz(int(rng.integers(1, 2**62))) ** 40 % p
+    mm: list[float] = []
+    fb: list[float] = []
+    for _ in range(max(1, repeats)):
+        x = a
+        t0 = time.thread_time_ns()
+        for _ in range(2000):
+            x = x * b % p
+        mm.append((time.thread_time_ns() - t0) / 2000 / 1e3)
+        rs = random_exponents(grp, grp.default_exponent_bits, 100)
+        t0 = time.thread_time_ns()
+        table.pow_many(rs)
+        fb.append((time.thread_time_ns() - t0) / 100 / 1e3)
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    return {
+        "modmul_2048_us": round(statistics.median(mm), 4),
+        "fixed_base_exp_us": round(statistics.median(fb), 3),
+        "fixed_base_exp_modmuls": round(statistics.median(fb) / statistics.median(mm), 2),
+        "fixed_base_table_width": table.width,
+        "exponent_bits": grp.default_exponent_bits,
+        "clock": "thread CPU time",
+        "load_avg": load,
+        "at": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def table_width_cache(widths: Sequence[int] = (8, 10, 11, 12), *, nodes: int = 2,
+                      exps: int = 400) -> list[dict[str, Any]]:
+    """Fixed-base exponentiation per table width with ``nodes`` nodes' tables resident.
+
+    A node holds three tables (g, its own key, the peer's key); here ``3 × nodes``
+    tables of each width are built in one process and exponentiations cycle through
+    them in random order, so each lookup competes for the cache as on a machine that
+    runs both nodes. Returns per width: multiplications per exponentiation, µs per
+    exponentiation and per multiplication (thread CPU time), MB per table, build ms.
+    """
+    import secrets
+
+    grp = get_group("ffdhe2048")
+    p = grp.p
+    bases = [gmpy2.powmod(grp.g, secrets.randbits(256), p) for _ in range(3 * nodes)]
+    out = []
+    for w in widths:
+        t0 = time.thread_time_ns()
+        tables = [FixedBaseTable(b, p, 256, w) for b in bases]
+        build_ms = (time.thread_time_ns() - t0) / 1e6 / len(tables)
+        order = np.random.default_rng(0).integers(0, len(tables), size=exps // 4)
+        t0 = time.thread_time_ns()
+        for i in order:
+            tables[int(i)].pow_many(random_exponents(grp, 256, 4))
+        us = (time.thread_time_ns() - t0) / (4 * len(order)) / 1e3
+        out.append({"width": w, "tables_resident": len(tables),
+                    "mults_per_exp": tables[0].multiplications,
+                    "fixed_base_exp_us": round(us, 2),
+                    "us_per_mult": round(us / tables[0].multiplications, 3),
+                    "table_mb": round(tables[0].memory_bytes / 1e6, 2),
+                    "build_ms": round(build_ms, 1)})
+        del tables
+    return out
 
 
 def _p99(xs: list[float]) -> float:
@@ -160,6 +255,25 @@ def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str
         t0 = time.perf_counter()
         plant.prepare_foreign_many(cts)
         batch.append((time.perf_counter() - t0) * 1e6 / 4)
+    # lever (a): the peer's values unmasked with h^r from our own table (r known
+    # through the shared cross key) instead of c1^s
+    prf: list[float] = []
+    for _ in range(10):
+        rs = random_exponents(grp, ebits, 4)
+        cts = [peer.encrypt_with(0.5, pr) for pr in peer.randomizer_pairs(rs)]
+        t0 = time.perf_counter()
+        plant.prepare_foreign_known(cts, rs)
+        prf.append((time.perf_counter() - t0) * 1e6 / 4)
+    # lever (b): subgroup membership by the Jacobi symbol (p a safe prime) vs x^q
+    xs = [peer.encrypt(0.25).c2 for _ in range(20)]
+    t0 = time.perf_counter()
+    for x in xs:
+        grp.validate_element(x)
+    jac_us = (time.perf_counter() - t0) * 1e6 / len(xs)
+    t0 = time.perf_counter()
+    for x in xs[:5]:
+        gmpy2.powmod(x, grp.q, grp.p)
+    pow_us = (time.perf_counter() - t0) * 1e6 / 5
     return {
         "fixed_base_exp_us": round(statistics.median(fb), 2),
         "table_width": table.width,
@@ -167,12 +281,89 @@ def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str
         "table_build_ms": round(build_ms, 1),
         "unmask_us": round(statistics.median(single), 1),
         "unmask_batched_us_per_value": round(statistics.median(batch), 1),
+        "unmask_cross_key_us_per_value": round(statistics.median(prf), 1),
+        "validate_jacobi_us": round(jac_us, 2),
+        "validate_powmod_q_us": round(pow_us, 1),
     }
 
 
-def run(groups: Sequence[str] = DEFAULT_GROUPS, **kw: Any) -> dict[str, Any]:
-    """Benchmark each group; returns ``{"results": [...]}``."""
-    return {"results": [bench_group(g, **kw) for g in groups]}
+def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float = 0.01,
+                calib: dict[str, Any] | None = None) -> dict[str, Any]:
+    """All crypto of one node in one period, as the real-time loop does it, in-process.
+
+    A leader and a follower side (yaw and pitch encrypted controllers each, the
+    project's Φ at ``period_s``) exchange messages for ``periods`` periods; per side
+    the thread CPU time of online (outgoing, step), unmask (incoming), refill is
+    measured and given in ms and in modmul-times (``calib["modmul_2048_us"]``).
+    """
+    from encbilat.control import controller_matrix, signal_bounds
+    from encbilat.control.factory import SideKeys, build_side_controllers
+    from encbilat.plant.arm import DEFAULT_ARM
+    from encbilat.trial.runner import CONTROLLER_PARAMS
+
+    calib = calib or calibration(repeats=3)
+    grp = get_group(group)
+    lim = DEFAULT_ARM.limits
+    phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in ("yaw", "pitch")}
+    bounds = {j: signal_bounds(CONTROLLER_PARAMS[j], period_s,
+                               **lim[j].signal_bound_kwargs(f_max=2.0)) for j in phis}
+    kl, kf = KeyPair.generate(grp), KeyPair.generate(grp)
+    sides = {"leader": build_side_controllers("encrypted", "leader", phis,
+                                              keys=SideKeys(kl, kf.public), xi_bounds=bounds,
+                                              shadow=False),
+             "follower": build_side_controllers("encrypted", "follower", phis,
+                                                keys=SideKeys(kf, kl.public),
+                                                xi_bounds=bounds, shadow=False)}
+    del kl, kf
+    ns = {r: {"online": 0, "unmask": 0, "refill": 0} for r in sides}
+    clock = time.thread_time_ns
+    msgs: dict[str, dict[str, Any]] = {}
+    for k in range(periods + 5):
+        for role, ctrls in sides.items():
+            t0 = clock()
+            out = {j: c.outgoing(0.01 * j.__len__(), k) for j, c in ctrls.items()}
+            t1 = clock()
+            msgs[role] = out
+            if k >= 5:
+                ns[role]["online"] += t1 - t0
+        for role, ctrls in sides.items():
+            peer = msgs["follower" if role == "leader" else "leader"]
+            t0 = clock()
+            for j, c in ctrls.items():
+                c.incoming(peer[j])
+            t1 = clock()
+            for c in ctrls.values():
+                c.step(0.0, 0.0, 0.0)
+            t2 = clock()
+            for c in ctrls.values():
+                c.refill(k + 1)
+            t3 = clock()
+            if k >= 5:
+                ns[role]["unmask"] += t1 - t0
+                ns[role]["online"] += t2 - t1
+                ns[role]["refill"] += t3 - t2
+    mm_us = float(calib["modmul_2048_us"])
+    out_: dict[str, Any] = {"group": group, "period_ms": period_s * 1e3, "periods": periods}
+    for role, d in ns.items():
+        per = {ph: v / periods for ph, v in d.items()}
+        out_[role] = {
+            "phase_ms": {ph: round(v / 1e6, 4) for ph, v in per.items()},
+            "phase_modmuls": {ph: round(v / 1e3 / mm_us, 1) for ph, v in per.items()},
+            "total_modmuls": round(sum(per.values()) / 1e3 / mm_us, 1),
+            "pool_misses": sum(c.pool_misses for c in sides[role].values()),
+        }
+    return out_
+
+
+def run(groups: Sequence[str] = DEFAULT_GROUPS, *, widths: bool = True,
+        **kw: Any) -> dict[str, Any]:
+    """Benchmark each group; returns ``{"calibration", "results", "table_width_cache"}``."""
+    out: dict[str, Any] = {"calibration": calibration(), "bench": "crypto"}
+    out["results"] = [bench_group(g, **kw) for g in groups]
+    out["node_period"] = node_period(calib=out["calibration"])
+    if widths:
+        out["table_width_cache"] = table_width_cache()
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -185,9 +376,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="online steps per group")
     ap.add_argument("--exponent-bits", type=int, default=None,
                     help="exponent length (default: the group's)")
+    ap.add_argument("--no-widths", action="store_true",
+                    help="skip the table width vs cache measurement (6 tables per width)")
     args = ap.parse_args(list(argv) if argv is not None else None)
     groups = [g.strip() for g in args.groups.split(",") if g.strip()]
-    out = run(groups, steps=args.steps, exponent_bits=args.exponent_bits)
+    out = run(groups, widths=not args.no_widths, steps=args.steps,
+              exponent_bits=args.exponent_bits)
     print(json.dumps(out))
     return 0
 

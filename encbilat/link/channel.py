@@ -281,8 +281,8 @@ class PeerChannel:
             if packet.type == PacketType.DATA:
                 v = packet.payload.values
                 return packet.step, {
-                    "yaw": PeerMessage(v[0], v[1], packet.epoch, packet.step),
-                    "pitch": PeerMessage(v[2], v[3], packet.epoch, packet.step),
+                    "yaw": PeerMessage(v[0], v[1], packet.epoch, packet.step, True),
+                    "pitch": PeerMessage(v[2], v[3], packet.epoch, packet.step, True),
                 }
         return None
 

@@ -426,8 +426,11 @@ class RealtimeNode:
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=0))
         if newest is not None:
             values = newest.payload.values
-            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch, newest.step),
-                    "pitch": PeerMessage(values[2], values[3], newest.epoch, newest.step)}
+            # (the link parsed the ciphertexts with Ciphertext.from_bytes: validated)
+            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch, newest.step,
+                                       self.cfg.mode == "encrypted"),
+                    "pitch": PeerMessage(values[2], values[3], newest.epoch, newest.step,
+                                         self.cfg.mode == "encrypted")}
             t_in = time.thread_time_ns()
             try:
                 for joint, msg in msgs.items():
