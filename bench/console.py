@@ -205,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period-ms", type=float, default=10.0, help="control period")
     p.add_argument("--browsers", type=int, default=3, help="browsers in the loaded phase")
     args = p.parse_args(argv)
+    from encbilat.crypto.bench import calibration
+
+    calib = calibration()  # issue 9: every bench JSON starts with the calibration
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-console-") as tmp:
         srv = Server(Path(tmp))
         try:
@@ -223,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                                                    "miss_rate": _miss_rate(run)}
         finally:
             srv.stop()
-    out = {"benchmark": "console", "group": args.group, "period_ms": args.period_ms,
+    out = {"calibration": calib,
+           "benchmark": "console", "group": args.group, "period_ms": args.period_ms,
            "duration_s": args.duration, **measured, "deadline_miss_rate": phases}
     if args.json:
         print(json.dumps(out))

@@ -213,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clients", type=int, default=20, help="concurrent API clients")
     p.add_argument("--samples", type=int, default=100_000, help="rows of the export run")
     args = p.parse_args(argv)
+    from encbilat.crypto.bench import calibration
+
+    calib = calibration()  # issue 9: every bench JSON starts with the calibration
 
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-server-") as tmp_s:
         tmp = Path(tmp_s)
@@ -248,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     n_req = len(lat["list_runs"]) + len(lat["csv_export"])
     idle_rate = np.mean([x["miss_rate"] or 0.0 for x in (idle, idle2)])
     result = {
+        "calibration": calib,
         "bench": "server",
         "machine_cpus": os.cpu_count(),
         "trial": {"group": "safe-128", "mode": "encrypted", "period_s": args.period,

@@ -1,12 +1,12 @@
-"""Issue 9: two key rotations during a real-time pair at ffdhe2048, without a hold.
+"""Issue 9: key rotations during a real-time pair at ffdhe2048, without a hold.
 
 Two node processes over real UDP on loopback (ffdhe2048, T = 10 ms). The leader
-rotates, then the follower, then both at once. The new key's tables and Enc(Φ) and the peer's new key
-table are built in slack slices on the loop thread; the test checks the protocol's
-outcome, not timing: no SAFE_HOLD or fault, both epochs advance, the decoded currents
-agree with the plaintext shadow controller on every step (a wrong key or mask would
-decode to garbage, not to a slightly different value), and the randomizer pools are
-counted.
+rotates, then the follower, then both at once. The new key's tables and Enc(Φ)
+and the peer's new key table are built in slack slices on the loop thread. The
+test checks the protocol's outcome, not timing: no SAFE_HOLD or fault, both
+epochs advance, the decoded currents agree with the plaintext shadow controller
+on every step (a wrong key or mask would decode to garbage, not to a slightly
+different value), and the randomizer pools are counted.
 """
 
 from __future__ import annotations

@@ -50,7 +50,7 @@ def g128():
 @pytest.mark.parametrize("name", ["safe-128", "ffdhe2048"])
 def test_fast_unmask_equals_c1_s_path_bit_for_bit(name: str, g128) -> None:
     group = g128 if name == "safe-128" else get_group(name)
-    lead, foll, kl, kf = _pair(group)
+    lead, foll, _, kf = _pair(group)
     for k in range(3):
         lead.refill(k)
         msg = lead.outgoing(0.1 + 0.01 * k, k)
@@ -69,7 +69,7 @@ def test_fast_unmask_equals_c1_s_path_bit_for_bit(name: str, g128) -> None:
 
 
 def test_ciphertext_without_shared_key_fails_to_decode(g128) -> None:
-    lead, foll, kl, kf = _pair(g128)
+    lead, foll, _, kf = _pair(g128)
     # a sender that knows the follower's PUBLIC key but not the shared secret: fresh r
     outsider = Encryptor(kf.public, 1e16)
     outsider.refill(4)

@@ -30,8 +30,14 @@ CASES: list[tuple[str, str | None, float, float]] = [
 ]
 
 
-def run_case(mode: str, group: str | None, period_ms: float, duration_s: float) -> dict:
-    """Run one free-motion trial and return its timing figures."""
+def run_case(mode: str, group: str | None, period_ms: float, duration_s: float,
+             modmul_us: float | None = None) -> dict:
+    """Run one free-motion trial and return its timing figures.
+
+    ``phases`` gives per side and step the CPU time of online (outgoing + the
+    controller steps), unmask (the peer's values), refill and other, in ms and (with
+    ``modmul_us``, the calibration's 2048-bit modmul) in modmul-times.
+    """
     from encbilat.trial import TrialConfig, run_trial
 
     config = TrialConfig(scenario="free-motion", mode=mode, group=group or "ffdhe2048",
@@ -41,7 +47,8 @@ def run_case(mode: str, group: str | None, period_ms: float, duration_s: float) 
     result = run_trial(config)
     wall = time.perf_counter() - t0
     m = result.metrics
-    loop_s = float(result.record.meta.get("wall_s") or wall)
+    meta = result.record.meta
+    loop_s = float(meta.get("wall_s") or wall)
     steps = len(result.record)
     return {
         "mode": mode,
@@ -59,7 +66,26 @@ def run_case(mode: str, group: str | None, period_ms: float, duration_s: float) 
         "tracking_error_max_deg": m.get("tracking_error_max_deg"),
         # online controller time per step and side (randomizer refill excluded)
         "compute_ms_mean": m.get("compute_ms_mean"),
+        "phases": _phases(meta, modmul_us),
     }
+
+
+def _phases(meta: dict, modmul_us: float | None) -> dict:
+    """Per side and step: CPU ms (and modmul-times) of online, unmask, refill, other."""
+    ns = meta.get("phase_ns") or {}
+    steps = max(1, int(meta.get("phase_steps") or 1))
+    loop_ms = float(meta.get("wall_s") or 0.0) * 1e3 / steps
+    out: dict = {}
+    for side, d in ns.items():
+        per = {ph: v / steps / 1e6 for ph, v in d.items()}
+        # the rest of the loop (plant simulation, records, the other side's share is
+        # its own entry): half the loop's time per side minus the measured phases
+        per["other"] = max(0.0, loop_ms / 2 - sum(per.values()))
+        out[side] = {"phase_ms": {k: round(v, 4) for k, v in per.items()}}
+        if modmul_us:
+            out[side]["phase_modmuls"] = {k: round(v * 1e3 / modmul_us, 1)
+                                          for k, v in per.items()}
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -69,9 +95,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scale", type=float, default=1.0,
                    help="multiply every simulated duration (e.g. 0.25 for a quick look)")
     args = p.parse_args(argv)
-    results = [run_case(mode, group, period, dur * args.scale)
+    from encbilat.crypto.bench import calibration
+
+    calib = calibration()  # first: how fast the machine is right now
+    results = [run_case(mode, group, period, dur * args.scale,
+                        float(calib["modmul_2048_us"]))
                for mode, group, period, dur in CASES]
-    out = {"benchmark": "trial", "results": results}
+    out = {"calibration": calib, "benchmark": "trial", "results": results}
     if args.json:
         print(json.dumps(out))
     else:
