@@ -47,7 +47,8 @@ def test_two_rotations_at_ffdhe2048_no_hold(tmp_path: Path) -> None:
         lrec, frec = pair.wait_done(60)
     for rec in (lrec, frec):
         kinds = [e["kind"] for e in rec.meta["events"]]
-        assert "safe_hold" not in kinds and "fault" not in kinds, kinds
+        bad = [e for e in rec.meta["events"] if e["kind"] in ("safe_hold", "fault")]
+        assert not bad, (rec.role, bad)
         assert "key_rotation_failed" not in kinds and "peer_key_failed" not in kinds
         assert (rec["safety_state"] == RUN_CODE).all()
         assert set(np.unique(rec["key_epoch"])) == {0, 1, 2}

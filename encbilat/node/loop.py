@@ -20,11 +20,13 @@ plaintext position loop, the leader drops force feedback); a decoded value beyon
 its bound → fault → SAFE_HOLD; e-stop → zero current from the next period; nothing
 resumes without a resume command.
 
-Key rotation (``rotate`` command or ``rotate_every_s``): the node prepares a new key
-and Enc(Φ) in a background thread, announces it (epoch e+1) with a switch step, the
-peer acknowledges and encrypts under the new key, the node switches its controllers
-at the switch step, keeps the old secret for ``grace_steps`` and then drops it; data
-under a retired epoch is then rejected by the link ("epoch").
+Key rotation (``rotate`` command or ``rotate_every_s``): the node builds a new key's
+tables and Enc(Φ) in slices in the slack of its periods, announces it (epoch e+1)
+with a switch step; the peer acknowledges, builds its table of the new key in its
+slack and then encrypts under it; the node switches its controllers at the switch
+step, keeps the old secret for ``grace_steps`` (longer, up to 3 s, until the peer's
+data comes under the new key) and then drops it; data under a retired epoch is then
+rejected by the link ("epoch").
 """
 
 from __future__ import annotations
@@ -52,7 +54,9 @@ __all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
 
 JOINTS = ("yaw", "pitch")
 _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
+_SPIN_MIN_S = 0.00005  # never spin less than this (timer slack, the final perf_counter)
 _MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
+_MAX_GRACE_S = 3.0  # longest wait (beyond grace_steps) for the peer to use a new key
 
 
 @dataclass
@@ -118,6 +122,8 @@ class RealtimeNode:
         self._last_peer_rx_k = -1
         self._silent_steps = 0  # executed periods since the last authenticated packet
         self._spin_s = _SPIN_S
+        self._spin_cap = _SPIN_S
+        self._wake_late = _SPIN_S / 1.5
         self._brake_released = False
         self._peer_used_step = -1
         self._peer_fresh = False
@@ -128,6 +134,8 @@ class RealtimeNode:
         self._rotation: dict[str, Any] | None = None
         self._next_rotation_k: int | None = None
         self._retire_at: int | None = None
+        self._retire_by = 0
+        self._peer_on_epoch = -1  # newest own-key epoch the peer's data came under
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
         self._bumpless = False
@@ -341,10 +349,17 @@ class RealtimeNode:
                     old = self._keypair
                     self._keypair = rot["keypair"]
                     self._retire_at = k + self.cfg.grace_steps
+                    # The peer moves to our new key once ITS table of it is built (in
+                    # its slack): keep the old key until its data comes under the new
+                    # epoch, for at most _MAX_GRACE_S beyond the grace window.
+                    self._retire_by = self._retire_at + math.ceil(
+                        _MAX_GRACE_S / self.cfg.period_s)
+                    self._peer_on_epoch = -1
                     self._retiring_epoch = old.epoch
                     self._rotation = None
                     self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
-        if self._retire_at is not None and k >= self._retire_at:
+        if self._retire_at is not None and k >= self._retire_at and (
+                self._peer_on_epoch >= self._keypair.epoch or k >= self._retire_by):
             for ctrl in self._ctrl.values():
                 ctrl.retire_old_key()  # type: ignore[attr-defined]
             self.rx.set_valid_epochs({self._keypair.epoch})
@@ -403,6 +418,7 @@ class RealtimeNode:
             self._silent_steps = 0
             t = pkt.type
             if t == PacketType.DATA:
+                self._peer_on_epoch = max(self._peer_on_epoch, int(pkt.epoch))
                 if pkt.step > self._last_peer_data_step and (
                         newest is None or pkt.step > newest.step):
                     newest = pkt
@@ -573,7 +589,9 @@ class RealtimeNode:
         # in idle time below and when the trial ends).
         # Spin at most a tenth of the period: a real-time-priority thread spinning long
         # (two nodes on two cores at T = 1 ms) starves the kernel's packet processing.
-        self._spin_s = min(_SPIN_S, 0.1 * T)
+        self._spin_cap = min(_SPIN_S, 0.1 * T)
+        self._spin_s = self._spin_cap  # shrinks to what the wake-ups need (_note_wake)
+        self._wake_late = self._spin_s / 1.5
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()
@@ -796,7 +814,9 @@ class RealtimeNode:
         return {"periods": periods, "cpu_s": cpu_s, "wall_s": wall_s,
                 "cpu_fraction": cpu_s / wall_s if wall_s > 0 else None,
                 "spin_fraction": self.phase_ns["spin"] * 1e-9 / wall_s if wall_s > 0 else None,
-                "phase_ns": dict(self.phase_ns), "pool_misses": self.counters["pool_misses"]}
+                "phase_ns": dict(self.phase_ns), "pool_misses": self.counters["pool_misses"],
+                "spin_us": round(self._spin_s * 1e6, 1),
+                "wake_late_us": round(self._wake_late * 1e6, 1)}
 
     def _refill(self, next_step: int) -> None:
         """Top the randomizer pools up (what one period consumes) and count misses.
@@ -853,6 +873,7 @@ class RealtimeNode:
                     if readable:
                         self._receive()
                 continue
+            t_sleep = time.perf_counter()
             if fd is not None:
                 try:
                     readable, _, _ = select.select([fd], [], [], remaining)
@@ -862,12 +883,25 @@ class RealtimeNode:
             else:
                 time.sleep(min(remaining, 0.001))
                 readable = [True]
+            if not readable and remaining < 0.001:
+                # woke from the last sleep before the deadline: how late?
+                self._note_wake(time.perf_counter() - t_sleep - remaining)
             if readable:
                 self._receive()
         t_spin = time.thread_time_ns()
         while time.perf_counter() < deadline:
             pass
         self.phase_ns["spin"] += time.thread_time_ns() - t_spin
+
+    def _note_wake(self, late_s: float) -> None:
+        """Size the spin to the sleep's wake-up lateness (a slowly decaying maximum).
+
+        The spin only has to cover how late a timed sleep wakes up; spinning longer
+        burns CPU the other node and the kernel's packet processing need. Bounded by
+        :data:`_SPIN_MIN_S` and the period's cap (0.4 ms or T/10).
+        """
+        self._wake_late = max(float(late_s), 0.98 * self._wake_late)
+        self._spin_s = min(self._spin_cap, max(_SPIN_MIN_S, 1.5 * self._wake_late))
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0
