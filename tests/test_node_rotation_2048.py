@@ -61,7 +61,7 @@ def test_two_rotations_at_ffdhe2048_no_hold(tmp_path: Path) -> None:
             d = d[np.isfinite(d)]
             assert d.size > 100 and np.max(np.abs(d)) < 1e-9, (ax, np.max(np.abs(d)))
         stats = rec.meta["rt_stats"]
-        assert stats["periods"] >= len(rec)
+        assert stats["periods"] >= len(rec)  # recorded steps + the pre-roll
         assert stats["phase_ns"]["rotation"] > 0  # the builds ran as slack slices
         assert 0 < stats["cpu_fraction"] <= 2.0
         assert rec.meta["counters"].get("pool_misses", 0) == stats["pool_misses"]

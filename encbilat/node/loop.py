@@ -622,7 +622,7 @@ class RealtimeNode:
         last_theta: np.ndarray | None = None
         stop_reason = "duration reached"
         self.phase_ns.clear()
-        k_first = self._k
+        executed = 0
         cpu0, wall0 = time.process_time(), time.perf_counter()
         try:
             while n_steps is None or self._k < n_steps:
@@ -648,6 +648,7 @@ class RealtimeNode:
                     self._brake_released = True
                 deadline = t0 + k * T
                 self._wait_until(deadline)
+                executed += 1
                 t_start = time.perf_counter()
                 c_start = time.thread_time_ns()
                 jitter = t_start - deadline
@@ -798,10 +799,10 @@ class RealtimeNode:
                                  # (time.perf_counter, CLOCK_MONOTONIC on Linux): lets
                                  # two nodes' records be aligned in real time.
                                  "t0_monotonic": t0, "t0_wall": t0_wall,
-                                 "rt_stats": self._rt_stats(k_first, cpu1 - cpu0,
+                                 "rt_stats": self._rt_stats(executed, cpu1 - cpu0,
                                                             wall1 - wall0)})
 
-    def _rt_stats(self, k_first: int, cpu_s: float, wall_s: float) -> dict[str, Any]:
+    def _rt_stats(self, executed: int, cpu_s: float, wall_s: float) -> dict[str, Any]:
         """CPU use of the stepping phase: totals and per-phase CPU time of the loop thread.
 
         ``cpu_fraction`` is the process's CPU time (all threads) over the wall time of
@@ -810,8 +811,9 @@ class RealtimeNode:
         refill, unmask (peer values), validation (packet check and group-element
         validation), rotation (slack slices), spin (busy wait before a deadline).
         """
-        periods = max(1, self._k - k_first)
-        return {"periods": periods, "cpu_s": cpu_s, "wall_s": wall_s,
+        periods = max(1, executed)  # periods that ran (skipped ones did no work)
+        return {"periods": periods, "skipped_periods": self.counters["skipped_periods"],
+                "cpu_s": cpu_s, "wall_s": wall_s,
                 "cpu_fraction": cpu_s / wall_s if wall_s > 0 else None,
                 "spin_fraction": self.phase_ns["spin"] * 1e-9 / wall_s if wall_s > 0 else None,
                 "phase_ns": dict(self.phase_ns), "pool_misses": self.counters["pool_misses"],
