@@ -152,14 +152,30 @@ class Products:
     """Ciphertexts of the products ``Φ̄_ij ξ̄_j`` for Φ's nonzero entries, row-major.
 
     Stored as two parallel lists ``c1``, ``c2`` (fast); indexing gives a Ciphertext.
+    :meth:`ControllerSide.multiply` computes ``c1`` on first access: the plant side's
+    fast decryption needs only ``c2`` (it knows the masks), so a period does not pay
+    for ``c1`` unless someone reads it (the textbook decryption, serialization).
     """
 
-    __slots__ = ("c1", "c2", "epoch")
+    __slots__ = ("_c1", "_lazy", "c2", "epoch")
 
-    def __init__(self, c1: list[Any], c2: list[Any], epoch: int) -> None:
-        self.c1 = c1
+    def __init__(self, c1: list[Any] | None, c2: list[Any], epoch: int, *,
+                 _lazy: tuple[list[Any], list[Any], list[int], Any] | None = None) -> None:
+        if c1 is None and _lazy is None:
+            raise CiphertextError("Products: c1 missing")
+        self._c1 = c1
+        self._lazy = _lazy
         self.c2 = c2
         self.epoch = int(epoch)
+
+    @property
+    def c1(self) -> list[Any]:
+        """First components ``c1(Φ_ij)·c1(ξ_j)`` (computed on first access)."""
+        if self._c1 is None:
+            a1, x1, cols, p = self._lazy  # type: ignore[misc]
+            self._c1 = [a * x1[j] % p for a, j in zip(a1, cols)]
+            self._lazy = None
+        return self._c1
 
     def __len__(self) -> int:
         return len(self.c1)
@@ -248,6 +264,5 @@ class ControllerSide:
         x1 = [None if ct is None else ct.c1 for ct in enc_xi]
         x2 = [None if ct is None else ct.c2 for ct in enc_xi]
         cols = self._cols
-        c1 = [a * x1[j] % p for a, j in zip(self._a1, cols)]
         c2 = [a * x2[j] % p for a, j in zip(self._a2, cols)]
-        return Products(c1, c2, self.epoch)
+        return Products(None, c2, self.epoch, _lazy=(self._a1, x1, cols, p))
