@@ -16,7 +16,11 @@ is drawn, so each pooled *step set* holds ``(g^{r_j}, h^{r_j})`` for every colum
 combined masks :math:`D_{ij} = M_{ij} N_j`, all computed in :meth:`PlantSide.refill`
 with fixed-base tables. For a *foreign* input (encrypted by the peer under our key)
 :math:`N_j` costs one powmod in :meth:`PlantSide.prepare_foreign`, when its packet
-arrives. Online, the product decrypts as :math:`c_2 D_{ij}`.
+arrives, or, when the peer derived the randomizer ``r`` from the key both plant sides
+share (:mod:`encbilat.crypto.cross`), one fixed-base exponentiation ``h^r`` in
+:meth:`PlantSide.prepare_foreign_known` (bit for bit the same mask). Online, the
+product decrypts as :math:`c_2 D_{ij}`. Columns of Φ without a nonzero entry get no
+randomizer and no ciphertext (``None``: no product uses them).
 
 Columns that are always foreign (θ_peer and τ̂_e,peer in the bilateral controller) can
 be declared with ``foreign_columns``: step sets then carry no randomizers for them
