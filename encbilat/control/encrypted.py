@@ -298,12 +298,18 @@ class EncryptedJointController:
                          self._foreign.items()}
         return self.epoch
 
-    def retire_old_key(self) -> None:
-        """Drop the previous secret; later values under its epoch are refused."""
+    def retire_old_key(self) -> list[Any]:
+        """Drop the previous secret; later values under its epoch are refused.
+
+        Returns the retired key's fixed-base tables (a real-time loop frees them in
+        slices, :meth:`~encbilat.crypto.fastexp.FixedBaseTable.release_steps`).
+        """
         old, self._old = self._old, None
-        if old is not None:
-            for key in [k for k in self._cross if k[0] == old.epoch]:
-                del self._cross[key]
+        if old is None:
+            return []
+        for key in [k for k in self._cross if k[0] == old.epoch]:
+            del self._cross[key]
+        return [old.plant._h_table]
 
     def note_peer_key(self, peer_public_key: Any) -> None:
         """Accept values the peer encrypts with its (announced) key from now on."""
@@ -330,17 +336,20 @@ class EncryptedJointController:
                 self._cross_key(sides, peer_public_key)
         return table
 
-    def set_peer_key(self, peer_public_key: Any, ready: Any = None) -> None:
+    def set_peer_key(self, peer_public_key: Any, ready: Any = None) -> list[Any]:
         """Encrypt what we send under the peer's new key from now on.
 
         ``ready`` is the handle :meth:`prepare_peer_key_steps` returned (its table);
-        without it the table is built here, at once.
+        without it the table is built here, at once. Returns the previous peer key's
+        table (see :meth:`retire_old_key`).
         """
         self._note_peer_key(peer_public_key)
+        previous = self._to_peer
         self._to_peer = self._peer_encryptor(peer_public_key)
         self._peer_epoch = int(peer_public_key.epoch)
         self._pre = None
         del ready  # the key-table cache now holds it through the new Encryptor
+        return [previous._h_table]
 
     def _reencrypt_from(self, old: _KeyedSides | None, foreign: Any) -> Any:
         if old is None:

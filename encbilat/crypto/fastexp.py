@@ -169,6 +169,18 @@ class FixedBaseTable:
                 b = acc * b % pm  # b^(2^w) relative to this row's base
         self._rows = rows
 
+    def release_steps(self, rows_per_slice: int = 1) -> Generator[None, None, None]:
+        """Free the table a few rows at a time (a generator; the table is unusable after).
+
+        Freeing a 26 MB table (≈ 90k integers) at once takes ~10 ms; a real-time loop
+        releases a retired key's table in its slack instead. Only for a table nobody
+        uses any more.
+        """
+        rows = self._rows
+        while rows:
+            del rows[-max(1, int(rows_per_slice)):]
+            yield
+
     @property
     def width(self) -> int:
         """Window width in bits."""

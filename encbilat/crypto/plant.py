@@ -217,6 +217,8 @@ class PlantSide:
                     yield
             cts = [Ciphertext(c1, m * hr % p) for c1, m, hr in zip(c1s, plain, hrs)]
             masks = batch_invert(hrs, p)
+            if chunk:
+                yield
         else:
             cts, masks = self._adopt(encrypted_phi, mask, plain)
         self._M = masks
@@ -232,9 +234,11 @@ class PlantSide:
         self.last_decoded_ints: tuple[int, ...] = ()
         self.last_row_sums: tuple[int, ...] = ()
         while len(self._pool) < self.pool_steps:
-            self._pool.append(self._step_set())
             if chunk:
-                yield
+                step_set = yield from self._step_set_steps(chunk)
+                self._pool.append(step_set)
+            else:
+                self._pool.append(self._step_set())
 
     def _adopt(self, em: EncryptedMatrix, mask: npt.NDArray[np.bool_],
                plain: list[Any]) -> tuple[list[Ciphertext], list[Any]]:
@@ -307,17 +311,32 @@ class PlantSide:
 
     # -- offline work ------------------------------------------------------------------
 
+    def _step_set_steps(self, chunk: int
+                        ) -> Generator[None, None, tuple[list[Any], list[Any], list[Any]]]:
+        """:meth:`_step_set` in slices of about ``chunk`` multiplications."""
+        rs = random_exponents(self.group, self.exponent_bits, len(self._own_cols))
+        per = max(1, chunk // (2 * self._h_table.multiplications))
+        g_r: list[Any] = []
+        h_r: list[Any] = []
+        for a in range(0, len(rs), per):
+            g_r += self._g_table.pow_many(rs[a:a + per])
+            h_r += self._h_table.pow_many(rs[a:a + per])
+            yield
+        return self._finish_step_set(g_r, h_r)
+
     def _step_set(self) -> tuple[list[Any], list[Any], list[Any]]:
         """Fresh randomizers for the own columns and the combined masks D of their entries.
 
         Returns column-indexed ``g^r`` and ``h^r`` lists (None at declared foreign
         columns) and the nnz-long mask list (None at foreign-column entries).
         """
+        rs = random_exponents(self.group, self.exponent_bits, len(self._own_cols))
+        return self._finish_step_set(self._g_table.pow_many(rs), self._h_table.pow_many(rs))
+
+    def _finish_step_set(self, g_r: list[Any], h_r: list[Any]
+                         ) -> tuple[list[Any], list[Any], list[Any]]:
         p = self.group.p
         cols = self._own_cols
-        rs = random_exponents(self.group, self.exponent_bits, len(cols))
-        g_r = self._g_table.pow_many(rs)
-        h_r = self._h_table.pow_many(rs)
         ninv = batch_invert(h_r, p)
         ncols = self.shape[1]
         grs: list[Any] = [None] * ncols

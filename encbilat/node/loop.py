@@ -35,6 +35,7 @@ import gc
 import math
 import os
 import select
+import sys
 import threading
 import time
 from collections import Counter
@@ -56,6 +57,7 @@ JOINTS = ("yaw", "pitch")
 _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
 _SPIN_MIN_S = 0.00005  # never spin less than this (timer slack, the final perf_counter)
 _MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
+_SLACK_STARVED = 50  # periods without a slack slice before one is forced
 _MAX_GRACE_S = 3.0  # longest wait (beyond grace_steps) for the peer to use a new key
 
 
@@ -142,7 +144,8 @@ class RealtimeNode:
         # Work done in the slack of the periods, a slice at a time (key rotation: the new
         # key's tables and Enc(Φ); a peer's rotated key): (name, generator, on_done).
         self._slack: list[tuple[str, Any, Any]] = []
-        self._slice_ns = 300_000  # running estimate of one slice's CPU time
+        self._slice_ns = 1_000_000  # longest recent slice's CPU time (decaying max)
+        self._slack_idle = 0  # periods with slack work pending but no slice run
         #: CPU time (ns, this thread) per phase of the stepping loop; see :meth:`run`
         self.phase_ns: Counter[str] = Counter()
         self._pool_misses_seen = 0
@@ -288,6 +291,22 @@ class RealtimeNode:
         self._rotation = state
         self._event("key_rotation_started", f"epoch {epoch}")
 
+    def _release(self, tables: list[Any]) -> None:
+        """Free tables of retired keys in slack slices (freeing 26 MB at once: ~10 ms)."""
+        unique = list({id(t): t for t in tables if t is not None}.values())
+        if not unique:
+            return
+
+        def free() -> Any:
+            while unique:
+                table = unique.pop()
+                # still cached (a key still in use somewhere in this process)? keep it
+                if sys.getrefcount(table) > 2:
+                    continue
+                yield from table.release_steps()
+
+        self._add_slack("release", free(), lambda exc: None)
+
     def _add_slack(self, name: str, gen: Any, on_done: Any) -> None:
         self._slack.append((name, gen, on_done))
 
@@ -297,10 +316,18 @@ class RealtimeNode:
         Returns the number of slices run (0: none fits before ``until``).
         """
         ran = 0
+        # (capped at half a period, so one freak slice cannot block the work for good)
+        need_s = 1.5e-9 * min(self._slice_ns, 0.5e9 * self.cfg.period_s)
         while self._slack:
-            # a slice must end well before the deadline: three times the estimate
-            if time.perf_counter() + 3e-9 * self._slice_ns > until:
+            # a slice must end before the deadline: 1.5 times the longest recent one;
+            # after _SLACK_STARVED periods without one (an overloaded host), one runs
+            # anyway: a late period is better than a rotation that never completes
+            if time.perf_counter() + need_s > until and \
+                    self._slack_idle < _SLACK_STARVED:
                 break
+            if self._slack_idle >= _SLACK_STARVED:
+                self.counters["slack_forced"] += 1
+            self._slack_idle = 0
             ran += 1
             _name, gen, on_done = self._slack[0]
             t0 = time.thread_time_ns()
@@ -314,10 +341,14 @@ class RealtimeNode:
                 exc, finished = err, True
             dt = time.thread_time_ns() - t0
             self.phase_ns["rotation"] += dt
-            self._slice_ns = max(50_000, int(0.8 * self._slice_ns + 0.2 * dt))
+            # a slowly decaying maximum: slices differ (a table chunk, a step set, a
+            # Diffie–Hellman value), and the longest one must still fit
+            self._slice_ns = max(50_000, dt, int(0.97 * self._slice_ns))
             if finished:
                 self._slack.pop(0)
                 on_done(exc)
+        if not ran:
+            self._slice_ns = int(0.97 * self._slice_ns)
         return ran
 
     def _rotation_tick(self) -> None:
@@ -360,8 +391,10 @@ class RealtimeNode:
                     self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
         if self._retire_at is not None and k >= self._retire_at and (
                 self._peer_on_epoch >= self._keypair.epoch or k >= self._retire_by):
+            retired: list[Any] = []
             for ctrl in self._ctrl.values():
-                ctrl.retire_old_key()  # type: ignore[attr-defined]
+                retired += ctrl.retire_old_key() or []  # type: ignore[attr-defined]
+            self._release(retired)
             self.rx.set_valid_epochs({self._keypair.epoch})
             for entry in self.keys_log:
                 if entry["epoch"] == self._retiring_epoch and entry["retired"] is None:
@@ -394,8 +427,10 @@ class RealtimeNode:
                 return
             if pk is not self._peer_pk:
                 return  # superseded by a newer announce meanwhile
+            previous: list[Any] = []
             for ctrl in self._ctrl.values():
-                ctrl.set_peer_key(pk)  # type: ignore[attr-defined]
+                previous += ctrl.set_peer_key(pk) or []  # type: ignore[attr-defined]
+            self._release(previous)
             self._event("peer_key_in_use", f"peer epoch {pk.epoch}")
 
         self._add_slack("peer_key", build(), done)
@@ -859,6 +894,10 @@ class RealtimeNode:
                 fd = fileno()
             except (OSError, ValueError, AttributeError):
                 fd = None
+        if self._slack:
+            self._slack_idle += 1
+            if self._slack_idle >= _SLACK_STARVED:
+                self._run_slack(deadline)  # one forced slice (see _run_slack)
         if deadline - time.perf_counter() > 0.002 and gc.get_count()[0] > 5000:
             gc.collect(0)  # idle time: a young-generation pass takes well under 1 ms
         while True:
