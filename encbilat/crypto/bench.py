@@ -261,19 +261,20 @@ def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str
     for _ in range(10):
         rs = random_exponents(grp, ebits, 4)
         cts = [peer.encrypt_with(0.5, pr) for pr in peer.randomizer_pairs(rs)]
-        t0 = time.perf_counter()
+        t0 = time.thread_time_ns()
         plant.prepare_foreign_known(cts, rs)
-        prf.append((time.perf_counter() - t0) * 1e6 / 4)
+        prf.append((time.thread_time_ns() - t0) / 1e3 / 4)
     # lever (b): subgroup membership by the Jacobi symbol (p a safe prime) vs x^q
+    # (these three on the thread's CPU clock: a preemption does not count)
     xs = [peer.encrypt(0.25).c2 for _ in range(20)]
-    t0 = time.perf_counter()
+    t0 = time.thread_time_ns()
     for x in xs:
         grp.validate_element(x)
-    jac_us = (time.perf_counter() - t0) * 1e6 / len(xs)
-    t0 = time.perf_counter()
+    jac_us = (time.thread_time_ns() - t0) / 1e3 / len(xs)
+    t0 = time.thread_time_ns()
     for x in xs[:5]:
         gmpy2.powmod(x, grp.q, grp.p)
-    pow_us = (time.perf_counter() - t0) * 1e6 / 5
+    pow_us = (time.thread_time_ns() - t0) / 1e3 / 5
     return {
         "fixed_base_exp_us": round(statistics.median(fb), 2),
         "table_width": table.width,
