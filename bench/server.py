@@ -18,16 +18,15 @@ shared and noisy):
   Parquet alternating) with a ``GET /runs`` probe, and a real-time ffdhe2048 trial at
   T = 10 ms idle vs. with the 20 exports running (deadline misses).
 
-The JSON starts with ``calibration`` (``encbilat.crypto.bench.calibration()`` if the
-library has it, else a local gmpy2 2048-bit modmul timer; ``calibration.source`` says
-which).
+The JSON starts with ``calibration`` (``encbilat.crypto.bench.calibration()``: µs of one
+2048-bit modmul and one fixed-base exponentiation, measured at start).
 
 Usage::
 
     .venv/bin/python bench/server.py --json                 # defaults: 8 s trials
     .venv/bin/python bench/server.py --json --duration 20 --clients 20
     .venv/bin/python bench/server.py --json --cases fault   # only the kill/restart case
-    .venv/bin/python bench/server.py --json --cases export      # only the export cases
+    .venv/bin/python bench/server.py --json --cases export  # only the export cases
 """
 
 from __future__ import annotations
@@ -268,28 +267,10 @@ def fault_case(tmp: Path, *, repeats: int = 3, duration: float = 10.0, period: f
             if recorded_all else None, "target": 1.0}
 # -- issue 15: export cases ------------------------------------------------------------
 def calibration() -> dict[str, Any]:
-    """The library's calibration object if it has one, else a local modmul timer."""
-    try:
-        from encbilat.crypto.bench import calibration as lib_calibration  # type: ignore[attr-defined]
-    except ImportError:
-        lib_calibration = None
-    if lib_calibration is not None:
-        return {"source": "encbilat.crypto.bench.calibration", **lib_calibration()}
-    import gmpy2
+    """The library's calibration object (µs per 2048-bit modmul and fixed-base exp)."""
+    from encbilat.crypto.bench import calibration as lib_calibration
 
-    from encbilat.crypto.group import get_group
-
-    p = get_group("ffdhe2048").p
-    a, b = gmpy2.mpz(3) ** 1000 % p, gmpy2.mpz(5) ** 1000 % p
-    runs = []
-    for _ in range(5):
-        x = a
-        t0 = time.thread_time_ns()
-        for _ in range(2000):
-            x = x * b % p
-        runs.append((time.thread_time_ns() - t0) / 2000 / 1e3)
-    return {"source": "bench/server.py local modmul timer",
-            "modmul_2048_us": round(float(np.median(runs)), 4)}
+    return {"source": "encbilat.crypto.bench.calibration", **lib_calibration()}
 
 
 def build_big_run(db: Path, n_samples: int) -> int:
@@ -439,33 +420,35 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--period", type=float, default=0.01, help="control period T, s")
     p.add_argument("--clients", type=int, default=20, help="concurrent API clients")
     p.add_argument("--samples", type=int, default=100_000, help="rows of the export run")
-    p.add_argument("--cases", default="load,fault",
-                   help="comma-separated: load (ingest, idle, under load), fault")
+    p.add_argument("--big-samples", type=int, default=600_000,
+                   help="rows of the large Parquet export run (export cases)")
+    p.add_argument("--repeats", type=int, default=3, help="single exports timed per format")
+    p.add_argument("--cases", default="load,export,fault",
+                   help="comma-separated: load (ingest, idle, under load), export "
+                   "(issue 15's export cases), fault (kill/restart the server)")
     args = p.parse_args(argv)
     cases = {x.strip() for x in args.cases.split(",") if x.strip()}
+    unknown = cases - {"load", "fault", "export"}
+    if unknown:
+        p.error(f"--cases: unknown {sorted(unknown)}; expected load, fault or export")
+    calib = calibration()  # issue 9: every bench JSON starts with the calibration
     fault: dict[str, Any] | None = None
     if "fault" in cases:
         with tempfile.TemporaryDirectory(prefix="encbilat-bench-fault-") as tmp_f:
             fault = fault_case(Path(tmp_f), period=args.period)
     if "load" not in cases:
-        print(json.dumps({"bench": "server", "machine_cpus": os.cpu_count(),
-                          "fault_kill_restart": fault}, indent=None if args.json else 2))
+        if "export" in cases:
+            return export_main(args, calib, fault=fault)
+        print(json.dumps({"calibration": calib, "bench": "server",
+                          "machine_cpus": os.cpu_count(), "fault_kill_restart": fault},
+                         indent=None if args.json else 2))
         return 0
-    p.add_argument("--big-samples", type=int, default=600_000,
-                   help="rows of the large Parquet export run (export cases)")
-    p.add_argument("--repeats", type=int, default=3, help="single exports timed per format")
-    p.add_argument("--cases", choices=("all", "export"), default="all",
-                   help="'export': only the issue-15 export cases")
-    args = p.parse_args(argv)
-    calib = calibration()
-    if args.cases == "export":
-        return export_main(args, calib)
 
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-server-") as tmp_s:
         tmp = Path(tmp_s)
         db = tmp / "bench.db"
         ingest = build_db(db, args.samples)
-        big_id = build_big_run(db, args.big_samples)
+        big_id = build_big_run(db, args.big_samples) if "export" in cases else 0
         srv = Server(tmp, db)
         try:
             with srv.client() as c:
@@ -491,10 +474,10 @@ def main(argv: list[str] | None = None) -> int:
                 loaded = miss_stats(loaded_run)
                 idle2_run = realtime_trial(c, args.duration, args.period)
                 idle2 = miss_stats(finish(c, idle2_run["id"], args.duration + 60))
-            exports = export_cases(srv, ingest["export_run_id"], big_id, args.big_samples,
-                                   clients=args.clients, duration=args.duration,
-                                   period=args.period, repeats=args.repeats,
-                                   rows=args.samples)
+            exports = (export_cases(srv, ingest["export_run_id"], big_id, args.big_samples,
+                                    clients=args.clients, duration=args.duration,
+                                    period=args.period, repeats=args.repeats,
+                                    rows=args.samples) if "export" in cases else None)
         finally:
             srv.stop()
     n_req = len(lat["list_runs"]) + len(lat["csv_export"])
@@ -531,7 +514,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def export_main(args: argparse.Namespace, calib: dict[str, Any]) -> int:
+def export_main(args: argparse.Namespace, calib: dict[str, Any], *,
+                fault: dict[str, Any] | None = None) -> int:
     """``--cases export``: a database with the two export runs, then :func:`export_cases`."""
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-export-") as tmp_s:
         tmp = Path(tmp_s)
@@ -550,7 +534,8 @@ def export_main(args: argparse.Namespace, calib: dict[str, Any]) -> int:
             srv.stop()
     result = {"calibration": calib, "bench": "server", "cases": "export",
               "machine_cpus": os.cpu_count(), "columns": ingest["columns"],
-              "build_db_s": round(build_s, 2), "exports": exports}
+              "build_db_s": round(build_s, 2), "exports": exports,
+              "fault_kill_restart": fault}
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0
 

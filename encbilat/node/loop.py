@@ -20,11 +20,13 @@ plaintext position loop, the leader drops force feedback); a decoded value beyon
 its bound → fault → SAFE_HOLD; e-stop → zero current from the next period; nothing
 resumes without a resume command.
 
-Key rotation (``rotate`` command or ``rotate_every_s``): the node prepares a new key
-and Enc(Φ) in a background thread, announces it (epoch e+1) with a switch step, the
-peer acknowledges and encrypts under the new key, the node switches its controllers
-at the switch step, keeps the old secret for ``grace_steps`` and then drops it; data
-under a retired epoch is then rejected by the link ("epoch").
+Key rotation (``rotate`` command or ``rotate_every_s``): the node builds a new key's
+tables and Enc(Φ) in slices in the slack of its periods, announces it (epoch e+1)
+with a switch step; the peer acknowledges, builds its table of the new key in its
+slack and then encrypts under it; the node switches its controllers at the switch
+step, keeps the old secret for ``grace_steps`` (longer, up to 3 s, until the peer's
+data comes under the new key) and then drops it; data under a retired epoch is then
+rejected by the link ("epoch").
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ __all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
 
 JOINTS = ("yaw", "pitch")
 _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
+_SPIN_MIN_S = 0.00005  # never spin less than this (timer slack, the final perf_counter)
+_MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
+_SLACK_STARVED = 50  # periods without a slack slice before one is forced
+_MAX_GRACE_S = 3.0  # longest wait (beyond grace_steps) for the peer to use a new key
 
 
 @dataclass
@@ -118,6 +124,8 @@ class RealtimeNode:
         self._last_peer_rx_k = -1
         self._silent_steps = 0  # executed periods since the last authenticated packet
         self._spin_s = _SPIN_S
+        self._spin_cap = _SPIN_S
+        self._wake_late = _SPIN_S / 1.5
         self._brake_released = False
         self._peer_used_step = -1
         self._peer_fresh = False
@@ -128,9 +136,20 @@ class RealtimeNode:
         self._rotation: dict[str, Any] | None = None
         self._next_rotation_k: int | None = None
         self._retire_at: int | None = None
+        self._retire_by = 0
+        self._peer_on_epoch = -1  # newest own-key epoch the peer's data came under
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
         self._bumpless = False
+        # Work done in the slack of the periods, a slice at a time (key rotation: the new
+        # key's tables and Enc(Φ); a peer's rotated key): (name, generator, on_done).
+        self._slack: list[tuple[str, Any, Any]] = []
+        self._slice_ns = 1_000_000  # longest recent slice's CPU time (decaying max)
+        self._slack_idle = 0  # periods with slack work pending but no slice run
+        #: CPU time (ns, this thread) per phase of the stepping loop; see :meth:`run`
+        self.phase_ns: Counter[str] = Counter()
+        self._pool_misses_seen = 0
+        self._pool_miss_events = 0
 
     # ------------------------------------------------------------------ commands
 
@@ -261,30 +280,82 @@ class RealtimeNode:
         epoch = self._keypair.epoch + 1
         kp = self._new_keypair(epoch)
         state: dict[str, Any] = {"keypair": kp, "ready": threading.Event(), "error": None}
+        ctrls = list(self._ctrl.values())
 
-        def prepare() -> None:
-            # Background work: below the loop's real-time priority (a thread inherits
-            # its creator's policy), but still above ordinary processes, so it is never
-            # preempted while it holds the GIL the loop is waiting for.
-            prio = self.cfg.realtime_priority
-            if prio is not None:
-                _set_scheduler(max(1, prio - 1))
-            # Building Enc(Φ) is ~40 ms of pure Python holding the GIL; a short switch
-            # interval keeps the control thread's start jitter small meanwhile.
-            previous = sys.getswitchinterval()
-            sys.setswitchinterval(2e-4)
-            try:
-                for ctrl in self._ctrl.values():
-                    ctrl.prepare_rotation(kp)  # type: ignore[attr-defined]
-            except Exception as exc:  # reported on the loop thread
-                state["error"] = exc
-            finally:
-                sys.setswitchinterval(previous)
+        def build() -> Any:
+            # The new key's table (≈ 86k mulmods at ffdhe2048) and Enc(Φ) are built a
+            # slice at a time in the slack of the periods, on this thread: no helper
+            # thread competes for the GIL while a period runs.
+            for ctrl in ctrls:
+                yield from ctrl.prepare_rotation_steps(kp)  # type: ignore[attr-defined]
+
+        def done(exc: BaseException | None) -> None:
+            state["error"] = exc
             state["ready"].set()
 
-        threading.Thread(target=prepare, daemon=True, name="key-rotation").start()
+        self._add_slack("key_rotation", build(), done)
         self._rotation = state
         self._event("key_rotation_started", f"epoch {epoch}")
+
+    def _release(self, tables: list[Any]) -> None:
+        """Free tables of retired keys in slack slices (freeing 26 MB at once: ~10 ms)."""
+        unique = list({id(t): t for t in tables if t is not None}.values())
+        if not unique:
+            return
+
+        def free() -> Any:
+            while unique:
+                table = unique.pop()
+                # still cached (a key still in use somewhere in this process)? keep it
+                if sys.getrefcount(table) > 2:
+                    continue
+                yield from table.release_steps()
+
+        self._add_slack("release", free(), lambda exc: None)
+
+    def _add_slack(self, name: str, gen: Any, on_done: Any) -> None:
+        self._slack.append((name, gen, on_done))
+
+    def _run_slack(self, until: float) -> int:
+        """Advance the slack work by slices while ``until`` (perf_counter) is not near.
+
+        Returns the number of slices run (0: none fits before ``until``).
+        """
+        ran = 0
+        # (capped at half a period, so one freak slice cannot block the work for good)
+        need_s = 1.5e-9 * min(self._slice_ns, 0.5e9 * self.cfg.period_s)
+        while self._slack:
+            # a slice must end before the deadline: 1.5 times the longest recent one;
+            # after _SLACK_STARVED periods without one (an overloaded host), one runs
+            # anyway: a late period is better than a rotation that never completes
+            if time.perf_counter() + need_s > until and \
+                    self._slack_idle < _SLACK_STARVED:
+                break
+            if self._slack_idle >= _SLACK_STARVED:
+                self.counters["slack_forced"] += 1
+            self._slack_idle = 0
+            ran += 1
+            _name, gen, on_done = self._slack[0]
+            t0 = time.thread_time_ns()
+            exc: BaseException | None = None
+            finished = False
+            try:
+                next(gen)
+            except StopIteration:
+                finished = True
+            except Exception as err:  # reported through on_done, on this thread
+                exc, finished = err, True
+            dt = time.thread_time_ns() - t0
+            self.phase_ns["rotation"] += dt
+            # a slowly decaying maximum: slices differ (a table chunk, a step set, a
+            # Diffie–Hellman value), and the longest one must still fit
+            self._slice_ns = max(50_000, dt, int(0.97 * self._slice_ns))
+            if finished:
+                self._slack.pop(0)
+                on_done(exc)
+        if not ran:
+            self._slice_ns = int(0.97 * self._slice_ns)
+        return ran
 
     def _rotation_tick(self) -> None:
         rot = self._rotation
@@ -315,12 +386,21 @@ class RealtimeNode:
                     old = self._keypair
                     self._keypair = rot["keypair"]
                     self._retire_at = k + self.cfg.grace_steps
+                    # The peer moves to our new key once ITS table of it is built (in
+                    # its slack): keep the old key until its data comes under the new
+                    # epoch, for at most _MAX_GRACE_S beyond the grace window.
+                    self._retire_by = self._retire_at + math.ceil(
+                        _MAX_GRACE_S / self.cfg.period_s)
+                    self._peer_on_epoch = -1
                     self._retiring_epoch = old.epoch
                     self._rotation = None
                     self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
-        if self._retire_at is not None and k >= self._retire_at:
+        if self._retire_at is not None and k >= self._retire_at and (
+                self._peer_on_epoch >= self._keypair.epoch or k >= self._retire_by):
+            retired: list[Any] = []
             for ctrl in self._ctrl.values():
-                ctrl.retire_old_key()  # type: ignore[attr-defined]
+                retired += ctrl.retire_old_key() or []  # type: ignore[attr-defined]
+            self._release(retired)
             self.rx.set_valid_epochs({self._keypair.epoch})
             for entry in self.keys_log:
                 if entry["epoch"] == self._retiring_epoch and entry["retired"] is None:
@@ -332,6 +412,35 @@ class RealtimeNode:
             self._next_rotation_k = k + max(1, round(self.cfg.rotate_every_s / self.cfg.period_s))
             self._start_rotation()
 
+    def _prepare_peer_key(self, pk: Any) -> None:
+        """Start encrypting under the peer's rotated key once its table is built.
+
+        Its values are decrypted with it at once (the peer may switch first); what we
+        send stays under the previous peer key (accepted by the peer for its grace
+        window) until the table is ready, built in slack slices.
+        """
+        ctrls = list(self._ctrl.values())
+        for ctrl in ctrls:
+            ctrl.note_peer_key(pk)  # type: ignore[attr-defined]
+
+        def build() -> Any:
+            for ctrl in ctrls:
+                yield from ctrl.prepare_peer_key_steps(pk)  # type: ignore[attr-defined]
+
+        def done(exc: BaseException | None) -> None:
+            if exc is not None:
+                self._event("peer_key_failed", str(exc))
+                return
+            if pk is not self._peer_pk:
+                return  # superseded by a newer announce meanwhile
+            previous: list[Any] = []
+            for ctrl in self._ctrl.values():
+                previous += ctrl.set_peer_key(pk) or []  # type: ignore[attr-defined]
+            self._release(previous)
+            self._event("peer_key_in_use", f"peer epoch {pk.epoch}")
+
+        self._add_slack("peer_key", build(), done)
+
     # ------------------------------------------------------------------ receive
     def _receive(self) -> None:
         from encbilat.link import PacketType
@@ -341,13 +450,16 @@ class RealtimeNode:
             data = self.transport.recv()
             if data is None:
                 break
+            t_acc = time.thread_time_ns()
             pkt = self.rx.accept(data)
+            self.phase_ns["validation"] += time.thread_time_ns() - t_acc
             if pkt is None:
                 continue
             self._last_peer_rx_k = self._k
             self._silent_steps = 0
             t = pkt.type
             if t == PacketType.DATA:
+                self._peer_on_epoch = max(self._peer_on_epoch, int(pkt.epoch))
                 if pkt.step > self._last_peer_data_step and (
                         newest is None or pkt.step > newest.step):
                     newest = pkt
@@ -357,8 +469,7 @@ class RealtimeNode:
                 pay = pkt.payload
                 if self._peer_pk is None or pay.epoch > self._peer_pk.epoch:
                     self._peer_pk = pay.public_key
-                    for ctrl in self._ctrl.values():
-                        ctrl.set_peer_key(pay.public_key)  # type: ignore[attr-defined]
+                    self._prepare_peer_key(pay.public_key)
                     self._event("peer_key", f"peer epoch {pay.epoch}")
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=pay.epoch))
             elif t == PacketType.KEY_ACK:
@@ -372,8 +483,12 @@ class RealtimeNode:
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=0))
         if newest is not None:
             values = newest.payload.values
-            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch),
-                    "pitch": PeerMessage(values[2], values[3], newest.epoch)}
+            # (the link parsed the ciphertexts with Ciphertext.from_bytes: validated)
+            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch, newest.step,
+                                       self.cfg.mode == "encrypted"),
+                    "pitch": PeerMessage(values[2], values[3], newest.epoch, newest.step,
+                                         self.cfg.mode == "encrypted")}
+            t_in = time.thread_time_ns()
             try:
                 for joint, msg in msgs.items():
                     self._ctrl[joint].incoming(msg)
@@ -385,6 +500,8 @@ class RealtimeNode:
             except EncbilatError as exc:
                 self.counters["peer_input_fault"] += 1
                 self._fault(f"peer input rejected by the plant side: {exc}")
+            finally:
+                self.phase_ns["unmask"] += time.thread_time_ns() - t_in
 
     # ------------------------------------------------------------------ safety
     def _fault(self, reason: str) -> None:
@@ -513,7 +630,9 @@ class RealtimeNode:
         # in idle time below and when the trial ends).
         # Spin at most a tenth of the period: a real-time-priority thread spinning long
         # (two nodes on two cores at T = 1 ms) starves the kernel's packet processing.
-        self._spin_s = min(_SPIN_S, 0.1 * T)
+        self._spin_cap = min(_SPIN_S, 0.1 * T)
+        self._spin_s = self._spin_cap  # shrinks to what the wake-ups need (_note_wake)
+        self._wake_late = self._spin_s / 1.5
         gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()
@@ -543,6 +662,9 @@ class RealtimeNode:
         gap_periods = 1  # periods since the previous executed step (1 without a skip)
         last_theta: np.ndarray | None = None
         stop_reason = "duration reached"
+        self.phase_ns.clear()
+        executed = 0
+        cpu0, wall0 = time.process_time(), time.perf_counter()
         try:
             while n_steps is None or self._k < n_steps:
                 k = self._k
@@ -567,7 +689,9 @@ class RealtimeNode:
                     self._brake_released = True
                 deadline = t0 + k * T
                 self._wait_until(deadline)
+                executed += 1
                 t_start = time.perf_counter()
+                c_start = time.thread_time_ns()
                 jitter = t_start - deadline
                 theta = np.asarray(self.arm.read_angles(), dtype=float)
                 if gap_periods > 1 and last_theta is not None:
@@ -619,6 +743,8 @@ class RealtimeNode:
                 applied, saturated = self._limits(theta, cmd)
                 self.arm.write_currents(float(applied[0]), float(applied[1]))
                 t_written = time.perf_counter()
+                c_written = time.thread_time_ns()
+                self.phase_ns["online"] += c_written - c_start
                 compute = t_written - t_start
                 # A miss: the current of step k was not applied within period k, or
                 # periods right before it were skipped.
@@ -628,13 +754,16 @@ class RealtimeNode:
                 if state == SafetyState.RUNNING and self._ctrl:
                     values: list[Any] = []
                     for j, joint in enumerate(JOINTS):
-                        msg = self._ctrl[joint].outgoing(float(theta[j]))
+                        msg = self._ctrl[joint].outgoing(float(theta[j]), k)
                         values += [msg.theta, msg.tau_e]
-                    epoch = self._peer_pk.epoch if self._peer_pk is not None else 0
+                    # the epoch of the peer key the values are under (the controllers
+                    # move to a rotated peer key once its table is ready)
+                    epoch = int(msg.epoch)
                     self.transport.send(self.tx.pack_data(k, values, epoch=epoch))
                 elif k % 5 == 0:
                     self.transport.send(self.tx.pack_heartbeat(
                         k, state=_STATE_CODE[state], epoch=self._epoch()))
+                self.phase_ns["send"] += time.thread_time_ns() - c_written
                 if simulated:
                     self.arm.advance(T)
                 if late_step:  # (skipped periods were counted when they were skipped)
@@ -668,10 +797,7 @@ class RealtimeNode:
                 if self._peer_stopped:
                     stop_reason = "peer stopped"
                     break
-                for ctrl in self._ctrl.values():
-                    refill = getattr(ctrl, "refill", None)
-                    if refill is not None:
-                        refill()
+                self._refill(k + 1)
                 if (k - last_tele) * T >= cfg.telemetry_period_s:
                     self._send_channel({"type": "samples", "columns": columns, "rows": batch,
                                         "wall_time": time.time()},
@@ -691,6 +817,7 @@ class RealtimeNode:
                         break
                 self._k += 1
         finally:
+            cpu1, wall1 = time.process_time(), time.perf_counter()
             self.arm.write_currents(0.0, 0.0)
             self.arm.disable()
             gc.unfreeze()
@@ -712,7 +839,53 @@ class RealtimeNode:
                                  # Step k of this node started at t0_monotonic + k·T
                                  # (time.perf_counter, CLOCK_MONOTONIC on Linux): lets
                                  # two nodes' records be aligned in real time.
-                                 "t0_monotonic": t0, "t0_wall": t0_wall})
+                                 "t0_monotonic": t0, "t0_wall": t0_wall,
+                                 "rt_stats": self._rt_stats(executed, cpu1 - cpu0,
+                                                            wall1 - wall0)})
+
+    def _rt_stats(self, executed: int, cpu_s: float, wall_s: float) -> dict[str, Any]:
+        """CPU use of the stepping phase: totals and per-phase CPU time of the loop thread.
+
+        ``cpu_fraction`` is the process's CPU time (all threads) over the wall time of
+        the stepping phase; ``phase_ns`` the loop thread's CPU time per phase: online
+        (sense → current written), send (encrypt θ, τ̂_e for the peer, pack, send),
+        refill, unmask (peer values), validation (packet check and group-element
+        validation), rotation (slack slices), spin (busy wait before a deadline).
+        """
+        periods = max(1, executed)  # periods that ran (skipped ones did no work)
+        return {"periods": periods, "skipped_periods": self.counters["skipped_periods"],
+                "cpu_s": cpu_s, "wall_s": wall_s,
+                "cpu_fraction": cpu_s / wall_s if wall_s > 0 else None,
+                "spin_fraction": self.phase_ns["spin"] * 1e-9 / wall_s if wall_s > 0 else None,
+                "phase_ns": dict(self.phase_ns), "pool_misses": self.counters["pool_misses"],
+                "spin_us": round(self._spin_s * 1e6, 1),
+                "wake_late_us": round(self._wake_late * 1e6, 1)}
+
+    def _refill(self, next_step: int) -> None:
+        """Top the randomizer pools up (what one period consumes) and count misses.
+
+        Runs right after the current is written and the data sent; ``next_step`` is the
+        step whose cross values the prepared pairs are for.
+        """
+        t0 = time.thread_time_ns()
+        misses = 0
+        for ctrl in self._ctrl.values():
+            refill = getattr(ctrl, "refill", None)
+            if refill is not None:
+                refill(next_step)
+                misses += int(getattr(ctrl, "pool_misses", 0))
+        self.phase_ns["refill"] += time.thread_time_ns() - t0
+        if misses > self._pool_misses_seen:
+            # (rebuilt controllers start from zero again: only increases count)
+            new = misses - self._pool_misses_seen
+            self.counters["pool_misses"] += new
+            self._pool_miss_events += 1
+            if self._pool_miss_events <= _MAX_MISS_EVENTS:
+                self._event("pool_miss", f"{new} randomizer(s) computed inside step "
+                            f"{self._k}" + (" (further misses only counted)"
+                                            if self._pool_miss_events == _MAX_MISS_EVENTS
+                                            else ""))
+        self._pool_misses_seen = misses
 
     def _wait_until(self, deadline: float) -> None:
         """Sleep on the socket until just before ``deadline``, then spin.
@@ -727,12 +900,27 @@ class RealtimeNode:
                 fd = fileno()
             except (OSError, ValueError, AttributeError):
                 fd = None
+        if self._slack:
+            self._slack_idle += 1
+            if self._slack_idle >= _SLACK_STARVED:
+                self._run_slack(deadline)  # one forced slice (see _run_slack)
         if deadline - time.perf_counter() > 0.002 and gc.get_count()[0] > 5000:
             gc.collect(0)  # idle time: a young-generation pass takes well under 1 ms
         while True:
             remaining = deadline - time.perf_counter() - self._spin_s
             if remaining <= 0:
                 break
+            if self._slack and self._run_slack(deadline - self._spin_s):
+                # packets that came in meanwhile, without blocking; then more slices
+                if fd is not None:
+                    try:
+                        readable, _, _ = select.select([fd], [], [], 0)
+                    except (OSError, ValueError):
+                        readable = []
+                    if readable:
+                        self._receive()
+                continue
+            t_sleep = time.perf_counter()
             if fd is not None:
                 try:
                     readable, _, _ = select.select([fd], [], [], remaining)
@@ -742,10 +930,25 @@ class RealtimeNode:
             else:
                 time.sleep(min(remaining, 0.001))
                 readable = [True]
+            if not readable and remaining < 0.001:
+                # woke from the last sleep before the deadline: how late?
+                self._note_wake(time.perf_counter() - t_sleep - remaining)
             if readable:
                 self._receive()
+        t_spin = time.thread_time_ns()
         while time.perf_counter() < deadline:
             pass
+        self.phase_ns["spin"] += time.thread_time_ns() - t_spin
+
+    def _note_wake(self, late_s: float) -> None:
+        """Size the spin to the sleep's wake-up lateness (a slowly decaying maximum).
+
+        The spin only has to cover how late a timed sleep wakes up; spinning longer
+        burns CPU the other node and the kernel's packet processing need. Bounded by
+        :data:`_SPIN_MIN_S` and the period's cap (0.4 ms or T/10).
+        """
+        self._wake_late = max(float(late_s), 0.98 * self._wake_late)
+        self._spin_s = min(self._spin_cap, max(_SPIN_MIN_S, 1.5 * self._wake_late))
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0
