@@ -121,7 +121,11 @@ def column_units(columns: Sequence[str]) -> dict[str, str]:
 # -- the plan (server process) ---------------------------------------------------------
 @dataclass(frozen=True)
 class Slice:
-    """Consecutive stored chunks ``chunk_lo..chunk_hi`` of one run and what to keep."""
+    """Stored chunks of one run, consecutive in step order, and what to keep.
+
+    Chunk numbers follow the order of storage, not of steps: a gap the final merge filled
+    has a later chunk number than the steps after it, so a slice names its chunks.
+    """
 
     db_path: str
     run_id: int
@@ -131,8 +135,7 @@ class Slice:
     t0: float | None
     t1: float | None
     every: int
-    chunk_lo: int
-    chunk_hi: int
+    chunks: tuple[int, ...]
 
 
 @dataclass
@@ -219,26 +222,25 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
         params.append(t1)
     index = db.execute(
         "SELECT chunk, n FROM sample_chunks WHERE " + " AND ".join(where)  # noqa: S608
-        + " ORDER BY chunk", params).fetchall()
+        + " ORDER BY step0, chunk", params).fetchall()
     slice_rows = max(1, chunk_bytes // (8 * len(all_cols)))
     slices: list[Slice] = []
-    lo, rows, total = None, 0, 0
-    prev = None
+    part: list[int] = []
+    rows, total = 0, 0
+
+    def close() -> None:
+        slices.append(Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"),
+                            t0, t1, every, tuple(part)))
+
     for chunk, n in index:
-        # a slice covers consecutive chunk numbers only (the window may skip none, but
-        # chunk numbers are the key; a gap would make BETWEEN read chunks outside it)
-        if lo is not None and (rows + n > slice_rows or chunk != prev + 1):
-            slices.append(Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"),
-                                t0, t1, every, lo, prev))
-            lo, rows = None, 0
-        if lo is None:
-            lo = chunk
+        if part and rows + n > slice_rows:
+            close()
+            part, rows = [], 0
+        part.append(int(chunk))
         rows += n
         total += n
-        prev = chunk
-    if lo is not None:
-        slices.append(Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"),
-                            t0, t1, every, lo, prev))
+    if part:
+        close()
     if format == "npz" and buckets is None:
         need = -(-total // every) * len(sel) * 8
         if need > max_bytes:
@@ -274,9 +276,10 @@ def _conn(db_path: str) -> sqlite3.Connection:
 
 def read_slice(s: Slice) -> np.ndarray:
     """The slice's rows in the window, decimated, with the selected columns (float64)."""
+    marks = ",".join("?" * len(s.chunks))
     rows = _conn(s.db_path).execute(
-        "SELECT step0, n, data FROM sample_chunks WHERE run_id = ? AND chunk BETWEEN ? AND ?"
-        " ORDER BY chunk", (s.run_id, s.chunk_lo, s.chunk_hi)).fetchall()
+        f"SELECT step0, n, data FROM sample_chunks WHERE run_id = ? AND chunk IN ({marks})"  # noqa: S608
+        " ORDER BY step0, chunk", (s.run_id, *s.chunks)).fetchall()
     if not rows:
         return np.empty((0, len(s.sel)))
     arr = np.frombuffer(b"".join(r[2] for r in rows), dtype="<f8").reshape(-1, s.n_cols)
