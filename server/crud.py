@@ -169,10 +169,17 @@ def list_runs(
     text: str | None = None,
     limit: int = 50,
     offset: int = 0,
+    order_sql: str = "id DESC",
+    order_params: Sequence[Any] = (),
+    extra_where: Sequence[tuple[str, Any]] = (),
 ) -> tuple[list[dict[str, Any]], int]:
-    """Filtered, newest-first page of runs and the total number that match."""
-    where: list[str] = []
-    params: list[Any] = []
+    """Filtered page of runs (newest first unless ``order_sql``) and the matching total.
+
+    ``order_sql``/``order_params`` and ``extra_where`` ((SQL, param) pairs) are built by
+    the API from validated keys only (server/routes/runs.py), never from raw input.
+    """
+    where: list[str] = [w for w, _ in extra_where]
+    params: list[Any] = [p for _, p in extra_where]
     for col, val in (("scenario", scenario), ("mode", mode), ("key_group", group),
                      ("status", status)):
         if val is not None:
@@ -193,8 +200,8 @@ def list_runs(
     clause = " AND ".join(where) if where else "1"
     total = db.execute(f"SELECT count(*) FROM runs WHERE {clause}", params).fetchone()[0]  # noqa: S608
     rows = db.query(
-        f"SELECT * FROM runs WHERE {clause} ORDER BY id DESC LIMIT ? OFFSET ?",  # noqa: S608
-        [*params, limit, offset],
+        f"SELECT * FROM runs WHERE {clause} ORDER BY {order_sql} LIMIT ? OFFSET ?",  # noqa: S608
+        [*params, *order_params, limit, offset],
     )
     return [_run_row(r) for r in rows], int(total)
 

@@ -41,6 +41,7 @@ __all__ = [
     "NodeRecord",
     "NodeRecordBuilder",
     "TrialRecord",
+    "column_meta",
 ]
 
 Array = npt.NDArray[Any]
@@ -379,6 +380,83 @@ class TrialRecord(_Columnar):
                 "meta": self.meta,
             }
         )
+
+
+# quantity -> (unit, symbol, description, display unit, display scale, kind)
+_QUANTITIES: dict[str, tuple[str, str, str, str, float, str]] = {
+    "t": ("s", "time", "time", "s", 1.0, "time"),
+    "step": ("", "k", "control step", "", 1.0, "counter"),
+    "theta": ("rad", "θ", "joint angle", "°", 180.0 / math.pi, "signal"),
+    "omega": ("rad/s", "ω", "joint speed", "°/s", 180.0 / math.pi, "signal"),
+    "i": ("A", "i", "motor current (applied)", "A", 1.0, "signal"),
+    "i_cmd": ("A", "i_cmd", "motor current (commanded)", "A", 1.0, "signal"),
+    "tau": ("Nm", "τ̂e", "reaction torque estimate", "Nm", 1.0, "signal"),
+    "tau_e": ("Nm", "τ̂e", "reaction torque estimate", "Nm", 1.0, "signal"),
+    "tau_d": ("Nm", "τ̂d", "disturbance torque estimate", "Nm", 1.0, "signal"),
+    "delta": ("A", "δ", "current quantization error", "A", 1.0, "signal"),
+    "f_hat": ("Nm", "f̂", "identified gravity/spring/friction torque", "Nm", 1.0, "signal"),
+    "compute_ms": ("ms", "compute", "compute time per step", "ms", 1.0, "timing"),
+    "jitter_ms": ("ms", "jitter", "period start jitter", "ms", 1.0, "timing"),
+    "sat": ("", "sat", "current saturated (flag)", "", 1.0, "flag"),
+    "deadline_miss": ("", "miss", "deadline missed (flag)", "", 1.0, "flag"),
+    "stale_input": ("", "stale", "no fresh peer input (flag)", "", 1.0, "flag"),
+    "safety_state": ("", "safety", "safety state code", "", 1.0, "flag"),
+    "key_epoch": ("", "epoch", "key epoch", "", 1.0, "counter"),
+    "target": ("rad", "θ*", "operator hand target", "°", 180.0 / math.pi, "signal"),
+    "push_nm": ("Nm", "push", "operator push torque", "Nm", 1.0, "signal"),
+    "contact": ("", "contact", "follower in contact with the block (flag)", "", 1.0, "flag"),
+    "sink_deg": ("°", "sink", "block penetration", "°", 1.0, "signal"),
+}
+_SIDES = {"l": "leader", "f": "follower"}
+
+
+def _parse_column(name: str) -> tuple[str | None, str | None, str | None]:
+    """``name`` → (quantity, side, joint); quantity None when the name is not known."""
+    base, joint = name, None
+    for ax in ("yaw", "pitch"):
+        if base.endswith(f"_{ax}"):
+            base, joint = base[: -len(ax) - 1], ax
+            break
+    side = None
+    if base[-2:] in ("_l", "_f") and base[:-2] in _QUANTITIES:
+        base, side = base[:-2], _SIDES[base[-1]]
+    if base in _QUANTITIES:
+        return base, side, joint
+    return None, side, joint
+
+
+def column_meta(columns: Iterable[str]) -> list[dict[str, Any]]:
+    """Metadata of record columns: the one table the API, console and CSV header use.
+
+    Each entry has ``name``, ``unit`` (as stored, SI or ms), ``label`` (symbol, joint,
+    side), ``joint`` ("yaw"/"pitch"/None), ``side`` ("leader"/"follower"/None), plus
+    ``quantity``, ``description``, ``kind`` (signal, timing, flag, counter, time) and
+    ``display_unit``/``display_scale`` (angles are stored in rad, shown in °). Unknown
+    columns get an empty unit and their name as label, so nothing is dropped.
+
+    Example:
+        >>> m = column_meta(["t", "theta_l_yaw", "i_f_pitch", "mystery"])
+        >>> [(c["name"], c["unit"], c["side"], c["joint"]) for c in m]
+        ... # doctest: +NORMALIZE_WHITESPACE
+        [('t', 's', None, None), ('theta_l_yaw', 'rad', 'leader', 'yaw'),
+         ('i_f_pitch', 'A', 'follower', 'pitch'), ('mystery', '', None, None)]
+        >>> m[1]["label"], m[1]["display_unit"]
+        ('θ yaw, leader', '°')
+    """
+    out: list[dict[str, Any]] = []
+    for name in columns:
+        q, side, joint = _parse_column(str(name))
+        if q is None:
+            out.append({"name": name, "unit": "", "label": str(name).replace("_", " "),
+                        "joint": joint, "side": side, "quantity": None, "description": "",
+                        "kind": "other", "display_unit": "", "display_scale": 1.0})
+            continue
+        unit, sym, desc, dunit, dscale, kind = _QUANTITIES[q]
+        label = ", ".join(x for x in (" ".join(x for x in (sym, joint) if x), side) if x)
+        out.append({"name": name, "unit": unit, "label": label, "joint": joint, "side": side,
+                    "quantity": "tau_e" if q == "tau" else q, "description": desc,
+                    "kind": kind, "display_unit": dunit, "display_scale": dscale})
+    return out
 
 
 def stack_rows(rows: Iterable[Mapping[str, Any]]) -> dict[str, list[Any]]:

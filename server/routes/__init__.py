@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from server.routes import (
+    columns,
     compare,
     health,
     keys,
@@ -22,4 +23,5 @@ __all__ = ["ROUTERS"]
 ROUTERS: list[APIRouter] = [
     health.router, login.router, tokens.router, runs.router, samples.router,
     compare.router, keys.router, models.router, safety.router, live.router,
+    columns.router,
 ]

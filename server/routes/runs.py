@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -151,15 +152,75 @@ def list_runs(
     since: datetime | None = None,
     until: datetime | None = None,
     q: Annotated[str | None, Query(max_length=200, description="text in notes")] = None,
+    kind: Literal["batch", "realtime"] | None = None,
+    outcome: Annotated[Outcome | None, Query(
+        description="the run's outcome (its status while it has none)")] = None,
+    sort: Annotated[str | None, Query(max_length=120, description=(
+        "sort key, '-' for descending: a column (id, created, started, ended, status, "
+        "outcome, kind, scenario, mode, group, period_s, duration_s, operator, progress, "
+        "n_samples) or metrics.<path>, e.g. -metrics.tracking_error_max_deg.yaw "
+        "(an object sorts by its largest value); missing values sort last"))] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=MAX_DB_ID)] = 0,
 ) -> dict[str, Any]:
-    """Runs, newest first, filtered and paged."""
+    """Runs filtered, sorted over every page (newest first by default), and paged."""
+    order_sql, order_params = _sort_clause(db, sort)
+    extra: list[tuple[str, Any]] = []
+    if kind is not None:
+        extra.append(("kind = ?", kind))
+    if outcome is not None:
+        extra.append((f"{_outcome_expr(db)} = ?", outcome))
     items, total = crud.list_runs(
         db, scenario=scenario, mode=mode, group=group, status=status_, tag=tag,
         since=since.isoformat() if since else None, until=until.isoformat() if until else None,
-        text=q, limit=limit, offset=offset)
-    return {"items": items, "total": total, "limit": limit, "offset": offset}
+        text=q, limit=limit, offset=offset, order_sql=order_sql, order_params=order_params,
+        extra_where=extra)
+    return {"items": items, "total": total, "limit": limit, "offset": offset,
+            "sort": sort or "-id"}
+
+
+Outcome = Literal["completed", "completed_with_faults", "estopped", "degraded", "stopped",
+                  "failed", "aborted", "queued", "running", "cancelled"]
+# API sort key -> runs table column (validated keys only ever reach the SQL)
+_SORT_COLUMNS = {"id": "id", "created": "created", "started": "started", "ended": "ended",
+                 "status": "status", "kind": "kind", "scenario": "scenario", "mode": "mode",
+                 "group": "key_group", "period_s": "period_s", "duration_s": "duration_s",
+                 "operator": "operator", "progress": "progress", "n_samples": "n_samples"}
+_METRIC_PATH = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}(\.[A-Za-z_][A-Za-z0-9_]{0,63}){0,5}$")
+
+
+def _outcome_expr(db: Any) -> str:
+    """``outcome`` falling back to ``status`` (the column comes with issue 10's migration)."""
+    return "coalesce(outcome, status)" if "outcome" in db["runs"].columns_dict else "status"
+
+
+def _sort_clause(db: Any, sort: str | None) -> tuple[str, list[Any]]:
+    """ORDER BY SQL for a validated ``sort`` key (422 naming the key otherwise)."""
+    if not sort:
+        return "id DESC", []
+    key = sort[1:] if sort[0] in "+-" else sort
+    direction = "DESC" if sort[0] == "-" else "ASC"
+    if key in _SORT_COLUMNS or key == "outcome":
+        expr = _outcome_expr(db) if key == "outcome" else _SORT_COLUMNS[key]
+        return f"({expr} IS NULL), {expr} {direction}, id DESC", []
+    if key.startswith("metrics.") and _METRIC_PATH.match(key[len("metrics."):]):
+        path = "$." + key[len("metrics."):]
+        known = db.execute(
+            "SELECT 1 FROM runs WHERE json_valid(metrics) AND json_type(metrics, ?) IS NOT NULL "
+            "LIMIT 1", [path]).fetchone()
+        if known is None:
+            raise _unprocessable(
+                f"sort: no run has the metric {key[len('metrics.'):]!r}; sort by a column "
+                f"({', '.join(sorted([*_SORT_COLUMNS, 'outcome']))}) or an existing "
+                "metrics.<path>")
+        # a scalar sorts by itself, an object (yaw/pitch) by its largest number
+        expr = ("(SELECT max(value) FROM json_each(runs.metrics, ?) "
+                "WHERE type IN ('integer', 'real'))")
+        return f"({expr} IS NULL), {expr} {direction}, id DESC", [path, path]
+    raise _unprocessable(
+        f"sort: unknown key {key!r}; expected a column "
+        f"({', '.join(sorted([*_SORT_COLUMNS, 'outcome']))}) or metrics.<path>, "
+        "with '-' for descending")
 
 
 @router.get("/{run_id}")
