@@ -144,7 +144,9 @@ class EncbilatTrialBackend:
         for name in sorted(trial.SCENARIOS):
             sc = trial.SCENARIOS[name]
             desc = getattr(sc, "description", None) or (sc.__doc__ or "").strip().split("\n")[0]
-            out.append({"name": name, "description": desc})
+            dur = getattr(sc, "duration_s", None)
+            out.append({"name": name, "description": desc,
+                        "duration_s": float(dur) if isinstance(dur, int | float) else None})
         return out
 
     def _make_config(self, config: dict[str, Any], model_file: Path | None = None) -> Any:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from encbilat.plant.nonlinear import CableFrictionModel, GravityFrictionModel
+from encbilat.trial.record import column_meta
 
 pytestmark = pytest.mark.browser
 browser = bh.browser  # one browser per session
@@ -100,15 +101,17 @@ def test_live_snapshot_parsing(page: Any) -> None:
 
 
 def test_samples_normalization_and_groups(page: Any) -> None:
-    out = page.evaluate("""async () => {
+    cols = ["t", "theta_l_yaw", "theta_f_yaw", "omega_l_yaw", "omega_f_yaw", "sink_deg"]
+    out = page.evaluate("""async (meta) => {
       const { normalizeSamples } = await import('/app/api.js');
       const { plotGroups } = await import('/app/channels.js');
       const s = normalizeSamples({ columns: ['t', 'theta_l_yaw', 'theta_f_yaw', 'omega_l_yaw',
         'omega_f_yaw', 'sink_deg'], rows: [[0, 1, 2, 3, 4, null], [1, 5, 6, 7, 8, 9]] });
-      const groups = plotGroups(s.columns);
+      const groups = plotGroups(s.columns, new Map(meta.map((m) => [m.name, m])));
       return { n: s.n, sink: [...s.cols.sink_deg], f: [...s.cols.theta_f_yaw],
-               groups: groups.map((g) => [g.id, g.series.map((x) => x.col || x.label)]) };
-    }""")
+               groups: groups.map((g) => [g.id, g.series.map((x) => x.col || x.label)]),
+               labels: Object.fromEntries(groups.map((g) => [g.id, g.yLabel])) };
+    }""", column_meta(cols))
     assert out["n"] == 2 and out["f"] == [2, 6]
     assert out["sink"][0] is None or out["sink"][0] != out["sink"][0]  # NaN/None gap
     groups = dict((g, s) for g, s in out["groups"])
@@ -116,6 +119,9 @@ def test_samples_normalization_and_groups(page: Any) -> None:
     assert groups["error"] == ["yaw"]  # derived θf − θl (pitch columns absent)
     assert ["omega_l_yaw", "omega_f_yaw"] in groups.values()  # leader/follower pair
     assert ["sink_deg"] in groups.values()
+    # axis labels carry the displayed unit from the server's column table
+    assert out["labels"]["theta-yaw"] == "θ [°]" and out["labels"]["error"] == "θf − θl [°]"
+    assert out["labels"]["omega-yaw"] == "ω [°/s]"
     bh.shot(page, "console-units-03-groups")
 
 
@@ -169,3 +175,17 @@ def test_web_assets_are_local() -> None:
         assert "https://" not in text and "http://" not in text, js
     for name in ("uPlot.esm.js", "uPlot.min.css"):
         assert (bh.UPLOT_DIST / name).is_file(), name
+
+
+def test_tick_labels_are_distinct_for_tiny_values(page: Any) -> None:
+    out = page.evaluate("""async () => {
+      const { tickValues, readout } = await import('/app/plots.js');
+      return [tickValues([-2e-14, -1e-14, 0, 1e-14, 2e-14]), tickValues([-0.5, 0, 0.5, 1]),
+              tickValues([-1e-4, -5e-5, 0, 5e-5]), readout(1.234e-14), readout(-0.0),
+              readout(12.3456)];
+    }""")
+    tiny, normal, small = out[0], out[1], out[2]
+    assert len(set(tiny)) == 5 and "e-14" in tiny[0] and tiny[2] == "0"
+    assert normal == ["-0.5", "0", "0.5", "1.0"] or normal == ["-0.5", "0", "0.5", "1"]
+    assert len(set(small)) == 4 and "-0" not in small
+    assert out[3] == "1.234e-14" and out[4] == "0" and out[5] == "12.35"

@@ -408,6 +408,8 @@ _QUANTITIES: dict[str, tuple[str, str, str, str, float, str]] = {
     "sink_deg": ("°", "sink", "block penetration", "°", 1.0, "signal"),
 }
 _SIDES = {"l": "leader", "f": "follower"}
+# quantities plotted by default (the others are one click away in the signal chooser)
+_PRIMARY = frozenset({"theta", "tau", "tau_e", "i", "delta", "compute_ms", "sink_deg"})
 
 
 def _parse_column(name: str) -> tuple[str | None, str | None, str | None]:
@@ -430,8 +432,9 @@ def column_meta(columns: Iterable[str]) -> list[dict[str, Any]]:
 
     Each entry has ``name``, ``unit`` (as stored, SI or ms), ``label`` (symbol, joint,
     side), ``joint`` ("yaw"/"pitch"/None), ``side`` ("leader"/"follower"/None), plus
-    ``quantity``, ``description``, ``kind`` (signal, timing, flag, counter, time) and
-    ``display_unit``/``display_scale`` (angles are stored in rad, shown in °). Unknown
+    ``symbol``, ``quantity``, ``description``, ``kind`` (signal, timing, flag, counter, time) and
+    ``display_unit``/``display_scale`` (angles are stored in rad, shown in °) and
+    ``primary`` (plotted by default; the rest are offered by the signal chooser). Unknown
     columns get an empty unit and their name as label, so nothing is dropped.
 
     Example:
@@ -448,14 +451,18 @@ def column_meta(columns: Iterable[str]) -> list[dict[str, Any]]:
         q, side, joint = _parse_column(str(name))
         if q is None:
             out.append({"name": name, "unit": "", "label": str(name).replace("_", " "),
+                        "symbol": str(name),
                         "joint": joint, "side": side, "quantity": None, "description": "",
-                        "kind": "other", "display_unit": "", "display_scale": 1.0})
+                        "kind": "other", "display_unit": "", "display_scale": 1.0,
+                        "primary": False})
             continue
         unit, sym, desc, dunit, dscale, kind = _QUANTITIES[q]
         label = ", ".join(x for x in (" ".join(x for x in (sym, joint) if x), side) if x)
         out.append({"name": name, "unit": unit, "label": label, "joint": joint, "side": side,
+                    "symbol": sym,
                     "quantity": "tau_e" if q == "tau" else q, "description": desc,
-                    "kind": kind, "display_unit": dunit, "display_scale": dscale})
+                    "kind": kind, "display_unit": dunit, "display_scale": dscale,
+                    "primary": q in _PRIMARY})
     return out
 
 

@@ -4,9 +4,11 @@
 import * as api from "./api.js";
 import * as feed from "./feed.js";
 import { setSafetyState } from "./safety.js";
-import { COLORS, fitWidth, timePlot } from "./plots.js";
+import { loadMeta, plotGroups, signalChooser } from "./columns.js";
+import { fitWidth, timePlot } from "./plots.js";
 import { Ring } from "./ring.js";
-import { clear, deg, field, fmt, h, pill, select, toast } from "./util.js";
+import { sideColor } from "./sides.js";
+import { clear, clock, field, fmt, h, outcomeOf, pill, requireRole, select, toast } from "./util.js";
 
 const FALLBACK_SCENARIOS = ["free-motion", "hard-block", "soft-block"];
 export const GROUPS = [
@@ -18,11 +20,9 @@ export const GROUPS = [
 ];
 export const isInsecure = (g) => /^safe-/.test(String(g || ""));
 
-const CHANNELS = [
-  "t", "theta_l_yaw", "theta_f_yaw", "theta_l_pitch", "theta_f_pitch",
-  "tau_l_yaw", "tau_f_yaw", "tau_l_pitch", "tau_f_pitch",
-  "i_l_yaw", "i_f_yaw", "i_l_pitch", "i_f_pitch", "compute_ms_l", "compute_ms_f",
-];
+/** The most the follower moves while it re-synchronizes to the leader after a resume
+ * (encbilat.node.resync.RESYNC_MAX_SPEED_DEG_S; shown in the resume hint). */
+export const RESYNC_MAX_SPEED_DEG_S = 20;
 const RING = 900; // samples kept per channel (~30 s at 30 Hz)
 const FRAME_MS = 33; // redraw at most ~30 Hz
 
@@ -35,7 +35,8 @@ export function extractSamples(entry) {
     return src.data.map((row) => Object.fromEntries(src.columns.map((c, j) => [c, row[j]])));
   }
   if (src && typeof src === "object") return [src];
-  if (CHANNELS.slice(1).some((c) => typeof entry[c] === "number")) return [entry];
+  // a flat entry with a time stamp is one sample (its keys are record columns)
+  if (typeof entry.t === "number") return [entry];
   return [];
 }
 
@@ -49,14 +50,49 @@ function pickRun(msg, runId) {
   return msg.active || null;
 }
 
-export async function render(main) {
+/** What a 409 on start means, in console terms (the server's text names the API). */
+export function explainBlockedStart(err, safety, active) {
+  const msg = String((err && err.message) || err || "");
+  if (/safety|e-stop|estop|safe hold|resume/i.test(msg) || safety === "estop" || safety === "safe_hold") {
+    const from = safety === "safe_hold" ? "safe hold" : "e-stop";
+    return `Cannot start: the lab is in ${from}. Press “Resume from ${from}” in the Safety panel first (operators only).`;
+  }
+  if (/real-time run (\d+)/.test(msg)) {
+    const id = /real-time run (\d+)/.exec(msg)[1];
+    return `Cannot start: real-time run ${id} is using the arms. Stop it first, or choose kind “batch”.`;
+  }
+  if (/disabled/.test(msg)) return "Cannot start: real-time trials are disabled on this server; choose kind “batch”.";
+  return `Could not start: ${msg}${active ? "" : ""}`;
+}
+
+/** Elapsed and remaining time of a run: realtime from the sample time, batch from progress. */
+export function runTimes(e, run, nowMs = Date.now()) {
+  const dur = run && typeof run.duration_s === "number" ? run.duration_s : null;
+  if (e.kind === "realtime" || (run && run.kind === "realtime")) {
+    const t = typeof e.t === "number" ? Math.max(0, e.t) : null;
+    if (t == null || !dur) return { progress: null, elapsed: t, remaining: null };
+    return { progress: Math.min(1, t / dur), elapsed: t, remaining: Math.max(0, dur - t) };
+  }
+  const p = typeof e.progress === "number" ? e.progress : null;
+  const started = run && run.started ? Date.parse(run.started.endsWith("Z") || /[+-]\d\d:?\d\d$/.test(run.started) ? run.started : `${run.started}Z`) : NaN;
+  const elapsed = Number.isFinite(started) ? Math.max(0, (nowMs - started) / 1000) : null;
+  const remaining = p && p > 0.01 && elapsed != null ? (elapsed * (1 - p)) / p : null;
+  return { progress: p, elapsed, remaining };
+}
+
+export async function render(main, ctx = {}) {
+  const user = ctx.session && ctx.session.user;
   const disposers = [];
   let currentRun = null; // id of the run this page follows
   let lastSafety = null;
   let runGroup = null; // key group of the followed run
   let seenActive = false; // the followed run was in the live state
   let lastSampleT = -Infinity;
-  const ring = new Ring(RING, [...CHANNELS, "err_yaw", "err_pitch"]);
+  let runInfo = null; // the followed run's stored record (duration, kind, started)
+  const meta = await loadMeta().catch(() => new Map());
+  const liveCols = [...meta.values()].filter((m) => m.kind !== "flag" && m.kind !== "counter").map((m) => m.name);
+  if (!liveCols.includes("t")) liveCols.unshift("t");
+  const ring = new Ring(RING, liveCols);
 
   // ---- layout --------------------------------------------------------------------
   const scene = h("iframe#scene", { src: "/viser/", title: "3D scene of the leader and follower arms", loading: "eager" });
@@ -69,14 +105,14 @@ export async function render(main) {
 
   const scenarioSel = select("scenario", FALLBACK_SCENARIOS, "free-motion");
   const form = h("form.trial-form#trial-form", { on: { submit: (e) => { e.preventDefault(); startTrial(); } } },
-    field("Scenario", scenarioSel),
+    field("Scenario", scenarioSel), h("p.muted.small#scenario-info"),
     h("div.row2",
       field("Kind", select("kind", [{ value: "batch", label: "batch (lock-step)" }, { value: "realtime", label: "real-time (nodes)" }], "batch")),
       field("Mode", select("mode", ["encrypted", "plain"], "encrypted"))),
     field("Key group", select("group", GROUPS, "ffdhe2048"), "⚠ marks groups that are not secure"),
     h("div.row2",
       field("Period T (ms)", h("input", { name: "period_ms", type: "number", min: "0.5", max: "500", step: "any", value: "10" })),
-      field("Duration (s)", h("input", { name: "duration_s", type: "number", min: "0.1", step: "any", value: "10" }))),
+      field("Duration (s)", h("input", { name: "duration_s", type: "number", min: "0.1", step: "any", placeholder: "scenario default" }), "empty: the scenario's own duration")),
     h("div.actions",
       h("button.btn.btn-primary#start", { type: "submit" }, "Start trial"),
       h("button.btn#stop", { type: "button", disabled: true, on: { click: () => stopTrial() } }, "Stop")));
@@ -85,6 +121,7 @@ export async function render(main) {
   groupSel.addEventListener("change", () => { groupWarn.hidden = !isInsecure(groupSel.value); });
   form.insertBefore(groupWarn, form.querySelector(".row2:nth-of-type(2)"));
 
+  const chooserSlot = h("div#live-chooser");
   main.append(h("div.live-grid",
     h("section.card.scene-card", h("h2", "3D scene"), scene),
     h("aside.side",
@@ -92,52 +129,76 @@ export async function render(main) {
       h("section.card", h("h2", "Safety"), safetyBox, nodeBox),
       h("section.card", h("h2", "Keys"), keysBox),
       h("section.card", h("h2", "Counters"), counters)),
-    h("section.card.plots-card", h("h2", "Live signals ", h("small.muted#live-info", "waiting for data")), plotsEl)));
+    h("section.card.plots-card", h("h2", "Live signals ", h("small.muted#live-info", "waiting for data")), chooserSlot, plotsEl)));
 
   // scenarios from the server (keep the fallback on error)
+  const scenarioInfo = new Map();
+  const showScenario = () => {
+    const sc = scenarioInfo.get(scenarioSel.value);
+    const el = document.getElementById("scenario-info");
+    if (el) el.textContent = sc ? `${sc.description || ""}${sc.duration_s ? ` · default duration ${fmt(sc.duration_s)} s` : ""}` : "";
+    form.elements.duration_s.placeholder = sc && sc.duration_s ? `scenario default: ${fmt(sc.duration_s)}` : "scenario default";
+  };
+  scenarioSel.addEventListener("change", showScenario);
   api.scenarios().then((r) => {
-    const names = api.listOf(r, "scenarios").items.map((s) => (typeof s === "string" ? s : s.name)).filter(Boolean);
-    if (names.length) {
+    const items = api.listOf(r, "scenarios").items.map((s) => (typeof s === "string" ? { name: s } : s)).filter((s) => s && s.name);
+    if (items.length) {
       const cur = scenarioSel.value;
       clear(scenarioSel);
-      for (const n of names) scenarioSel.append(h("option", { value: n, selected: n === cur }, n));
+      for (const sc of items) {
+        scenarioInfo.set(sc.name, sc);
+        scenarioSel.append(h("option", { value: sc.name, selected: sc.name === cur, title: sc.description || "" }, sc.name));
+      }
+      showScenario();
     }
   }).catch(() => {});
 
-  // ---- plots ---------------------------------------------------------------------
-  const L = COLORS.leader(), F = COLORS.follower(), T3 = COLORS.third(), T4 = COLORS.fourth();
-  const defs = [
-    { id: "theta-yaw", title: "θ yaw (°)", cols: ["theta_l_yaw", "theta_f_yaw"], labels: ["θl", "θf"], colors: [L, F], scale: deg },
-    { id: "theta-pitch", title: "θ pitch (°)", cols: ["theta_l_pitch", "theta_f_pitch"], labels: ["θl", "θf"], colors: [L, F], scale: deg },
-    { id: "error", title: "tracking error θf − θl (°)", cols: ["err_yaw", "err_pitch"], labels: ["yaw", "pitch"], colors: [T3, T4], scale: deg },
-    { id: "tau-yaw", title: "τ̂e yaw (Nm)", cols: ["tau_l_yaw", "tau_f_yaw"], labels: ["τ̂e,l", "τ̂e,f"], colors: [L, F] },
-    { id: "tau-pitch", title: "τ̂e pitch (Nm)", cols: ["tau_l_pitch", "tau_f_pitch"], labels: ["τ̂e,l", "τ̂e,f"], colors: [L, F] },
-    { id: "current", title: "currents (A)", cols: ["i_l_yaw", "i_f_yaw", "i_l_pitch", "i_f_pitch"], labels: ["il yaw", "if yaw", "il pitch", "if pitch"], colors: [L, F, L, F], dash: [undefined, undefined, [4, 3], [4, 3]] },
-    { id: "compute", title: "compute per step (ms)", cols: ["compute_ms_l", "compute_ms_f"], labels: ["leader", "follower"], colors: [L, F] },
-  ];
-  const plots = [];
-  for (const d of defs) {
-    const box = h("div.plot-box", { dataset: { plot: d.id } });
-    plotsEl.append(box);
-    const u = timePlot(box, {
-      title: d.title, live: true, height: 130,
-      series: d.cols.map((c, i) => ({ label: d.labels[i], color: d.colors[i], dash: d.dash && d.dash[i] })),
-    });
-    plots.push({ u, d });
+  // ---- plots (groups and labels from the column metadata) -----------------------------
+  const groups = plotGroups(liveCols, meta);
+  const plots = []; // created when their first sample arrives
+  const made = new Set();
+  const chooser = signalChooser(h, groups, user, "live", (gid, on) => {
+    const box = plotsEl.querySelector(`[data-plot="${gid}"]`);
+    if (box) { box.hidden = !on; if (on) requestAnimationFrame(onResize); }
+  });
+  chooserSlot.append(chooser.el);
+  const colsOf = (g) => g.series.flatMap((x) => (x.col ? [x.col] : x.needs));
+  function ensurePlots() {
+    for (const g of groups) {
+      if (made.has(g.id) || !colsOf(g).some((c) => ring.has(c))) continue;
+      made.add(g.id);
+      const series = g.series.filter((x) => (x.col ? ring.has(x.col) : x.needs.every((c) => ring.has(c))));
+      const box = h("div.plot-box", { dataset: { plot: g.id } });
+      box.hidden = !chooser.shown(g);
+      // keep the metadata order whatever arrives first
+      const after = [...plotsEl.children].find((el) => groups.findIndex((x) => x.id === el.dataset.plot) > groups.indexOf(g));
+      plotsEl.insertBefore(box, after || null);
+      const u = timePlot(box, {
+        title: g.title, yLabel: g.yLabel, live: true,
+        series: series.map((x) => ({ label: x.label, color: sideColor(x.side), dash: x.dash })),
+      });
+      plots.push({ u, g, series });
+    }
   }
-  const onResize = () => fitWidth(plots.map((p) => p.u));
+  function onResize() { fitWidth(plots.map((p) => p.u)); }
   addEventListener("resize", onResize);
   disposers.push(() => removeEventListener("resize", onResize));
-  requestAnimationFrame(onResize);
 
   let dirty = false, lastDraw = 0, raf = 0;
   function frame(now) {
     raf = requestAnimationFrame(frame);
     if (!dirty || now - lastDraw < FRAME_MS) return;
     dirty = false; lastDraw = now;
+    ensurePlots();
     const [t] = ring.view(["t"]);
-    for (const { u, d } of plots) {
-      const ys = ring.view(d.cols).map((arr) => (d.scale ? arr.map((v) => (v == null ? null : d.scale(v))) : arr.slice()));
+    const cols = ring.view(ring.names);
+    const byName = Object.fromEntries(ring.names.map((n, i) => [n, cols[i]]));
+    for (const { u, g, series } of plots) {
+      if (u.root.parentElement && u.root.parentElement.hidden) continue;
+      const ys = series.map((x) => {
+        const arr = x.col ? byName[x.col].slice() : x.derive(byName).map((v) => (Number.isFinite(v) ? v : null));
+        return g.scale ? arr.map((v) => (v == null ? null : g.scale(v))) : arr;
+      });
       u.setData([t.slice(), ...ys]);
     }
     plotsEl.dataset.samples = String(ring.total);
@@ -150,10 +211,7 @@ export async function render(main) {
     const t = typeof s.t === "number" ? s.t : serverTime;
     if (typeof t !== "number" || t <= lastSampleT) return;
     lastSampleT = t;
-    const row = { ...s, t };
-    if (typeof s.theta_l_yaw === "number" && typeof s.theta_f_yaw === "number") row.err_yaw = s.theta_f_yaw - s.theta_l_yaw;
-    if (typeof s.theta_l_pitch === "number" && typeof s.theta_f_pitch === "number") row.err_pitch = s.theta_f_pitch - s.theta_l_pitch;
-    ring.push(row);
+    ring.push({ ...s, t });
     dirty = true;
   }
 
@@ -172,29 +230,50 @@ export async function render(main) {
       // the followed run left the live state: show its stored final status
       seenActive = false;
       const id = currentRun;
-      api.getRun(id).then((r) => { if (currentRun === id) renderRun({ run_id: id, status: r.status, progress: r.progress }); }).catch(() => {});
+      clearNodes();
+      const show = () => api.getRun(id).then((r) => {
+        if (currentRun !== id) return;
+        runInfo = r;
+        renderRun({ run_id: id, status: r.status, outcome: r.outcome, progress: r.progress, ended: true });
+        // the stored status lands a moment after the live entry goes: look again
+        if (r.status === "running" || r.status === "queued") setTimeout(show, 500);
+      }).catch(() => {});
+      show();
     }
   }
 
   function follow(id) {
     if (currentRun === id) return;
     currentRun = id;
-    runGroup = null;
+    runGroup = null; runInfo = null;
     ring.clear(); lastSampleT = -Infinity; dirty = true;
-    if (id != null) api.getRun(id).then((r) => { if (currentRun === id) runGroup = r.group; }).catch(() => {});
+    if (id != null) api.getRun(id).then((r) => { if (currentRun === id) { runGroup = r.group; runInfo = r; } }).catch(() => {});
   }
 
   function renderRun(e) {
-    const p = typeof e.progress === "number" ? e.progress : null;
     // real-time nodes report their safety inside the active state (estop / safe_hold)
     const nodeSafety = e.safety && e.safety !== "running" && e.safety !== "normal" ? e.safety : null;
-    const st = nodeSafety || e.status || (e.kind === "realtime" ? "running" : "");
-    const running = ["running", "queued", "hold", "safe_hold", "estop"].includes(st) || (e.kind === "realtime" && !st);
+    const st = e.ended ? outcomeOf(e) : nodeSafety || e.status || (e.kind === "realtime" ? "running" : "");
+    const running = !e.ended && (["running", "queued", "hold", "safe_hold", "estop"].includes(st) || (e.kind === "realtime" && !st));
+    const tm = e.ended ? { progress: 1, elapsed: null, remaining: 0 } : runTimes(e, runInfo);
+    const total = runInfo && runInfo.duration_s;
+    const p = tm.progress;
     clear(runBox).append(
-      h("div.run-line", h("a", { href: `#/runs/${e.run_id}` }, `run ${e.run_id}`), " ", pill(st || "unknown", st || "—"),
-        p !== null ? h("progress", { max: 1, value: p, "aria-label": "progress" }) : null,
-        p !== null ? h("span.muted", ` ${(p * 100).toFixed(0)} %`) : null));
-    document.getElementById("stop").disabled = !running;
+      h("div.run-line", h("a", { href: `#/runs/${e.run_id}` }, `run ${e.run_id}`), " ",
+        pill(st || "unknown", (st || "—").replace(/_/g, " ")), runInfo ? h("span.muted", ` ${runInfo.kind} · ${runInfo.scenario}`) : null),
+      h("div.run-progress#run-progress", { dataset: { progress: p == null ? "" : p.toFixed(4) } },
+        h("progress", { max: 1, value: p ?? 0, "aria-label": "trial progress" }),
+        h("span.num#progress-pct", p == null ? "—" : `${(p * 100).toFixed(0)} %`),
+        h("span.times.muted#progress-times", e.ended ? `ended · ${outcomeOf(e).replace(/_/g, " ")}`
+          : `elapsed ${clock(tm.elapsed)}${total ? ` of ${clock(total)}` : ""} · remaining ${tm.remaining == null ? "estimating…" : clock(tm.remaining)}`)));
+    const stop = document.getElementById("stop");
+    stop.disabled = !running;
+    requireRole(stop, user, "operator", "Stopping a trial");
+  }
+
+  function clearNodes() {
+    clear(nodeBox);
+    nodeBox.hidden = true;
   }
 
   function renderCounters(e) {
@@ -221,8 +300,9 @@ export async function render(main) {
         else rejected[`rejected: ${reason} · ${side}`] = n;
       }
     }
-    if (!Object.keys(rejected).length) rejected["rejected packets"] = 0;
-    rows.push(...accepted, ...Object.entries(rejected));
+    // zero counters say nothing: one "rejected packets" line unless some reason counted
+    const nonzero = Object.entries(rejected).filter(([, n]) => n);
+    rows.push(...accepted, ...(nonzero.length ? nonzero : [["rejected packets", 0]]));
     clear(counters);
     for (const [k, v] of rows) {
       const bad = v && !k.startsWith("packets accepted");
@@ -239,18 +319,31 @@ export async function render(main) {
     if (s === lastSafety) return;
     lastSafety = s;
     setSafetyState(s);
+    const from = s === "safe_hold" ? "safe hold" : "e-stop";
+    let resumeBtn = null;
+    if (s !== "normal" && s !== "unknown") {
+      resumeBtn = h("button.btn.btn-primary#resume", { type: "button", dataset: { from: s }, on: { click: doResume } }, `Resume from ${from}`);
+      requireRole(resumeBtn, user, "operator", "Resuming");
+    }
     clear(safetyBox).append(
       h("p", "State: ", pill(s, s.replace("_", " "))),
-      s !== "normal" && s !== "unknown"
-        ? h("p", h("button.btn.btn-primary#resume", { type: "button", on: { click: doResume } }, "Resume after safe hold"),
-          h("br"), h("small.muted", "The arms stay in the safe state until you resume explicitly."))
-        : h("p.muted", "Normal operation. The red E-STOP (top right, Ctrl+Shift+E) stops every trial."));
+      resumeBtn
+        ? h("p", resumeBtn, h("br"), h("small.muted#resume-hint",
+          s === "estop"
+            ? "Currents are zero until you resume. On resume the follower moves back to the leader at most "
+            : "The follower holds its angle until you resume. On resume it moves back to the leader at most ",
+          `${RESYNC_MAX_SPEED_DEG_S} °/s, then bilateral control restarts.`))
+        : h("p.muted", "Normal operation. The red E-STOP (top right, Ctrl+Shift+E) zeroes the arms' currents and holds every trial."));
   }
   async function doResume() {
-    try { const r = await api.resume(); renderSafety(r.safety || "normal"); toast("resumed: safety normal", "ok"); } catch (e) { toast(`resume failed: ${e.message}`, "error"); }
+    const from = lastSafety === "safe_hold" ? "safe hold" : "e-stop";
+    try {
+      const r = await api.resume();
+      renderSafety(r.safety || "normal");
+      toast(currentRun != null && seenActive ? `resumed from ${from}: trial ${currentRun} re-synchronizes the follower to the leader, then continues`
+        : `resumed from ${from}: new trials may start`, "ok");
+    } catch (e) { toast(`resume failed: ${e.message}`, "error"); }
   }
-  api.safety().then((s) => renderSafety(s.safety ?? s.state)).catch(() => renderSafety(feed.last?.safety));
-
   // ---- keys -----------------------------------------------------------------------
   const keyState = { leader: {}, follower: {} };
   function drawKeys() {
@@ -264,6 +357,7 @@ export async function render(main) {
         h("button.btn#rotate-leader", { type: "button", on: { click: () => rotate("leader") } }, "Rotate leader"),
         h("button.btn#rotate-follower", { type: "button", on: { click: () => rotate("follower") } }, "Rotate follower"),
         h("button.btn#rotate-both", { type: "button", on: { click: () => rotate("both") } }, "Rotate both")));
+    for (const b of keysBox.querySelectorAll("button")) requireRole(b, user, "operator", "Key rotation");
   }
   function setKeys(list) {
     for (const k of list) {
@@ -304,26 +398,33 @@ export async function render(main) {
     const f = form.elements;
     const body = {
       scenario: f.scenario.value, kind: f.kind.value, mode: f.mode.value, group: f.group.value,
-      period_s: Number(f.period_ms.value) / 1000, duration_s: Number(f.duration_s.value),
+      period_s: Number(f.period_ms.value) / 1000,
     };
+    // empty duration: the scenario's own (the server fills it in)
+    if (f.duration_s.value !== "") body.duration_s = Number(f.duration_s.value);
     const btn = document.getElementById("start");
     btn.disabled = true;
     try {
       const r = await api.createRun(body);
       const id = r.id ?? r.run_id ?? r.run?.id;
       follow(id);
-      renderRun({ run_id: id, status: r.status || "queued", progress: 0 });
+      runInfo = r;
+      renderRun({ run_id: id, status: r.status || "queued", kind: r.kind, progress: 0 });
       toast(`started run ${id}`, "ok");
       loadKeys();
     } catch (e) {
-      toast(`could not start: ${e.message}`, "error");
-    } finally { btn.disabled = false; }
+      toast(e.status === 409 ? explainBlockedStart(e, lastSafety) : `could not start: ${e.message}`, "error");
+    } finally { btn.disabled = false; requireRole(btn, user, "operator", "Starting a trial"); }
   }
   async function stopTrial() {
     if (currentRun == null) return;
     try { await api.stopRun(currentRun); toast(`stopping run ${currentRun}`); } catch (e) { toast(`stop failed: ${e.message}`, "error"); }
   }
 
+  // viewers see the controls they cannot use disabled, with the reason as a tooltip
+  requireRole(document.getElementById("start"), user, "operator", "Starting a trial");
+  requireRole(document.getElementById("stop"), user, "operator", "Stopping a trial");
+  if (!requireRole(null, user, "operator")) for (const el of form.elements) if (el.tagName !== "BUTTON") el.disabled = true;
   disposers.push(feed.subscribe(onLive));
   return () => { for (const d of disposers) d(); for (const { u } of plots) u.destroy(); };
 }

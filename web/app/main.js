@@ -2,7 +2,7 @@
 import * as api from "./api.js";
 import * as feed from "./feed.js";
 import { setSafetyState } from "./safety.js";
-import { h, clear, toast, parseHash } from "./util.js";
+import { h, clear, toast, parseHash, requireRole } from "./util.js";
 
 const PAGES = {
   live: () => import("./live.js"),
@@ -11,6 +11,7 @@ const PAGES = {
   compare: () => import("./compare.js"),
   keys: () => import("./keys.js"),
   models: () => import("./models.js"),
+  tokens: () => import("./tokens.js"),
 };
 
 const main = document.getElementById("main");
@@ -104,22 +105,50 @@ async function boot() {
   document.body.classList.remove("logged-out");
   document.getElementById("who").textContent = `${who.name ?? "?"} · ${who.role ?? "?"}`;
   document.getElementById("logout").hidden = false;
+  applyRole(who);
   feed.start();
   api.safety().then((s) => setSafety(s.safety ?? s.state)).catch(() => {});
   await route();
 }
 
+/** Who may press what: the E-STOP and operator controls need the operator role (see
+ * docs/server.md, "Who may e-stop"); a viewer sees them disabled with the reason. */
+function applyRole(who) {
+  const btn = document.getElementById("estop");
+  btn.disabled = false;
+  btn.removeAttribute("aria-disabled");
+  delete btn.dataset.disabledReason;
+  btn.title = "Emergency stop: zero current on the arms, every trial holds (keyboard: Ctrl+Shift+E)";
+  requireRole(btn, who, "operator", "The E-STOP");
+  const adminOnly = document.querySelector("#nav a[data-page=tokens]");
+  if (adminOnly) adminOnly.hidden = who.role !== "admin";
+}
+
+/** The E-STOP toast: which trials, in which state, what to do next. */
+export function estopText(r, active) {
+  const ids = (r && r.stopped_runs) || [];
+  if (!ids.length) return "E-STOP engaged: no trial was running. New trials wait until you resume.";
+  const rt = active && active.kind === "realtime" ? active.run_id : null;
+  const parts = ids.map((id) => (id === rt
+    ? `trial ${id} e-stopped: currents zero; resume or stop`
+    : `trial ${id} stopped by the e-stop (its record so far is kept)`));
+  return `${parts.join("; ")}. New trials wait until you resume.`;
+}
+
 async function doEstop() {
   const btn = document.getElementById("estop");
+  if (btn.dataset.disabledReason) { toast(btn.dataset.disabledReason, "error"); return; }
   btn.disabled = true;
+  const active = feed.last && feed.last.active;
   try {
     const r = await api.estop();
     setSafety(r.safety || "estop");
-    toast(`E-STOP: every trial stopped${r.stopped_runs && r.stopped_runs.length ? ` (runs ${r.stopped_runs.join(", ")})` : ""}`, "error");
+    toast(estopText(r, active), "error");
   } catch (e) {
     toast(`E-STOP failed: ${e.message}`, "error");
   } finally {
     btn.disabled = false;
+    if (session.user) applyRole(session.user);
   }
 }
 

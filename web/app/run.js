@@ -3,26 +3,24 @@
 // window, tags and notes.
 import * as api from "./api.js";
 import { REFERENCES, flatten, getPath, plotGroups, toPlot } from "./channels.js";
+import { runMeta, signalChooser } from "./columns.js";
 import { isInsecure } from "./live.js";
-import { LinkedX, fitWidth, paletteColor, timePlot, COLORS } from "./plots.js";
-import { clear, fmt, fmtTime, h, pill, toast } from "./util.js";
+import { LinkedX, fitWidth, timePlot } from "./plots.js";
+import { sideColor } from "./sides.js";
+import { clear, fmt, fmtTime, h, outcomeOf, pill, requireRole, toast } from "./util.js";
 
 const MAX_POINTS = 4000;
 
-export function sideColor(side) {
-  if (side === "leader") return COLORS.leader();
-  if (side === "follower") return COLORS.follower();
-  return paletteColor(typeof side === "number" ? side : 2);
-}
+export { sideColor };
 
-export async function render(main, { parts }) {
+export async function render(main, { parts, session }) {
   const id = Number(parts[1]);
   const run = await api.getRun(id);
   const period = run.period_s || run.config?.period_s || 0;
   const events = (run.events || []).map((e) => ({ ...e, t: e.t ?? (e.step != null && period ? e.step * period : null) }));
 
   const meta = [
-    ["status", pill(run.status)], ["scenario", run.scenario], ["kind", run.kind], ["mode", run.mode],
+    ["outcome", pill(outcomeOf(run))], ["status", pill(run.status)], ["scenario", run.scenario], ["kind", run.kind], ["mode", run.mode],
     ["group", [run.group ?? "—", isInsecure(run.group) ? h("span.badge.badge-warn", "insecure") : null]],
     ["period", `${fmt((run.period_s || 0) * 1000)} ms`], ["duration", `${fmt(run.duration_s)} s`],
     ["samples", fmt(run.n_samples)], ["operator", run.operator], ["created", fmtTime(run.created)],
@@ -56,7 +54,10 @@ export async function render(main, { parts }) {
     } catch (ex) { toast(`could not save: ${ex.message}`, "error"); }
   } } },
   h("label", { for: "run-tags" }, "Tags"), tagsIn, h("label", { for: "run-notes" }, "Notes"), notesIn,
-  h("div.actions", h("button.btn.btn-primary", { type: "submit" }, "Save")));
+  h("div.actions", h("button.btn.btn-primary#annot-save", { type: "submit" }, "Save")));
+  if (!requireRole(annot.querySelector("#annot-save"), session && session.user, "operator", "Saving tags and notes")) {
+    tagsIn.readOnly = true; notesIn.readOnly = true;
+  }
 
   // ---- layout ----------------------------------------------------------------------
   const plotsEl = h("div.plots.plots-wide#run-plots", { dataset: { points: "0" } });
@@ -66,8 +67,9 @@ export async function render(main, { parts }) {
   const pngBtn = h("button.btn#png-export", { type: "button", on: { click: () => exportPngs() } }, "Save plots as PNG");
   const resetBtn = h("button.btn", { type: "button", on: { click: () => link.apply(null, tMin, tMax) } }, "Reset zoom");
   const timeline = h("ol.timeline#events");
+  const chooserSlot = h("div#run-chooser");
   main.append(
-    h("div.page-head", h("h1", `Run ${id}`, " ", pill(run.status)), h("div.actions", h("a.btn", { href: "#/runs" }, "‹ Runs"),
+    h("div.page-head", h("h1", `Run ${id}`, " ", pill(outcomeOf(run))), h("div.actions", h("a.btn", { href: "#/runs" }, "‹ Runs"),
       h("a.btn", { href: `#/compare?ids=${id}` }, "Compare with…"))),
     h("div.detail-grid",
       h("section.card", h("h2", "Metadata"), h("dl.meta", meta.map(([k, v]) => [h("dt", k), h("dd", v)]))),
@@ -79,7 +81,7 @@ export async function render(main, { parts }) {
     h("section.card",
       h("div.card-head", h("h2", "Signals ", h("small.muted", "drag to zoom · wheel zooms · shift-drag pans · double-click resets")),
         h("div.actions", windowInfo, resetBtn, csvLink, npzLink, pngBtn)),
-      plotsEl),
+      chooserSlot, plotsEl),
     h("section.card", h("h2", `Events (${events.length})`), timeline));
 
   for (const e of events) {
@@ -107,20 +109,29 @@ export async function render(main, { parts }) {
     plotsEl.append(h("p.muted", run.status === "running" || run.status === "queued" ? "The run has no stored samples yet." : "This run has no samples."));
   } else {
     const every = Math.max(1, Math.ceil(n / MAX_POINTS));
-    const s = await api.samples(id, { every });
+    const [s, meta] = await Promise.all([api.samples(id, { every }), runMeta(id).catch(() => null)]);
     const t = toPlot(s.cols.t);
     tMin = t[0] ?? 0; tMax = t[t.length - 1] ?? 0;
     setWindow(tMin, tMax);
     const empty = [];
-    for (const g of plotGroups(s.columns)) {
+    const groups = [];
+    for (const g of plotGroups(s.columns, meta)) {
       // channels without a single number (e.g. δ in plain mode) are listed, not drawn
       const keep = g.series.map((ser) => ({ ser, y: toPlot(ser.col ? s.cols[ser.col] : ser.derive(s.cols), g.scale) }))
         .filter(({ ser, y }) => (y.some((v) => v != null) ? true : (empty.push(ser.col || ser.label), false)));
-      if (!keep.length) continue;
+      if (keep.length) groups.push({ g, keep });
+    }
+    const chooser = signalChooser(h, groups.map(({ g }) => g), session && session.user, "run", (gid, on) => {
+      const box = plotsEl.querySelector(`[data-plot="${gid}"]`);
+      if (box) { box.hidden = !on; if (on) requestAnimationFrame(onResize); }
+    });
+    chooserSlot.append(chooser.el);
+    for (const { g, keep } of groups) {
       const box = h("div.plot-box", { dataset: { plot: g.id } });
+      box.hidden = !chooser.shown(g);
       plotsEl.append(box);
       const u = timePlot(box, {
-        title: g.title, height: 150, syncKey: `run-${id}`, link,
+        title: g.title, yLabel: g.yLabel, syncKey: `run-${id}`, link,
         markers: () => events.filter((e) => e.t != null),
         series: keep.map(({ ser }) => ({ label: ser.label, color: sideColor(ser.side), dash: ser.dash })),
         data: [t, ...keep.map(({ y }) => y)],
@@ -133,7 +144,7 @@ export async function render(main, { parts }) {
     plotsEl.dataset.every = String(every);
   }
   // LinkedX.apply(null, ...) sets every plot (no source to skip).
-  const onResize = () => fitWidth(plots);
+  function onResize() { fitWidth(plots); }
   addEventListener("resize", onResize);
   requestAnimationFrame(onResize);
 

@@ -1,10 +1,13 @@
 // Runs page: filterable, sortable, paged table; select 2-4 runs to compare.
 import * as api from "./api.js";
 import { GROUPS } from "./live.js";
-import { clear, field, fmt, fmtTime, h, pill, select } from "./util.js";
+import { flatten } from "./channels.js";
+import { clear, field, fmt, fmtTime, h, outcomeOf, pill, select } from "./util.js";
 
 const PAGE = 25;
 const STATUSES = ["", "queued", "running", "completed", "stopped", "failed", "aborted", "cancelled"];
+const OUTCOMES = ["", "completed", "completed_with_faults", "estopped", "degraded", "stopped", "failed", "aborted", "queued", "running", "cancelled"];
+// Sorting is done by the server (GET /runs?sort=), so it covers every page, not just this one.
 const state = { filters: {}, offset: 0, sort: { key: "id", dir: -1 }, selected: new Set() };
 
 const COLUMNS = [
@@ -16,10 +19,10 @@ const COLUMNS = [
   { key: "group", label: "group" },
   { key: "period_s", label: "T (ms)", num: true, fmt: (v) => fmt(v * 1000) },
   { key: "duration_s", label: "dur (s)", num: true, fmt: (v) => fmt(v) },
-  { key: "status", label: "status", cell: (r) => pill(r.status) },
-  { key: "err_yaw", label: "max err yaw (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.yaw, fmt: (v) => fmt(v, 3) },
-  { key: "err_pitch", label: "max err pitch (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.pitch, fmt: (v) => fmt(v, 3) },
-  { key: "tags", label: "tags", cell: (r) => (r.tags || []).map((t) => h("span.tag", t)) },
+  { key: "outcome", label: "outcome", cell: (r) => pill(outcomeOf(r)) },
+  { key: "metrics.tracking_error_max_deg.yaw", label: "max err yaw (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.yaw, fmt: (v) => fmt(v, 3) },
+  { key: "metrics.tracking_error_max_deg.pitch", label: "max err pitch (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.pitch, fmt: (v) => fmt(v, 3) },
+  { key: "tags", label: "tags", nosort: true, cell: (r) => (r.tags || []).map((t) => h("span.tag", t)) },
 ];
 
 export async function render(main) {
@@ -30,6 +33,8 @@ export async function render(main) {
     field("Scenario", scenarioSel),
     field("Mode", select("mode", ["", "encrypted", "plain"], f.mode || "")),
     field("Group", select("group", ["", ...GROUPS.map((g) => g.value)], f.group || "")),
+    field("Outcome", select("outcome", OUTCOMES, f.outcome || "")),
+    field("Kind", select("kind", ["", "batch", "realtime"], f.kind || "")),
     field("Status", select("status", STATUSES, f.status || "")),
     field("Tag", h("input", { name: "tag", value: f.tag || "", placeholder: "tag" })),
     field("From", h("input", { name: "since", type: "date", value: f.since || "" })),
@@ -42,8 +47,15 @@ export async function render(main) {
   const pager = h("div.pager#runs-pager");
   const compareBtn = h("button.btn.btn-primary#compare-selected", { type: "button", disabled: true, on: { click: () => { location.hash = `#/compare?ids=${[...state.selected].join(",")}`; } } }, "Compare selected");
   const selInfo = h("span.muted#selection-info");
+  // any stored metric can be the sort key (the list is learnt from the runs seen)
+  const metricSel = h("select#sort-metric", { "aria-label": "sort by metric" }, h("option", { value: "" }, "sort by metric…"));
+  const knownMetrics = new Set();
+  metricSel.addEventListener("change", () => {
+    if (!metricSel.value) return;
+    state.sort = { key: `metrics.${metricSel.value}`, dir: -1 }; state.offset = 0; load();
+  });
   main.append(h("section.card",
-    h("div.card-head", h("h2", "Runs"), h("div.actions", selInfo, compareBtn)),
+    h("div.card-head", h("h2", "Runs"), h("div.actions", metricSel, selInfo, compareBtn)),
     form, h("div.table-wrap", table), pager));
 
   api.scenarios().then((r) => {
@@ -68,22 +80,15 @@ export async function render(main) {
   let rows = [];
   function draw() {
     const { key, dir } = state.sort;
-    const col = COLUMNS.find((c) => c.key === key) || COLUMNS[0];
-    const get = col.get || ((r) => r[col.key]);
-    const sorted = [...rows].sort((a, b) => {
-      const x = get(a), y = get(b);
-      if (x == null && y == null) return 0;
-      if (x == null) return 1;
-      if (y == null) return -1;
-      return (x < y ? -1 : x > y ? 1 : 0) * dir;
-    });
     const head = h("tr", h("th", h("span.sr-only", "select")), COLUMNS.map((c) => {
       const active = c.key === key;
+      if (c.nosort) return h("th", c.label);
       return h("th", { class: c.num ? "num" : "", "aria-sort": active ? (dir > 0 ? "ascending" : "descending") : "none" },
-        h("button.sort", { type: "button", on: { click: () => { state.sort = { key: c.key, dir: active ? -dir : (c.num ? -1 : 1) }; draw(); } } },
+        h("button.sort", { type: "button", dataset: { sort: c.key }, on: { click: () => { state.sort = { key: c.key, dir: active ? -dir : (c.num ? -1 : 1) }; state.offset = 0; load(); } } },
           c.label, active ? (dir > 0 ? " ▲" : " ▼") : ""));
     }));
-    const body = sorted.map((r) => h("tr", { dataset: { runId: r.id } },
+    const extraSort = !COLUMNS.some((c) => c.key === key) ? h("caption.muted#sort-info", `sorted by ${key} ${dir > 0 ? "▲" : "▼"}`) : null;
+    const body = rows.map((r) => h("tr", { dataset: { runId: r.id } },
       h("td", h("input", { type: "checkbox", "aria-label": `select run ${r.id}`, checked: state.selected.has(r.id),
         on: { change: (e) => { if (e.target.checked) state.selected.add(r.id); else state.selected.delete(r.id); updateSelection(); } } })),
       COLUMNS.map((c) => {
@@ -91,18 +96,21 @@ export async function render(main) {
         const content = c.cell ? c.cell(r) : c.key === "id" ? h("a", { href: `#/runs/${r.id}` }, String(r.id)) : c.fmt ? c.fmt(v) : v ?? "—";
         return h("td", { class: c.num ? "num" : "" }, content);
       })));
-    clear(table).append(h("thead", head), h("tbody", body.length ? body : h("tr", h("td.muted", { colspan: COLUMNS.length + 1 }, "No runs match."))));
+    clear(table).append(extraSort || "", h("thead", head), h("tbody", body.length ? body : h("tr", h("td.muted", { colspan: COLUMNS.length + 1 }, "No runs match."))));
     updateSelection();
   }
 
   async function load() {
-    const q = { ...state.filters, limit: PAGE, offset: state.offset };
+    const q = { ...state.filters, limit: PAGE, offset: state.offset, sort: `${state.sort.dir < 0 ? "-" : ""}${state.sort.key}` };
     if (q.since) q.since = `${q.since}T00:00:00`;
     if (q.until) q.until = `${q.until}T23:59:59`;
     try {
       const r = await api.listRuns(q);
       const { items, total } = api.listOf(r, "runs");
       rows = items;
+      for (const r of rows) for (const [k, v] of Object.entries(flatten(r.metrics || {}))) {
+        if (typeof v === "number" && !knownMetrics.has(k)) { knownMetrics.add(k); metricSel.append(h("option", { value: k }, k)); }
+      }
       draw();
       const page = Math.floor(state.offset / PAGE) + 1, pages = Math.max(1, Math.ceil(total / PAGE));
       clear(pager).append(
@@ -110,7 +118,7 @@ export async function render(main) {
         h("span.muted", ` page ${page} of ${pages} · ${total} runs `),
         h("button.btn", { type: "button", disabled: state.offset + PAGE >= total, on: { click: () => { state.offset += PAGE; load(); } } }, "Next ›"));
     } catch (e) {
-      clear(table).append(h("tbody", h("tr", h("td.error", e.message))));
+      clear(table).append(h("tbody", h("tr", h("td.error#runs-error", e.message))));
     }
   }
   await load();

@@ -96,3 +96,31 @@ export function select(name, options, value) {
   }
   return el;
 }
+
+/** A run's outcome (issue 10's shared contract), falling back to its status. */
+export const outcomeOf = (r) => (r && (r.outcome || r.status)) || "unknown";
+
+/** mm:ss (or h:mm:ss) of a duration in seconds. */
+export function clock(sec) {
+  if (!Number.isFinite(sec) || sec < 0) return "—";
+  const s = Math.round(sec), hh = Math.floor(s / 3600), mm = Math.floor((s % 3600) / 60), ss = s % 60;
+  const p = (n) => String(n).padStart(2, "0");
+  return hh ? `${hh}:${p(mm)}:${p(ss)}` : `${mm}:${p(ss)}`;
+}
+
+/**
+ * Disable a control the user's role cannot use, with a tooltip that says why
+ * (role ranks: viewer < operator < admin).
+ */
+export function requireRole(el, user, role, what) {
+  const rank = { viewer: 0, operator: 1, admin: 2 };
+  const ok = user && (rank[user.role] ?? -1) >= rank[role];
+  if (!ok && el) {
+    el.disabled = true;
+    const why = `${what || "This control"} needs the ${role} role; you are ${user ? user.role : "not logged in"}`;
+    el.title = why;
+    el.dataset.disabledReason = why;
+    el.setAttribute("aria-disabled", "true");
+  }
+  return !!ok;
+}
