@@ -293,6 +293,11 @@ class EncryptedJointController:
         """τ̂_e,own of the last step (what :meth:`outgoing` sends next)."""
         return self._tau_e_own
 
+    @property
+    def peer_theta(self) -> float | None:
+        """θ_peer as the plant side decrypted it on arrival (None before the first one)."""
+        return float(self._peer_values[0]) if self._foreign else None
+
     def restart(self, theta_own: float, observers: tuple[float, float, float] = (0.0, 0.0, 0.0)
                 ) -> None:
         """Bumpless restart after a hold: e = θ_peer − θ_own, ė = 0, (q, z, i) given.

@@ -107,6 +107,11 @@ class PlainJointController:
         """τ̂_e,own of the last step (what :meth:`outgoing` sends next)."""
         return self._tau_own
 
+    @property
+    def peer_theta(self) -> float | None:
+        """θ_peer of the latest peer message (None before the first one)."""
+        return self._theta_peer if self._have_peer else None
+
     def outgoing(self, theta_own: float) -> PeerMessage:
         """The message for the peer at step k: θ_own,k and τ̂_e,own,k−1."""
         return PeerMessage(float(theta_own), self._tau_own, 0)

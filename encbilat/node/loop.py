@@ -46,6 +46,7 @@ from encbilat.control.interface import JointController, PeerMessage
 from encbilat.control.plain import PlainJointController
 from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
 from encbilat.node.config import NodeConfig
+from encbilat.node.resync import ResyncRamp
 from encbilat.node.safety import SafetyMonitor, SafetyState
 from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder
 
@@ -131,6 +132,7 @@ class RealtimeNode:
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
         self._bumpless = False
+        self._resync: ResyncRamp | None = None  # the follower's ramp back to the leader
 
     # ------------------------------------------------------------------ commands
     def command(self, cmd: dict) -> None:
@@ -409,6 +411,8 @@ class RealtimeNode:
                     # peer's next data packet instead of stepping Φ on θ_peer = 0.
                     self._last_peer_data_step = -1
                     self._bumpless = True
+                    if self.role == "follower":
+                        self._resync = ResyncRamp(self.cfg.period_s)
             elif name == "rotate":
                 self._start_rotation()
             elif name == "stop":
@@ -476,6 +480,26 @@ class RealtimeNode:
             # Back to the bilateral controller's J̄ for a bumpless resume.
             self._observers[joint] = (q - dj * prm.g_d * omega[j], z - dj * prm.g_r * omega[j], i)
         return out
+
+    def _resync_step(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
+                     ) -> np.ndarray:
+        # After a resume the follower's position loop follows a speed-limited ramp to the
+        # leader (encbilat.node.resync); it sends heartbeats only, so the leader holds
+        # until the ramp is done and both restart bumplessly.
+        ramp = self._resync
+        assert ramp is not None
+        cmd = self._hold_currents(theta, omega, f_hat)
+        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in JOINTS]
+        if any(p is None for p in peer):
+            return cmd  # no leader angle yet: hold where the arm is
+        self._hold_angles = ramp.step(peer, theta)
+        if ramp.done:
+            self._resync = None
+            self._hold_ctrl = None
+            self._hold_angles = None
+            self._event("resynced", f"follower at the leader after {ramp.steps} ramp steps "
+                        f"(record step {self._k - self.setup.preroll_steps})")
+        return cmd
 
     # ------------------------------------------------------------------ loop
     def run(self) -> NodeResult:
@@ -589,6 +613,8 @@ class RealtimeNode:
                     # No peer input yet: stepping Φ on a made-up θ_peer = 0 would kick the
                     # error states. Hold still (on the brake in the pre-roll) until it comes.
                     cmd = self._hold_currents(theta, omega, f_hat) if k >= pre else cmd
+                elif state == SafetyState.RUNNING and self._resync is not None:
+                    cmd = self._resync_step(theta, omega, f_hat)
                 elif state == SafetyState.RUNNING:
                     if self._bumpless:
                         # First step after a resume: e = θ_peer − θ_own, ė = 0, and the
@@ -619,7 +645,7 @@ class RealtimeNode:
                 late_step = (t_written - deadline) > T
                 miss = late_step or after_skip
                 after_skip = False
-                if state == SafetyState.RUNNING and self._ctrl:
+                if state == SafetyState.RUNNING and self._ctrl and self._resync is None:
                     values: list[Any] = []
                     for j, joint in enumerate(JOINTS):
                         msg = self._ctrl[joint].outgoing(float(theta[j]))
