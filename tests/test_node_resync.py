@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from encbilat.node.resync import RESYNC_MAX_SPEED_DEG_S, ResyncRamp
+from encbilat.node.resync import RESYNC_CRUISE_FRACTION, RESYNC_MAX_SPEED_DEG_S, ResyncRamp
 from tests.node_helpers import (
     ESTOP_CODE,
     RUN_CODE,
@@ -45,8 +45,8 @@ def test_ramp_profile_respects_speed_and_reaches_the_goal() -> None:
             break
     assert ramp.done
     v = np.abs(np.diff(np.array(xs), axis=0)) / T
-    assert np.degrees(v.max()) <= RESYNC_MAX_SPEED_DEG_S * 0.6 + 1e-9
-    np.testing.assert_allclose(xs[-1], goal, atol=np.radians(1.0))
+    assert np.degrees(v.max()) <= RESYNC_MAX_SPEED_DEG_S * RESYNC_CRUISE_FRACTION + 1e-9
+    np.testing.assert_allclose(xs[-1], goal, atol=np.radians(0.5))
     # an arm that lags far behind keeps the ramp from finishing
     lagging = ResyncRamp(T)
     for _ in range(500):

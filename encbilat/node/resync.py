@@ -35,17 +35,25 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["RESYNC_CRUISE_FRACTION", "RESYNC_MAX_ACCEL_DEG_S2", "RESYNC_MAX_SPEED_DEG_S",
-           "RESYNC_TOLERANCE_DEG", "ResyncRamp"]
+__all__ = [
+    "RESYNC_ARM_TOLERANCE_DEG",
+    "RESYNC_CRUISE_FRACTION",
+    "RESYNC_MAX_ACCEL_DEG_S2",
+    "RESYNC_MAX_SPEED_DEG_S",
+    "RESYNC_TOLERANCE_DEG",
+    "ResyncRamp",
+]
 
 #: The follower's speed stays below this while it re-synchronizes (°/s).
-RESYNC_MAX_SPEED_DEG_S = 20.0
+RESYNC_MAX_SPEED_DEG_S = 30.0
 #: The ramp target's cruise speed as a fraction of the maximum (tracking margin).
-RESYNC_CRUISE_FRACTION = 0.6
+RESYNC_CRUISE_FRACTION = 0.75
 #: The ramp target's largest acceleration (°/s²).
-RESYNC_MAX_ACCEL_DEG_S2 = 40.0
-#: Synchronized: target at the leader and the arm within this of it, on every joint (°).
-RESYNC_TOLERANCE_DEG = 1.0
+RESYNC_MAX_ACCEL_DEG_S2 = 90.0
+#: Synchronized: the target is within this of the leader on every joint (°) ...
+RESYNC_TOLERANCE_DEG = 0.5
+#: ... and the arm within this of the leader (the restart closes the rest gently) (°).
+RESYNC_ARM_TOLERANCE_DEG = 2.0
 _SETTLE_STEPS = 3  # consecutive steps within the tolerance before the restart
 
 
@@ -57,18 +65,21 @@ class ResyncRamp:
         max_speed_deg_s: the follower's documented speed limit; the target cruises at
             :data:`RESYNC_CRUISE_FRACTION` of it.
         max_accel_deg_s2: the target's acceleration limit.
-        tolerance_deg: how close target, arm and leader must be to count as synchronized.
+        tolerance_deg: how close the target must be to the leader to count as synchronized.
+        arm_tolerance_deg: how close the arm must be to the leader then.
     """
 
     def __init__(self, period_s: float, *, max_speed_deg_s: float = RESYNC_MAX_SPEED_DEG_S,
                  max_accel_deg_s2: float = RESYNC_MAX_ACCEL_DEG_S2,
-                 tolerance_deg: float = RESYNC_TOLERANCE_DEG) -> None:
+                 tolerance_deg: float = RESYNC_TOLERANCE_DEG,
+                 arm_tolerance_deg: float = RESYNC_ARM_TOLERANCE_DEG) -> None:
         if not (period_s > 0 and max_speed_deg_s > 0 and max_accel_deg_s2 > 0):
             raise ValueError("ResyncRamp: period, speed and acceleration must be > 0")
         self.period_s = float(period_s)
         self.cruise = math.radians(max_speed_deg_s) * RESYNC_CRUISE_FRACTION
         self.accel = math.radians(max_accel_deg_s2)
         self.tol = math.radians(tolerance_deg)
+        self.arm_tol = math.radians(arm_tolerance_deg)
         self._x: np.ndarray | None = None
         self._v = np.zeros(2)
         self._settled = 0
@@ -104,6 +115,6 @@ class ResyncRamp:
         self._v = np.where(arrive & (np.abs(self._v) <= a * T * 2), 0.0, self._v)
         self.steps += 1
         ok = bool(np.all(np.abs(goal - self._x) <= self.tol)
-                  and np.all(np.abs(th - goal) <= self.tol))
+                  and np.all(np.abs(th - goal) <= self.arm_tol))
         self._settled = self._settled + 1 if ok else 0
         return self._x.copy()
