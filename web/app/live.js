@@ -95,7 +95,19 @@ export async function render(main, ctx = {}) {
   const ring = new Ring(RING, liveCols);
 
   // ---- layout --------------------------------------------------------------------
-  const scene = h("iframe#scene", { src: "/viser/", title: "3D scene of the leader and follower arms", loading: "eager" });
+  // The 3D scene renders continuously (WebGL); on a machine without a GPU it competes
+  // with the console for the page's main thread, so it can be switched off (per user).
+  const sceneKey = `encbilat.scene.${user ? user.name : "anonymous"}`;
+  let sceneOn = localStorage.getItem(sceneKey) !== "off";
+  const scene = h("iframe#scene", { src: sceneOn ? "/viser/" : "about:blank", title: "3D scene of the leader and follower arms", loading: "eager" });
+  const sceneToggle = h("button.btn.btn-small#scene-toggle", { type: "button", on: { click: () => {
+    sceneOn = !sceneOn;
+    try { localStorage.setItem(sceneKey, sceneOn ? "on" : "off"); } catch { /* private mode */ }
+    scene.src = sceneOn ? "/viser/" : "about:blank";
+    scene.hidden = !sceneOn;
+    sceneToggle.textContent = sceneOn ? "Hide 3D" : "Show 3D";
+  } } }, sceneOn ? "Hide 3D" : "Show 3D");
+  scene.hidden = !sceneOn;
   const plotsEl = h("div.plots#live-plots", { dataset: { samples: "0" } });
   const counters = h("dl.counters#counters");
   const runBox = h("div#active-run", h("p.muted", "No trial running."));
@@ -123,7 +135,7 @@ export async function render(main, ctx = {}) {
 
   const chooserSlot = h("div#live-chooser");
   main.append(h("div.live-grid",
-    h("section.card.scene-card", h("h2", "3D scene"), scene),
+    h("section.card.scene-card", h("div.card-head", h("h2", "3D scene"), sceneToggle), scene),
     h("aside.side",
       h("section.card", h("h2", "Trial"), form, runBox),
       h("section.card", h("h2", "Safety"), safetyBox, nodeBox),

@@ -4,7 +4,8 @@ import { GROUPS } from "./live.js";
 import { flatten } from "./channels.js";
 import { clear, field, fmt, fmtTime, h, outcomeOf, pill, select } from "./util.js";
 
-const PAGE = 25;
+const DEFAULT_PAGE = 25;
+let PAGE = DEFAULT_PAGE;
 const STATUSES = ["", "queued", "running", "completed", "stopped", "failed", "aborted", "cancelled"];
 const OUTCOMES = ["", "completed", "completed_with_faults", "estopped", "degraded", "stopped", "failed", "aborted", "queued", "running", "cancelled"];
 // Sorting is done by the server (GET /runs?sort=), so it covers every page, not just this one.
@@ -25,7 +26,10 @@ const COLUMNS = [
   { key: "tags", label: "tags", nosort: true, cell: (r) => (r.tags || []).map((t) => h("span.tag", t)) },
 ];
 
-export async function render(main) {
+export async function render(main, { query } = {}) {
+  // #/runs?limit=N sets the page size (1–500)
+  const lim = Number(query && query.get("limit"));
+  PAGE = Number.isInteger(lim) && lim >= 1 && lim <= 500 ? lim : DEFAULT_PAGE;
   const f = state.filters;
   const scenarioSel = select("scenario", [""], f.scenario || "");
   const form = h("form.filters#run-filters", { on: { submit: (e) => { e.preventDefault(); readFilters(); state.offset = 0; load(); } } },
