@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from server.scene import Scene
     from server.supervisor import Supervisor
 
-__all__ = ["SceneBridge", "scene_telemetry"]
+__all__ = ["SceneBridge", "contact_of", "environment_of", "scene_telemetry"]
 
 log = logging.getLogger("encbilat.server.scene")
 
@@ -83,6 +83,50 @@ def scene_telemetry(snapshot: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def environment_of(config: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The follower's world of a run config: ``{kind, axis, angle_rad, direction}``.
+
+    ``kind`` is the scenario's environment (free, hard, soft), the block sits on ``axis``
+    at ``angle_rad``; ``direction`` is +1 when the material lies beyond the angle
+    (larger angles), −1 below it (as the trial runner builds the block). ``None`` when
+    the scenario cannot be resolved (a backend may know scenarios encbilat does not).
+
+    Example:
+        >>> env = environment_of({"scenario": "hard-contact"})
+        >>> env["kind"], env["axis"], round(math.degrees(env["angle_rad"]))
+        ('hard', 'yaw', 20)
+    """
+    try:
+        from encbilat.trial import TrialConfig
+
+        kwargs = {k: config[k] for k in ("scenario", "overrides") if config.get(k) is not None}
+        sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
+        angle = math.radians(float(sc.block_angle_deg))
+        center = math.radians(float(getattr(sc, f"{sc.block_axis}_center_deg")))
+    except Exception:
+        return None
+    return {"kind": str(sc.environment), "axis": str(sc.block_axis), "angle_rad": angle,
+            "direction": 1 if angle >= center else -1}
+
+
+def contact_of(env: Mapping[str, Any] | None, telemetry: Mapping[str, Any]
+               ) -> tuple[bool, float] | None:
+    """(in contact, penetration in degrees) of the follower from its angle, or None.
+
+    Example:
+        >>> env = {"kind": "soft", "axis": "yaw", "angle_rad": 0.2, "direction": 1}
+        >>> contact_of(env, {"theta_f_yaw": 0.25})[0], contact_of(env, {"theta_f_yaw": 0.1})
+        (True, (False, 0.0))
+    """
+    if not env or env.get("kind") == "free":
+        return None
+    theta = _finite(telemetry.get(f"theta_f_{env['axis']}"))
+    if theta is None:
+        return None
+    pen = (theta - float(env["angle_rad"])) * int(env["direction"])
+    return pen >= 0.0, max(0.0, math.degrees(pen))
+
+
 class SceneBridge:
     """The app's scene: started on loopback, fed from the hub, wired to the supervisor.
 
@@ -103,6 +147,8 @@ class SceneBridge:
         self.scene: Scene | None = None
         self._last_version = -1
         self.targets_sent = 0
+        self._env_run: int | None = None
+        self._env: dict[str, Any] | None = None
 
     def start(self) -> Scene:
         """Start the scene and its feed; returns it."""
@@ -137,7 +183,45 @@ class SceneBridge:
         if version == self._last_version:
             return None
         self._last_version = version
-        return scene_telemetry(snap)
+        out = scene_telemetry(snap)
+        self._follow_environment(snap)
+        if "contact" not in out:
+            # the live state has no contact flag: derive it from the follower's angle
+            c = contact_of(self._env, out)
+            if c is not None:
+                out["contact"] = c[0]
+                if self._env and self._env["kind"] == "soft":
+                    out["sink_deg"] = c[1]
+        return out
+
+    def _follow_environment(self, snap: Mapping[str, Any]) -> None:
+        """Show the active real-time run's block (kind, angle) when the run changes."""
+        active = snap.get("active") or {}
+        rid = active.get("run_id") if isinstance(active, Mapping) else None
+        if rid == self._env_run:
+            return
+        self._env_run, self._env = rid, None
+        if rid is not None:
+            try:
+                from server import crud
+
+                with self.supervisor.storage.reader() as db:
+                    run = crud.get_run(db, int(rid))
+                self._env = environment_of((run or {}).get("config") or {})
+            except Exception:
+                log.exception("scene: the environment of run %s could not be read", rid)
+        scene = self.scene
+        if scene is None:
+            return
+        env = self._env
+        try:
+            # the scene draws blocks in the yaw plane; other axes are not drawn as one
+            if env and env["kind"] != "free" and env["axis"] == "yaw":
+                scene.set_environment(env["kind"], env["angle_rad"])
+            else:
+                scene.set_environment("free")
+        except Exception:
+            log.exception("scene: could not show the environment of run %s", rid)
 
     def _on_estop(self) -> None:
         def run() -> None:

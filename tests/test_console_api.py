@@ -106,3 +106,47 @@ def test_filters_kind_and_outcome(op: httpx.Client) -> None:
     assert [r["id"] for r in done["items"]] == [rid]
     assert op.get("/runs", params={"kind": "nope"}).status_code == 422
     assert op.get("/runs", params={"outcome": "nope"}).status_code == 422
+
+
+class _FakeScene:
+    def __init__(self) -> None:
+        self.envs: list[tuple[Any, ...]] = []
+
+    def set_environment(self, kind: str, block_angle_rad: float = 0.0) -> None:
+        self.envs.append((kind, block_angle_rad))
+
+
+def test_scene_shows_the_runs_block_and_live_contact(tmp_path: Any) -> None:
+    import math
+    from types import SimpleNamespace
+
+    from server import crud
+    from server.live import LiveHub
+    from server.scene_feed import SceneBridge
+    from server.storage import Storage
+
+    storage = Storage(tmp_path / "lab.db").open()
+    try:
+        rid = storage.write(lambda db: crud.create_run(
+            db, kind="realtime", scenario="soft-contact", mode="plain", group="ffdhe2048",
+            period_s=0.01, duration_s=5.0, config={"scenario": "soft-contact"},
+            operator="t"))
+        hub = LiveHub()
+        bridge = SceneBridge(hub, SimpleNamespace(storage=storage))  # type: ignore[arg-type]
+        bridge.scene = _FakeScene()  # type: ignore[assignment]
+        hub.publish({"active": {"run_id": rid, "kind": "realtime", "theta_f_yaw": 0.0}})
+        out = bridge._source()
+        assert out is not None and out["contact"] is False
+        kind, angle = bridge.scene.envs[-1]
+        assert kind == "soft" and math.isclose(math.degrees(angle), 20.0)
+        # the follower pushes 3° into the sponge: contact, and the sponge sinks by 3°
+        hub.publish({"active": {"run_id": rid, "kind": "realtime",
+                                "theta_f_yaw": math.radians(23.0)}})
+        out = bridge._source()
+        assert out["contact"] is True and math.isclose(out["sink_deg"], 3.0)
+        assert len(bridge.scene.envs) == 1  # placed once per run
+        hub.publish({"active": None})
+        bridge._source()
+        assert bridge.scene.envs[-1][0] == "free"
+    finally:
+        storage.close()

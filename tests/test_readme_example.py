@@ -34,7 +34,7 @@ def test_readme_lab_example_runs(lab: LabServer) -> None:
     out = io.StringIO()
     ns: dict = {}
     with contextlib.redirect_stdout(out):
-        exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - our own README
+        exec(compile(code, "README.md", "exec"), ns)  # our own README, verbatim
     printed = out.getvalue()
     assert "100%" in printed  # the progress callback ran to the end
     run, other = ns["run"], ns["other"]
