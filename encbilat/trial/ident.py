@@ -50,6 +50,7 @@ __all__ = [
     "IdentResult",
     "IdentSettings",
     "default_f_hat",
+    "fit_from_records",
     "fit_pitch",
     "fit_yaw",
     "identify",
@@ -378,6 +379,78 @@ def fit_pitch(
         a_g=a_g, b_g=b_g, c_g=c_g, a_f=a_f, b_f=b_f, c_f=c_f, d_f=d_f, e_f=e_f
     )
     return model, {"static_rms_nm": _rms(res_s), "velocity_rms_nm": _rms(res_v)}
+
+
+def fit_from_records(
+    static: dict[str, Array], velocity: dict[str, Array], *, g_d: float | None = None
+) -> dict[str, Any]:
+    """Fit both joints from stored identification records (as ``run_ident_trial`` writes).
+
+    Args:
+        static: columns of an ``ident-static`` run: ``t``, ``theta_f_{ax}``,
+            ``tau_d_f_{ax}``, ``label_{ax}`` (the hold index, −1 outside the windows).
+        velocity: the same columns (plus ``omega_f_{ax}``) of an ``ident-velocity`` run.
+        g_d: the identification loop's DOB cut-off (default :class:`IdentSettings`'s).
+
+    Returns:
+        ``{"models": {ax: coefficients}, "residuals": {ax: {...}}, "points": {ax:
+        {"theta": {"x", "y"}, "omega": {"x", "y"}}}}`` — the measured static means
+        (θ, τ̂_d) and the velocity samples (ω, τ̂_d minus the fitted static part).
+
+    Raises:
+        ConfigError: a column is missing or a record has no identification window.
+    """
+    g = IdentSettings().g_d if g_d is None else float(g_d)
+    models: dict[str, Any] = {}
+    residuals: dict[str, Any] = {}
+    points: dict[str, Any] = {}
+    for ax in ("yaw", "pitch"):
+        need_s = ("t", f"theta_f_{ax}", f"tau_d_f_{ax}", f"label_{ax}")
+        need_v = (*need_s, f"omega_f_{ax}")
+        for name, rec, need in (("static", static, need_s), ("velocity", velocity, need_v)):
+            missing = [c for c in need if c not in rec]
+            if missing:
+                raise ConfigError(f"fit: the {name} record has no column(s) {missing}; "
+                                  f"use an ident-{name} run")
+        lab_s = np.asarray(static[f"label_{ax}"])
+        th_s = np.asarray(static[f"theta_f_{ax}"], float)
+        td_s = np.asarray(static[f"tau_d_f_{ax}"], float)
+        th_m, td_m = [], []
+        for m in np.unique(lab_s[lab_s >= 0]):
+            sel = (lab_s == m) & np.isfinite(th_s) & np.isfinite(td_s)
+            if sel.any():
+                th_m.append(float(th_s[sel].mean()))
+                td_m.append(float(td_s[sel].mean()))
+        if len(th_m) < 4:
+            raise ConfigError(f"fit: the static record has {len(th_m)} {ax} holds; need ≥ 4")
+        t_v = np.asarray(velocity["t"], float)
+        T = float(np.median(np.diff(t_v))) if t_v.size > 1 else 0.0
+        if not T > 0:
+            raise ConfigError("fit: the velocity record has no time steps")
+        ok = np.isfinite(np.asarray(velocity[f"theta_f_{ax}"], float))
+        th_v = np.asarray(velocity[f"theta_f_{ax}"], float)[ok]
+        w_v = np.asarray(velocity[f"omega_f_{ax}"], float)[ok]
+        td_v = np.asarray(velocity[f"tau_d_f_{ax}"], float)[ok]
+        lab_v = np.asarray(velocity[f"label_{ax}"])[ok]
+        sel = lab_v >= 0
+        if sel.sum() < 10:
+            raise ConfigError(f"fit: the velocity record has no {ax} constant-speed window")
+        vel = {"theta": th_v[sel], "omega": w_v[sel], "tau_d": td_v[sel],
+               "theta_f": _lowpass(th_v, g, T)[sel], "omega_f": _lowpass(w_v, g, T)[sel]}
+        st = {"theta": np.array(th_m), "tau_d": np.array(td_m)}
+        model, res = (fit_yaw if ax == "yaw" else fit_pitch)(st, vel)  # type: ignore[operator]
+        c = model.coefficients()
+        models[ax] = c
+        residuals[ax] = res
+        static_part = (c["a_c"] * vel["theta_f"] + c["b_c"] if ax == "yaw" else
+                       c["a_g"] * np.sin(c["b_g"] * vel["theta_f"] + c["c_g"]))
+        step = max(1, int(sel.sum()) // 400)  # enough points to see the fit
+        points[ax] = {
+            "theta": {"x": st["theta"].tolist(), "y": st["tau_d"].tolist()},
+            "omega": {"x": vel["omega_f"][::step].tolist(),
+                      "y": (vel["tau_d"] - static_part)[::step].tolist()},
+        }
+    return {"models": models, "residuals": residuals, "points": points}
 
 
 @dataclass

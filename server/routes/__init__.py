@@ -11,6 +11,7 @@ from server.routes import (
     keys,
     live,
     login,
+    model_fit,
     models,
     runs,
     safety,
@@ -23,5 +24,5 @@ __all__ = ["ROUTERS"]
 ROUTERS: list[APIRouter] = [
     health.router, login.router, tokens.router, runs.router, samples.router,
     compare.router, keys.router, models.router, safety.router, live.router,
-    columns.router,
+    columns.router, model_fit.router,
 ]

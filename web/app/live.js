@@ -80,6 +80,14 @@ export function runTimes(e, run, nowMs = Date.now()) {
   return { progress: p, elapsed, remaining };
 }
 
+/** "elapsed 0:12 of 0:40 · remaining 0:28" (real time) or, for a batch trial whose
+ * wall time differs from its trial time, "elapsed 0:07 · remaining 0:03 · 6 s trial". */
+export function progressText(tm, total, realtime) {
+  const rem = tm.remaining == null ? "estimating…" : clock(tm.remaining);
+  if (realtime) return `elapsed ${clock(tm.elapsed)}${total ? ` of ${clock(total)}` : ""} · remaining ${rem}`;
+  return `elapsed ${clock(tm.elapsed)} · remaining ${rem}${total ? ` · ${fmt(total)} s trial` : ""}`;
+}
+
 export async function render(main, ctx = {}) {
   const user = ctx.session && ctx.session.user;
   const disposers = [];
@@ -277,7 +285,7 @@ export async function render(main, ctx = {}) {
         h("progress", { max: 1, value: p ?? 0, "aria-label": "trial progress" }),
         h("span.num#progress-pct", p == null ? "—" : `${(p * 100).toFixed(0)} %`),
         h("span.times.muted#progress-times", e.ended ? `ended · ${outcomeOf(e).replace(/_/g, " ")}`
-          : `elapsed ${clock(tm.elapsed)}${total ? ` of ${clock(total)}` : ""} · remaining ${tm.remaining == null ? "estimating…" : clock(tm.remaining)}`)));
+          : progressText(tm, total, runInfo && runInfo.kind === "realtime"))));
     const stop = document.getElementById("stop");
     stop.disabled = !running;
     requireRole(stop, user, "operator", "Stopping a trial");

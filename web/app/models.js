@@ -2,7 +2,7 @@
 // identification runs, fitted curves over the measured points.
 import * as api from "./api.js";
 import { fitWidth, paletteColor, timePlot, uPlot } from "./plots.js";
-import { clear, fmt, fmtTime, h, pill, toast } from "./util.js";
+import { clear, fmt, fmtTime, h, outcomeOf, pill, requireRole, select, toast } from "./util.js";
 
 /** f(θ, ω) of one joint's coefficient dict (yaw: cable+friction, pitch: gravity+friction). */
 export function fOf(c) {
@@ -24,17 +24,30 @@ function measured(run, joint, axis) {
   return Array.isArray(x) && Array.isArray(y) ? { x, y } : null;
 }
 
-export async function render(main) {
+/** The fitted curves of one joint: static part vs θ, friction vs ω (what the fit saw). */
+export function fitCurves(joint, c) {
+  const at = Math.atan;
+  const lin = (lo, hi) => Array.from({ length: 201 }, (_, i) => lo + ((hi - lo) * i) / 200);
+  const stat = joint === "pitch" ? (th) => c.a_g * Math.sin(c.b_g * th + c.c_g) : (th) => c.a_c * th + c.b_c;
+  const fric = joint === "pitch" ? (w) => c.a_f * at(c.b_f * w + c.c_f) + c.d_f * w + c.e_f : (w) => c.a_f * at(c.b_f * w + c.c_f) + c.d_f;
+  return { theta: { stat }, omega: { fric }, lin };
+}
+
+export async function render(main, { session } = {}) {
+  const user = session && session.user;
   const listEl = h("div#models-list");
+  const fitEl = h("div#model-fit");
   const identEl = h("div#ident-runs");
   const curvesEl = h("div.plots#model-curves");
   main.append(h("div.page-head", h("h1", "Plant models")),
     h("div.detail-grid",
       h("section.card.span2", h("h2", "Models (f̂ coefficients)"), listEl),
-      h("section.card", h("h2", "Identification runs"), identEl)),
+      h("section.card", h("h2", "Identification runs"), identEl),
+      h("section.card.span2", h("h2", "Fit a model on the server"), fitEl)),
     h("section.card", h("h2", "Fitted curves ", h("small.muted#curves-title", "choose a model")), curvesEl));
 
   let plots = [];
+  let fitPlots = [];
   async function showCurves(model) {
     for (const u of plots) u.destroy();
     plots = [];
@@ -87,12 +100,82 @@ export async function render(main) {
     h("div.actions", h("button.btn", { type: "button", on: { click: async () => {
       try { await api.clearDefaultModel(); toast("no default model: trials use their built-in f̂", "ok"); load(); } catch (e) { toast(e.message, "error"); }
     } } }, "Use built-in f̂ (clear default)")));
+    for (const b of listEl.querySelectorAll("button")) if (!/Curves/.test(b.textContent)) requireRole(b, user, "operator", "Changing the default model");
     const runs = api.listOf(ident).items;
-    clear(identEl).append(runs.length ? h("ul.plain", runs.map((r) => h("li", h("a", { href: `#/runs/${r.id}` }, `run ${r.id}`), ` ${r.scenario} `, pill(r.status))))
+    fitForm(runs);
+    clear(identEl).append(runs.length ? h("ul.plain", runs.map((r) => h("li", h("a", { href: `#/runs/${r.id}` }, `run ${r.id}`), ` ${r.scenario} `, pill(outcomeOf(r)))))
       : h("p.muted", "No identification runs yet (scenarios ident-static / ident-velocity)."));
     const def = items.find((m) => m.is_default) || items[0];
     if (def && !plots.length) showCurves(def);
   }
+  // ---- fit from an ident-static and an ident-velocity run ------------------------------
+  async function fitForm(runs) {
+    const done = runs.filter((r) => r.status === "completed");
+    const opts = (kind) => done.filter((r) => r.scenario === kind).map((r) => ({ value: r.id, label: `run ${r.id} · ${fmtTime(r.created)}` }));
+    const st = opts("ident-static"), ve = opts("ident-velocity");
+    if (fitEl.dataset.built === String(st.length + ve.length)) return; // keep a shown fit
+    fitEl.dataset.built = String(st.length + ve.length);
+    clear(fitEl);
+    if (!st.length || !ve.length) {
+      fitEl.append(h("p.muted#fit-missing", "A fit needs a completed ident-static and a completed ident-velocity run: start them on the Live page (kind batch)."));
+      return;
+    }
+    const sSel = select("static_run_id", st, st[0].value), vSel = select("velocity_run_id", ve, ve[0].value);
+    const nameIn = h("input", { name: "name", value: "fitted", maxlength: "100", required: true });
+    const defIn = h("input", { type: "checkbox", name: "make_default" });
+    const btn = h("button.btn.btn-primary#fit-go", { type: "submit" }, "Fit and store");
+    const out = h("div#fit-result");
+    const form = h("form.filters#fit-form", { on: { submit: async (e) => {
+      e.preventDefault();
+      btn.disabled = true;
+      clear(out).append(h("p.muted", "fitting on the server…"));
+      try {
+        const r = await api.post("models/fit", { static_run_id: Number(sSel.value), velocity_run_id: Number(vSel.value), name: nameIn.value.trim(), make_default: defIn.checked });
+        showFit(r, out);
+        toast(`model ${r.model ? r.model.id : ""} fitted from runs ${sSel.value} and ${vSel.value}`, "ok");
+        await load();
+      } catch (ex) { clear(out).append(h("p.error#fit-error", ex.message)); }
+      finally { btn.disabled = false; requireRole(btn, user, "operator", "Fitting a model"); }
+    } } },
+    h("label", "static run ", sSel), h("label", "velocity run ", vSel), h("label", "name ", nameIn),
+    h("label", defIn, " make it the default"), h("div.actions", btn));
+    requireRole(btn, user, "operator", "Fitting a model");
+    fitEl.append(form, out);
+  }
+
+  function showFit(r, out) {
+    for (const u of fitPlots) u.destroy();
+    fitPlots = [];
+    clear(out);
+    const res = r.residuals || {};
+    out.append(h("p#fit-summary", r.model ? `stored as model ${r.model.id} “${r.model.name}”` : "not stored", " · residual RMS: ",
+      Object.entries(res).map(([j, v]) => `${j} ${fmt(v.static_rms_nm)} / ${fmt(v.velocity_rms_nm)} Nm`).join(", ")));
+    const grid = h("div.plots#fit-plots");
+    out.append(grid);
+    for (const [joint, c] of Object.entries(r.models || {})) {
+      const pts = (r.points || {})[joint] || {};
+      const fc = fitCurves(joint, c);
+      for (const axis of ["theta", "omega"]) {
+        const p = pts[axis];
+        if (!p || !p.x.length) continue;
+        const lo = Math.min(...p.x), hi = Math.max(...p.x);
+        const xs = fc.lin(lo, hi);
+        const f = axis === "theta" ? fc.theta.stat : fc.omega.fric;
+        const order = p.x.map((_, i) => i).sort((a, b) => p.x[a] - p.x[b]);
+        const data = uPlot.join([[xs, xs.map(f)], [order.map((i) => p.x[i]), order.map((i) => p.y[i])]]);
+        const box = h("div.plot-box", { dataset: { plot: `fit-${joint}-${axis}` } });
+        grid.append(box);
+        const xl = axis === "theta" ? "θ [rad]" : "ω [rad/s]";
+        fitPlots.push(timePlot(box, {
+          title: `${joint}: ${axis === "theta" ? "static part (gravity / cable spring)" : "friction"} — fit over measured`,
+          xLabel: xl, yLabel: "τ̂d [Nm]", data,
+          series: [{ label: "fit", color: paletteColor(0), spanGaps: true }, { label: "measured", color: paletteColor(1), pointsOnly: true }],
+        }));
+      }
+    }
+    requestAnimationFrame(() => fitWidth(fitPlots));
+  }
+
   await load();
-  return () => { for (const u of plots) u.destroy(); };
+  return () => { for (const u of [...plots, ...fitPlots]) u.destroy(); };
 }
