@@ -65,6 +65,8 @@ from fastapi.responses import RedirectResponse, Response
 from starlette.requests import HTTPConnection, Request
 from starlette.websockets import WebSocketDisconnect
 
+from server.scene_roles import ViewerFrameFilter
+
 if TYPE_CHECKING:
     from server.scene import Scene
 
@@ -325,10 +327,15 @@ async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool 
                     continue
             await upstream.send(data)
 
+    # a viewer's browser gets the E-STOP disabled, not a button that does nothing
+    viewer_frames = ViewerFrameFilter() if read_only else None
+
     async def upstream_to_client() -> None:
         try:
             async for data in upstream:
                 if isinstance(data, bytes):
+                    if viewer_frames is not None:
+                        data = viewer_frames(data)
                     await websocket.send_bytes(data)
                 else:
                     await websocket.send_text(data)

@@ -180,12 +180,14 @@ export async function render(main, ctx = {}) {
   const chooser = signalChooser(h, groups, user, "live", (gid, on) => {
     const box = plotsEl.querySelector(`[data-plot="${gid}"]`);
     if (box) { box.hidden = !on; if (on) requestAnimationFrame(onResize); }
+    dirty = true;
   });
   chooserSlot.append(chooser.el);
   const colsOf = (g) => g.series.flatMap((x) => (x.col ? [x.col] : x.needs));
   function ensurePlots() {
     for (const g of groups) {
-      if (made.has(g.id) || !colsOf(g).some((c) => ring.has(c))) continue;
+      // only shown groups get a plot (a hidden one is made when the chooser turns it on)
+      if (made.has(g.id) || !chooser.shown(g) || !colsOf(g).some((c) => ring.has(c))) continue;
       made.add(g.id);
       const series = g.series.filter((x) => (x.col ? ring.has(x.col) : x.needs.every((c) => ring.has(c))));
       const box = h("div.plot-box", { dataset: { plot: g.id } });
