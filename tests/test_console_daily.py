@@ -276,7 +276,7 @@ def test_realtime_progress_estop_resume_texts(admin: Any, lab: Any) -> None:
     pg.wait_for_selector(f"#toast:has-text('trial {rid} e-stopped: currents zero; "
                          "resume or stop')")
     pg.wait_for_selector("#resume:has-text('Resume from e-stop')")
-    assert "30 °/s" in pg.inner_text("#resume-hint")
+    assert "45 °/s" in pg.inner_text("#resume-hint")
     shot(pg, "daily-09-estop")
     # a start during the e-stop explains itself in console terms
     pg.select_option("#trial-form select[name=kind]", "batch")

@@ -16,7 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from encbilat.node.resync import RESYNC_CRUISE_FRACTION, RESYNC_MAX_SPEED_DEG_S, ResyncRamp
+from encbilat.node.resync import (
+    RESYNC_ARM_TOLERANCE_DEG,
+    RESYNC_CRUISE_FRACTION,
+    RESYNC_MAX_SPEED_DEG_S,
+    ResyncRamp,
+)
 from tests.node_helpers import (
     ESTOP_CODE,
     RUN_CODE,
@@ -57,8 +62,8 @@ def test_ramp_profile_respects_speed_and_reaches_the_goal() -> None:
 
 
 def test_follower_resyncs_under_the_speed_limit(tmp_path: Path, group: dict) -> None:
-    cfgs = pair_configs(tmp_path, group, duration_s=40.0, realtime_priority=10,
-                        overrides={"yaw_amplitude_deg": 15.0, "pitch_amplitude_deg": 8.0})
+    # the preset operator (±30° yaw at 0.25 Hz: up to 47 °/s) keeps moving meanwhile
+    cfgs = pair_configs(tmp_path, group, duration_s=40.0, realtime_priority=10)
     with NodePair(cfgs, tmp_path) as pair:
         for node in pair.nodes():
             node.wait_step(150, timeout=30)
@@ -98,7 +103,10 @@ def test_follower_resyncs_under_the_speed_limit(tmp_path: Path, group: dict) -> 
     # both exchange data again (the leader got fresh inputs once the follower restarted)
     for ax in ("yaw", "pitch"):
         lead = np.interp(tf[r1], tl, leader[f"theta_{ax}"])
-        assert abs(np.degrees(lead - follower[f"theta_{ax}"][r1])) < 2.0, ax
+        # (+0.5°: the leader's angle here is interpolated on wall time, the node saw it
+        # one packet later)
+        gap_end = abs(np.degrees(lead - follower[f"theta_{ax}"][r1]))
+        assert gap_end <= RESYNC_ARM_TOLERANCE_DEG + 0.5, (ax, gap_end)
     tail_l = np.flatnonzero(tl > tf[r1] + 0.5)
     assert tail_l.size > 50 and leader["stale_input"][tail_l].mean() < 0.5
     assert (follower["safety_state"][r0:] == RUN_CODE).all()

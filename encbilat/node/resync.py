@@ -24,7 +24,7 @@ Example:
     [0.0, 0.0]
     >>> for _ in range(400):
     ...     x = r.step([0.2, 0.0], theta=x)           # an arm that follows exactly
-    >>> r.done, round(float(x[0]), 6)
+    >>> r.done, round(float(x[0]), 3)
     (True, 0.2)
 """
 
@@ -38,6 +38,7 @@ import numpy as np
 __all__ = [
     "RESYNC_ARM_TOLERANCE_DEG",
     "RESYNC_CRUISE_FRACTION",
+    "RESYNC_FOLLOW_FRACTION",
     "RESYNC_MAX_ACCEL_DEG_S2",
     "RESYNC_MAX_SPEED_DEG_S",
     "RESYNC_TOLERANCE_DEG",
@@ -45,15 +46,19 @@ __all__ = [
 ]
 
 #: The follower's speed stays below this while it re-synchronizes (°/s).
-RESYNC_MAX_SPEED_DEG_S = 30.0
+RESYNC_MAX_SPEED_DEG_S = 45.0
 #: The ramp target's cruise speed as a fraction of the maximum (tracking margin).
 RESYNC_CRUISE_FRACTION = 0.75
 #: The ramp target's largest acceleration (°/s²).
-RESYNC_MAX_ACCEL_DEG_S2 = 90.0
-#: Synchronized: the target is within this of the leader on every joint (°) ...
+RESYNC_MAX_ACCEL_DEG_S2 = 120.0
+#: A joint's target has caught the leader when within this of it (°) ...
 RESYNC_TOLERANCE_DEG = 0.5
-#: ... and the arm within this of the leader (the restart closes the rest gently) (°).
-RESYNC_ARM_TOLERANCE_DEG = 2.0
+#: ... and the restart happens once every joint has and the arm is within this of the
+#: leader (bilateral control closes the rest) (°).
+RESYNC_ARM_TOLERANCE_DEG = 4.0
+#: A joint whose target has caught the leader follows it at up to this fraction of the
+#: maximum (the other joint may still be catching up).
+RESYNC_FOLLOW_FRACTION = 0.85
 _SETTLE_STEPS = 3  # consecutive steps within the tolerance before the restart
 
 
@@ -82,6 +87,8 @@ class ResyncRamp:
         self.arm_tol = math.radians(arm_tolerance_deg)
         self._x: np.ndarray | None = None
         self._v = np.zeros(2)
+        self.follow = math.radians(max_speed_deg_s) * RESYNC_FOLLOW_FRACTION
+        self._locked = np.zeros(2, dtype=bool)
         self._settled = 0
         self.steps = 0
 
@@ -106,15 +113,17 @@ class ResyncRamp:
             self._x = th.copy()
         T, a = self.period_s, self.accel
         err = goal - self._x
-        # brake in time to stop at the goal: v² ≤ 2 a |e|, capped at the cruise speed
-        v_des = np.sign(err) * np.minimum(self.cruise, np.sqrt(2.0 * a * np.abs(err)))
+        # a joint that has caught the leader keeps following it (a little faster) while
+        # the other catches up: the two joints' turnarounds need not coincide
+        vmax = np.where(self._locked, self.follow, self.cruise)
+        # brake in time to stop at the goal: v² ≤ 2 a |e|; speed and acceleration limited
+        v_des = np.sign(err) * np.minimum(vmax, np.sqrt(2.0 * a * np.abs(err)))
         self._v = self._v + np.clip(v_des - self._v, -a * T, a * T)
-        step = self._v * T
-        arrive = np.abs(err) <= np.abs(step) + 1e-12
-        self._x = np.where(arrive, goal, self._x + step)
-        self._v = np.where(arrive & (np.abs(self._v) <= a * T * 2), 0.0, self._v)
+        self._x = self._x + self._v * T
+        self._locked |= np.abs(goal - self._x) <= self.tol
         self.steps += 1
-        ok = bool(np.all(np.abs(goal - self._x) <= self.tol)
-                  and np.all(np.abs(th - goal) <= self.arm_tol))
+        # every target has caught the leader once, and the arm is near it now (a leader
+        # faster than the limit keeps a locked target behind: the arm test decides)
+        ok = bool(np.all(self._locked) and np.all(np.abs(th - goal) <= self.arm_tol))
         self._settled = self._settled + 1 if ok else 0
         return self._x.copy()

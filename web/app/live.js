@@ -22,7 +22,7 @@ export const isInsecure = (g) => /^safe-/.test(String(g || ""));
 
 /** The most the follower moves while it re-synchronizes to the leader after a resume
  * (encbilat.node.resync.RESYNC_MAX_SPEED_DEG_S; shown in the resume hint). */
-export const RESYNC_MAX_SPEED_DEG_S = 30;
+export const RESYNC_MAX_SPEED_DEG_S = 45;
 const RING = 900; // samples kept per channel (~30 s at 30 Hz)
 const FRAME_MS = 33; // redraw at most ~30 Hz
 
