@@ -165,6 +165,13 @@ def _m0002_sessions_state(db: Database) -> None:
     db["audit"].create_index(["at"])
 
 
+@MIGRATIONS(name="0005_console")
+def _m0005_console(db: Database) -> None:
+    """Indexes for the console's server-side run list: filters and sorts over every page."""
+    for cols in (["scenario"], ["kind"], ["mode"], ["key_group"], ["started"]):
+        db["runs"].create_index(cols, if_not_exists=True)
+
+
 MIGRATION_NAMES: list[str] = [m.name for m in MIGRATIONS._migrations]
 
 

@@ -32,6 +32,9 @@ def test_from_empty_reaches_latest_and_is_recorded(tmp_path: Path) -> None:
     assert {"runs", "sample_chunks", "events", "keys", "plant_models", "tokens", "audit",
             "sessions", "app_state", "_sqlite_migrations"} <= set(db.table_names())
     assert "incomplete_reason" in db["runs"].columns_dict
+    # 0005_console: the run list's filter/sort columns are indexed
+    indexed = {tuple(ix.columns) for ix in db["runs"].indexes}
+    assert {("scenario",), ("kind",), ("mode",), ("key_group",), ("started",)} <= indexed
     # applying again is a no-op
     before = schema(db)
     migrations.apply(db)
