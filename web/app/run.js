@@ -17,7 +17,12 @@ export async function render(main, { parts, session }) {
   const id = Number(parts[1]);
   const run = await api.getRun(id);
   const period = run.period_s || run.config?.period_s || 0;
-  const events = (run.events || []).map((e) => ({ ...e, t: e.t ?? (e.step != null && period ? e.step * period : null) }));
+  // events: one per (step, kind, node, detail) — both nodes and the server may report
+  // the same thing — in time order, each saying which node logged it
+  const seen = new Set();
+  const events = (run.events || []).map((e) => ({ ...e, t: e.t ?? (e.step != null && period ? e.step * period : null) }))
+    .filter((e) => { const k = JSON.stringify([e.step, e.kind, e.node ?? e.detail?.node, e.detail]); if (seen.has(k)) return false; seen.add(k); return true; })
+    .sort((a, b) => (a.t ?? Infinity) - (b.t ?? Infinity) || (a.id ?? 0) - (b.id ?? 0));
 
   const meta = [
     ["outcome", pill(outcomeOf(run))], ["status", pill(run.status)], ["scenario", run.scenario], ["kind", run.kind], ["mode", run.mode],
@@ -86,8 +91,10 @@ export async function render(main, { parts, session }) {
 
   for (const e of events) {
     const bad = /fault|estop|reject|fail/.test(e.kind);
+    const node = e.node ?? (e.detail && typeof e.detail === "object" ? e.detail.node : null);
     timeline.append(h("li", { class: bad ? "bad" : "" }, h("span.t", e.t != null ? `${fmt(e.t)} s` : "—"), " ",
-      pill(bad ? "estop" : e.kind === "resume" ? "normal" : "warn", e.kind),
+      pill(bad ? "estop" : e.kind === "resume" || e.kind === "resynced" ? "normal" : "warn", e.kind),
+      node ? h("span.muted", ` ${node} `) : " ",
       e.detail ? h("code", " ", JSON.stringify(e.detail)) : null));
   }
   if (!events.length) timeline.append(h("li.muted", "No events (faults, safe holds, rotations) in this run."));
