@@ -8,7 +8,11 @@ database) and prints one JSON object with:
 - ``live_latency_ms``: p50/p99 of (client receipt − the node's telemetry send time) on
   the live WebSocket ``/api/v1/live`` (same host, same clock);
 - ``deadline_miss_rate``: the trial's miss rate with no browser and with three headless
-  Chromium browsers on the console's Live page (target: no rise).
+  Chromium browsers on the console's Live page (target: no rise);
+- ``click_latency_ms``: p50/p99 from a click (the input event's time stamp) to the first
+  frame painted after the console's response (double ``requestAnimationFrame``), with a
+  real-time trial running and one browser on the Live page with its 3D scene — clicks
+  on the live plots' "Signals" chooser, which opens and closes (target: p99 ≤ 300 ms).
 
 Numbers from one run are comparable with each other only (the machine is shared).
 """
@@ -196,6 +200,54 @@ def _browsers(srv: Server, n: int) -> Any:
             browser.close()
 
 
+# In the page: for each click, the time from the event's time stamp to the second
+# animation frame after it (the first frame that shows the response), in ms.
+_CLICK_PROBE = """() => {
+  window.__clickLat = [];
+  document.addEventListener('click', (e) => {
+    const t0 = e.timeStamp;
+    requestAnimationFrame(() => requestAnimationFrame(() =>
+      window.__clickLat.push(performance.now() - t0)));
+  }, true);
+}"""
+
+
+def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
+    """Clicks on the Live page while a real-time trial runs (one browser, 3D scene on)."""
+    from playwright.sync_api import sync_playwright
+
+    run_id, _ = _run_trial(srv, args)
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_context(viewport={"width": 1280, "height": 800}).new_page()
+            page.set_default_timeout(120_000)
+            page.goto(srv.url + "/#/live")
+            page.fill("#login-token", srv.token)
+            page.click("#login-form button[type=submit]")
+            page.wait_for_selector("#live-chooser summary")
+            page.wait_for_function("Number(document.querySelector('#live-plots')"
+                                   ".dataset.samples) > 10")
+            page.evaluate(_CLICK_PROBE)
+            end = time.monotonic() + max(3.0, args.duration - 6.0)
+            n = 0
+            while time.monotonic() < end and n < args.clicks:
+                page.click("#live-chooser summary")
+                n += 1
+                page.wait_for_function(f"window.__clickLat.length >= {n}")
+                time.sleep(0.2)
+            lat = page.evaluate("window.__clickLat")
+        finally:
+            browser.close()
+    run = _wait_run(srv, run_id, args.duration + 60)
+    arr = np.array(lat, dtype=float) if lat else np.array([np.nan])
+    return {"run_id": run_id, "status": run.get("status"), "clicks": len(lat),
+            "miss_rate": _miss_rate(run),
+            "click_latency_ms": {"p50": round(float(np.nanpercentile(arr, 50)), 1),
+                                 "p99": round(float(np.nanpercentile(arr, 99)), 1),
+                                 "max": round(float(np.nanmax(arr)), 1)}}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the console benchmark; prints JSON with ``--json``."""
     p = argparse.ArgumentParser(prog="bench/console.py", description=__doc__.splitlines()[0])
@@ -204,11 +256,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--group", default="ffdhe2048", help="key group of the trials")
     p.add_argument("--period-ms", type=float, default=10.0, help="control period")
     p.add_argument("--browsers", type=int, default=3, help="browsers in the loaded phase")
+    p.add_argument("--clicks", type=int, default=30, help="clicks in the click-latency phase")
+    p.add_argument("--only-clicks", action="store_true", help="only the click-latency phase")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="encbilat-bench-console-") as tmp:
         srv = Server(Path(tmp))
         try:
             phases: dict[str, Any] = {}
+            clicks = _click_latency(srv, args)
+            if args.only_clicks:
+                out = {"benchmark": "console", "group": args.group,
+                       "period_ms": args.period_ms, "duration_s": args.duration,
+                       "click_latency_ms": clicks.pop("click_latency_ms"),
+                       "click_phase": clicks}
+                print(json.dumps(out) if args.json else out)
+                return 0
             run_id, _ = _run_trial(srv, args)
             time.sleep(1.5)  # handshake and pre-roll
             measured = asyncio.run(_measure(srv, max(2.0, args.duration - 4.0)))
@@ -224,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             srv.stop()
     out = {"benchmark": "console", "group": args.group, "period_ms": args.period_ms,
-           "duration_s": args.duration, **measured, "deadline_miss_rate": phases}
+           "duration_s": args.duration, **measured, "deadline_miss_rate": phases,
+           "click_latency_ms": clicks.pop("click_latency_ms"), "click_phase": clicks}
     if args.json:
         print(json.dumps(out))
     else:

@@ -252,10 +252,13 @@ def test_batch_progress_shows_elapsed_and_remaining(admin: Any, lab: Any) -> Non
 
 def test_realtime_progress_estop_resume_texts(admin: Any, lab: Any) -> None:
     pg = admin
+    if "#/live" not in pg.url:
+        pg.goto(lab.url + "/#/live")
+    pg.wait_for_selector("#trial-form")
     pg.select_option("#trial-form select[name=kind]", "realtime")
     pg.select_option("#trial-form select[name=mode]", "plain")
     pg.fill("#trial-form input[name=duration_s]", "40")
-    before = pg.get_attribute("#active-run a", "href")
+    before = pg.evaluate("document.querySelector('#active-run a')?.getAttribute('href') ?? null")
     pg.click("#start")
     pg.wait_for_function("""(before) => { const p = document.querySelector('#run-progress');
         const a = document.querySelector('#active-run a');
@@ -284,7 +287,8 @@ def test_realtime_progress_estop_resume_texts(admin: Any, lab: Any) -> None:
     pg.wait_for_selector("#toast:has-text('Cannot start: the lab is in e-stop')")
     assert "POST" not in pg.inner_text("#toast")
     pg.click("#resume")
-    pg.wait_for_selector(f"#toast:has-text('resumed from e-stop: trial {rid}')")
+    pg.wait_for_selector("#toast:has-text('resumed from e-stop')")
+    assert f"trial {rid} re-synchronizes the follower" in pg.inner_text("#toast")
     pg.wait_for_selector("#safety-pill[data-state=normal]")
     with api(lab) as c:
         wait_until(lambda: any(e["kind"] == "resynced" for e in
