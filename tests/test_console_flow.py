@@ -164,9 +164,15 @@ def test_start_free_motion_trial_live_plot_and_scene(page: Any, lab: Any) -> Non
     with api(lab) as c:
         assert c.get(f"/runs/{run_id}").json()["status"] == "running"
     # the 3D scene connects through /viser/ and the leader's pose changes over time
+    # (the console pauses it where WebGL runs in software, as in this headless browser)
+    paused = page.inner_text("#scene-toggle") == "Show 3D"
+    if paused:
+        page.click("#scene-toggle")
     wait_until(lambda: STATE["viser_ws"], 30, "the scene iframe's websocket to /viser")
     wait_until(lambda: len(set(STATE["leader_yaw_poses"])) >= 5, 30,
                "changing leader yaw poses from the scene")
+    if paused:
+        page.click("#scene-toggle")  # paused again for the rest of the flow
     assert not STATE["page_errors"], STATE["page_errors"]
     shot(page, "console-03-live-running")
 

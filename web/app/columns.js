@@ -52,7 +52,8 @@ export function plotGroups(columns, meta) {
     const q = m.quantity || c;
     const id = `${q}${m.joint ? `-${m.joint}` : ""}`;
     if (!groups.has(id)) {
-      const unit = m.display_unit || m.unit;
+      // dimensionless columns still say what they count
+      const unit = m.display_unit || m.unit || (m.kind === "flag" ? "0/1" : m.kind === "counter" ? "count" : "");
       groups.set(id, {
         id, quantity: q, joint: m.joint,
         title: `${m.description || m.label}${m.joint ? ` · ${m.joint}` : ""}`,

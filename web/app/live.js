@@ -88,6 +88,18 @@ export function progressText(tm, total, realtime) {
   return `elapsed ${clock(tm.elapsed)} · remaining ${rem}${total ? ` · ${fmt(total)} s trial` : ""}`;
 }
 
+/** True when WebGL is rendered on the CPU (SwiftShader, llvmpipe...): no GPU. */
+export function softwareWebGL() {
+  try {
+    const gl = document.createElement("canvas").getContext("webgl");
+    if (!gl) return true;
+    const ext = gl.getExtension("WEBGL_debug_renderer_info");
+    const r = String(ext ? gl.getParameter(ext.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER));
+    gl.getExtension("WEBGL_lose_context")?.loseContext();
+    return /swiftshader|llvmpipe|softpipe|software|basic render/i.test(r);
+  } catch { return false; }
+}
+
 export async function render(main, ctx = {}) {
   const user = ctx.session && ctx.session.user;
   const disposers = [];
@@ -106,13 +118,19 @@ export async function render(main, ctx = {}) {
   // The 3D scene renders continuously (WebGL); on a machine without a GPU it competes
   // with the console for the page's main thread, so it can be switched off (per user).
   const sceneKey = `encbilat.scene.${user ? user.name : "anonymous"}`;
-  let sceneOn = localStorage.getItem(sceneKey) !== "off";
+  const stored = localStorage.getItem(sceneKey);
+  const software = softwareWebGL();
+  // no stored choice: start paused where WebGL runs in software (no GPU)
+  let sceneOn = stored ? stored !== "off" : !software;
   const scene = h("iframe#scene", { src: sceneOn ? "/viser/" : "about:blank", title: "3D scene of the leader and follower arms", loading: "eager" });
   const sceneToggle = h("button.btn.btn-small#scene-toggle", { type: "button", on: { click: () => {
     sceneOn = !sceneOn;
     try { localStorage.setItem(sceneKey, sceneOn ? "on" : "off"); } catch { /* private mode */ }
     scene.src = sceneOn ? "/viser/" : "about:blank";
     scene.hidden = !sceneOn;
+  const sceneNote = h("p.muted.small#scene-note", { hidden: sceneOn || !software || !!stored },
+    "3D scene paused: this browser draws WebGL in software (no GPU), which would slow the console. “Show 3D” turns it on.");
+  sceneToggle.addEventListener("click", () => { sceneNote.hidden = true; });
     sceneToggle.textContent = sceneOn ? "Hide 3D" : "Show 3D";
   } } }, sceneOn ? "Hide 3D" : "Show 3D");
   scene.hidden = !sceneOn;
@@ -143,7 +161,7 @@ export async function render(main, ctx = {}) {
 
   const chooserSlot = h("div#live-chooser");
   main.append(h("div.live-grid",
-    h("section.card.scene-card", h("div.card-head", h("h2", "3D scene"), sceneToggle), scene),
+    h("section.card.scene-card", h("div.card-head", h("h2", "3D scene"), sceneToggle), sceneNote, scene),
     h("aside.side",
       h("section.card", h("h2", "Trial"), form, runBox),
       h("section.card", h("h2", "Safety"), safetyBox, nodeBox),
