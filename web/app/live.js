@@ -128,12 +128,12 @@ export async function render(main, ctx = {}) {
     try { localStorage.setItem(sceneKey, sceneOn ? "on" : "off"); } catch { /* private mode */ }
     scene.src = sceneOn ? "/viser/" : "about:blank";
     scene.hidden = !sceneOn;
-  const sceneNote = h("p.muted.small#scene-note", { hidden: sceneOn || !software || !!stored },
-    "3D scene paused: this browser draws WebGL in software (no GPU), which would slow the console. “Show 3D” turns it on.");
-  sceneToggle.addEventListener("click", () => { sceneNote.hidden = true; });
     sceneToggle.textContent = sceneOn ? "Hide 3D" : "Show 3D";
   } } }, sceneOn ? "Hide 3D" : "Show 3D");
   scene.hidden = !sceneOn;
+  const sceneNote = h("p.muted.small#scene-note", { hidden: sceneOn || !software || !!stored },
+    "3D scene paused: this browser draws WebGL in software (no GPU), which would slow the console. “Show 3D” turns it on.");
+  sceneToggle.addEventListener("click", () => { sceneNote.hidden = true; });
   const plotsEl = h("div.plots#live-plots", { dataset: { samples: "0" } });
   const counters = h("dl.counters#counters");
   const runBox = h("div#active-run", h("p.muted", "No trial running."));
