@@ -147,6 +147,11 @@ def test_login_shows_live_page(page: Any, lab: Any) -> None:
 
 
 def test_start_free_motion_trial_live_plot_and_scene(page: Any, lab: Any) -> None:
+    # the console pauses the 3D scene where WebGL runs in software (as in this headless
+    # browser): turn it on first, as a user would, so it loads while the trial starts
+    paused = page.inner_text("#scene-toggle") == "Show 3D"
+    if paused:
+        page.click("#scene-toggle")
     page.select_option("#trial-form select[name=scenario]", "free-motion")
     page.select_option("#trial-form select[name=kind]", "realtime")
     page.select_option("#trial-form select[name=mode]", "encrypted")
@@ -164,10 +169,6 @@ def test_start_free_motion_trial_live_plot_and_scene(page: Any, lab: Any) -> Non
     with api(lab) as c:
         assert c.get(f"/runs/{run_id}").json()["status"] == "running"
     # the 3D scene connects through /viser/ and the leader's pose changes over time
-    # (the console pauses it where WebGL runs in software, as in this headless browser)
-    paused = page.inner_text("#scene-toggle") == "Show 3D"
-    if paused:
-        page.click("#scene-toggle")
     wait_until(lambda: STATE["viser_ws"], 30, "the scene iframe's websocket to /viser")
     wait_until(lambda: len(set(STATE["leader_yaw_poses"])) >= 5, 30,
                "changing leader yaw poses from the scene")
