@@ -216,7 +216,6 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
     """Clicks on the Live page while a real-time trial runs (one browser, 3D scene on)."""
     from playwright.sync_api import sync_playwright
 
-    run_id, _ = _run_trial(srv, args)
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
@@ -226,6 +225,9 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
             page.fill("#login-token", srv.token)
             page.click("#login-form button[type=submit]")
             page.wait_for_selector("#live-chooser summary")
+            if page.inner_text("#scene-toggle") == "Show 3D":
+                page.click("#scene-toggle")  # measured with the 3D scene on
+            run_id, _ = _run_trial(srv, args)  # after the page is up: it sees the trial
             page.wait_for_function("Number(document.querySelector('#live-plots')"
                                    ".dataset.samples) > 10")
             page.evaluate(_CLICK_PROBE)
