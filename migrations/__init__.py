@@ -195,6 +195,13 @@ def _m0004_security(db: Database) -> None:
     db["trajectories"].create_index(["created"])
 
 
+@MIGRATIONS(name="0005_console")
+def _m0005_console(db: Database) -> None:
+    """Indexes for the console's server-side run list: filters and sorts over every page."""
+    for cols in (["scenario"], ["kind"], ["mode"], ["key_group"], ["started"]):
+        db["runs"].create_index(cols, if_not_exists=True)
+
+
 @MIGRATIONS(name="0006_sweeps")
 def _m0006_sweeps(db: Database) -> None:
     """Parameter sweeps: one row per sweep, its runs point back with sweep id and index."""

@@ -35,6 +35,9 @@ def test_from_empty_reaches_latest_and_is_recorded(tmp_path: Path) -> None:
     # 0004_security: uploaded trajectories replace server-side CSV paths
     assert {"id", "name", "sha256", "n_rows", "t_end_s", "csv"} <= set(
         db["trajectories"].columns_dict)
+    # 0005_console: the run list's filter/sort columns are indexed
+    indexed = {tuple(ix.columns) for ix in db["runs"].indexes}
+    assert {("scenario",), ("kind",), ("mode",), ("key_group",), ("started",)} <= indexed
     # applying again is a no-op
     before = schema(db)
     migrations.apply(db)

@@ -5,11 +5,13 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from server.routes import (
+    columns,
     compare,
     health,
     keys,
     live,
     login,
+    model_fit,
     models,
     preflight,
     runs,
@@ -28,4 +30,5 @@ ROUTERS: list[APIRouter] = [
     preflight.router,
     sweeps.router,
     trajectories.router,
+    columns.router, model_fit.router,
 ]
