@@ -273,8 +273,16 @@ def calibration() -> dict[str, Any]:
     return {"source": "encbilat.crypto.bench.calibration", **lib_calibration()}
 
 
-def build_big_run(db: Path, n_samples: int) -> int:
-    """Add a completed run of ``n_samples`` rows × all record columns (bulk ingest)."""
+def build_big_run(db: Path, n_samples: int, *, period: float = 0.001,
+                  batch: int = 100) -> int:
+    """Add a completed run of ``n_samples`` rows × all record columns, stored as a
+    real-time trial at 1/``period`` Hz is: consecutive steps (``step``, ``t`` = step ×
+    period) in chunks of ``batch`` rows (the live rows of one storage-writer interval).
+
+    Both columns matter: the archive orders and slices chunks by their first step, and
+    random values there (an earlier version of this bench) stored one chunk per row
+    under a handful of repeated steps, a shape no trial produces.
+    """
     from server import crud
     from server.storage import Storage
 
@@ -283,13 +291,22 @@ def build_big_run(db: Path, n_samples: int) -> int:
     storage = Storage(db, batch_interval_s=0.05).open()
     try:
         rid = storage.write(lambda d: crud.create_run(
-            d, kind="batch", scenario="free-motion", mode="plain", group="ffdhe2048",
-            period_s=0.001, duration_s=n_samples * 0.001, config={}, operator="bench",
+            d, kind="realtime", scenario="free-motion", mode="plain", group="ffdhe2048",
+            period_s=period, duration_s=n_samples * period, config={}, operator="bench",
             status="completed"))
         for i in range(0, n_samples, 20_000):
-            chunk = rng.standard_normal((min(20_000, n_samples - i), len(cols)))
-            chunk[:, cols.index("t")] = (i + np.arange(chunk.shape[0])) * 0.001
-            storage.write(lambda d, c=chunk: crud.append_samples(d, rid, cols, c))
+            block = rng.standard_normal((min(20_000, n_samples - i), len(cols)))
+            steps = i + np.arange(block.shape[0])
+            block[:, cols.index("t")] = steps * period
+            if "step" in cols:
+                block[:, cols.index("step")] = steps
+
+            def store(d: Any, b: np.ndarray = block) -> None:
+                for j in range(0, b.shape[0], batch):
+                    crud.append_samples(d, rid, cols, b[j:j + batch])
+
+            storage.write(store)
+        storage.write(lambda d: crud.update_run(d, rid, n_samples=n_samples))
         return int(rid)
     finally:
         storage.close()

@@ -46,6 +46,7 @@ __all__ = [
     "record_key",
     "retire_run_keys",
     "sample_step_count",
+    "sample_window",
     "set_default_model",
     "set_state",
     "stored_steps",
@@ -433,6 +434,26 @@ def merge_samples(db: sqlite_utils.Database, run_id: int, columns: Sequence[str]
     return append_samples(db, run_id, cols, data[new])
 
 
+def sample_window(run_id: int, t0: float | None = None, t1: float | None = None
+                  ) -> tuple[str, list[Any]]:
+    """``(where, params)``: the ``sample_chunks`` rows of a run that overlap ``[t0, t1]``.
+
+    The one definition of a time window over stored chunks (a chunk overlaps when its
+    last time is not before ``t0`` and its first time not after ``t1``); the archive
+    reads (:func:`iter_sample_chunks`) and the export planner and workers
+    (:mod:`server.export`) all select chunks with it, then cut the rows exactly.
+    """
+    where = ["run_id = ?"]
+    params: list[Any] = [int(run_id)]
+    if t0 is not None:
+        where.append("t1 >= ?")
+        params.append(float(t0))
+    if t1 is not None:
+        where.append("t0 <= ?")
+        params.append(float(t1))
+    return " AND ".join(where), params
+
+
 def iter_sample_chunks(
     db: sqlite_utils.Database,
     run_id: int,
@@ -441,15 +462,8 @@ def iter_sample_chunks(
     t1: float | None = None,
 ) -> Iterator[tuple[list[str], np.ndarray]]:
     """Yield ``(columns, rows)`` chunk by chunk, rows restricted to ``t0 <= t <= t1``."""
-    where = ["run_id = ?"]
-    params: list[Any] = [run_id]
-    if t0 is not None:
-        where.append("t1 >= ?")
-        params.append(t0)
-    if t1 is not None:
-        where.append("t0 <= ?")
-        params.append(t1)
-    sql = ("SELECT columns, data FROM sample_chunks WHERE " + " AND ".join(where)  # noqa: S608
+    where, params = sample_window(run_id, t0, t1)
+    sql = ("SELECT columns, data FROM sample_chunks WHERE " + where  # noqa: S608
            + " ORDER BY step0, chunk")
     for cols_json, blob in db.execute(sql, params).fetchall():
         cols = json.loads(cols_json)

@@ -79,7 +79,27 @@ def stored(db_path: Path) -> tuple[np.ndarray, int, int]:
 
 
 @pytest.fixture(scope="module")
-def server(stored: tuple[np.ndarray, int, int], db_path: Path,
+def gapped(db_path: Path, stored: Any) -> tuple[np.ndarray, int]:
+    """A run whose middle steps were stored last (a gap the final merge filled): its
+    chunk numbers are not in step order, and its chunks span several export slices."""
+    data = _data()[:1500]
+    st = Storage(db_path, batch_interval_s=0.01).open()
+    try:
+        rid = st.write(lambda db: crud.create_run(
+            db, kind="realtime", scenario="free-motion", mode="plain", group="ffdhe2048",
+            period_s=0.01, duration_s=15.0, config=CONFIG, operator="test",
+            status="completed"))
+        for lo, hi in ((0, 400), (900, 1500), (400, 900)):  # the gap comes in last
+            for i in range(lo, hi, 50):
+                st.write(lambda db, c=data[i:i + 50]: crud.merge_samples(db, rid, COLS, c))
+        st.write(lambda db: crud.update_run(db, rid, n_samples=len(data)))
+    finally:
+        st.close()
+    return data, rid
+
+
+@pytest.fixture(scope="module")
+def server(stored: tuple[np.ndarray, int, int], gapped: Any, db_path: Path,
            tmp_path_factory: pytest.TempPathFactory):
     tmp = tmp_path_factory.mktemp("export-srv")
     # small slices (≈ 400 rows of 7 columns) so every export spans many worker tasks;
@@ -155,6 +175,30 @@ READERS = {"parquet": parquet_rows, "arrow": arrow_rows}
 
 
 # -- round trips ------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt", ["parquet", "arrow", "npz", "csv", "json"])
+def test_exports_follow_step_order_after_a_merged_gap(c: httpx.Client, gapped: Any,
+                                                      fmt: str) -> None:
+    data, rid = gapped
+    r = get(c, rid, format=fmt, every=3, t0=1.0)
+    want = expected(data, every=3, t0=1.0)
+    if fmt in READERS:
+        _, got, _ = READERS[fmt](r.content)
+    elif fmt == "npz":
+        z = np.load(io.BytesIO(r.content))
+        got = np.column_stack([z[name] for name in COLS])
+    elif fmt == "csv":
+        rows = list(csv.reader(io.StringIO(r.text)))
+        assert rows[0][0].split(" ")[0] == "t"
+        got = np.array([[float(x) for x in row] for row in rows[1:]])
+    else:
+        got = np.array([[np.nan if x is None else x for x in row]
+                        for row in r.json()["rows"]], dtype=float)
+    assert got.shape == want.shape
+    assert np.array_equal(got[:, -1], want[:, -1])  # the steps, in order
+    if fmt in ("parquet", "arrow", "npz"):
+        assert np.array_equal(bits(got), bits(want))
+
+
 @pytest.mark.parametrize("fmt", ["parquet", "arrow", "npz"])
 def test_binary_formats_carry_the_stored_bits(c: httpx.Client, stored: Any, fmt: str) -> None:
     data, rid, _ = stored

@@ -87,6 +87,13 @@ async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes | memor
         yield tail
 
 
+class SpoolResponse(FileResponse):
+    """A spooled export file sent in 1 MiB reads (Starlette's 64 KiB default costs a
+    thread hop and an event-loop turn per 64 KiB: 4000 of them for a 250 MB Parquet)."""
+
+    chunk_size = 1 << 20
+
+
 def _unlink(path: str) -> None:
     with contextlib.suppress(FileNotFoundError):
         os.unlink(path)
@@ -126,9 +133,9 @@ async def get_samples(
             _unlink(path)
             raise
         # removed once sent; if the client leaves early, Exporter.close removes it
-        return FileResponse(path, media_type=MEDIA_TYPES[plan.format],
-                            filename=plan.filename, headers=_meta_headers(plan),
-                            background=BackgroundTask(_unlink, path))
+        return SpoolResponse(path, media_type=MEDIA_TYPES[plan.format],
+                             filename=plan.filename, headers=_meta_headers(plan),
+                             background=BackgroundTask(_unlink, path))
     # The archive's verdict travels with every format (Parquet/Arrow also carry it in
     # their schema metadata, NPZ in __run__).
     headers = _meta_headers(plan)
