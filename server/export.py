@@ -42,7 +42,7 @@ import sqlite3
 import tempfile
 import threading
 from collections.abc import Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -345,8 +345,6 @@ def read_slice(s: Slice, *, columnar: bool = False) -> np.ndarray:
 def _read_ahead(slices: Sequence[Slice], *, columnar: bool = False) -> Iterator[np.ndarray]:
     """``read_slice`` of each slice, the next one read in a thread while this one is
     being encoded (SQLite, numpy copies and pyarrow release the GIL: two cores)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     if len(slices) < 2:
         yield from (read_slice(s, columnar=columnar) for s in slices)
         return
@@ -491,6 +489,33 @@ def encode_slice(s: Slice, fmt: str, columns: Sequence[str], metadata: dict[str,
     raise ValueError(f"slice encoding of {fmt!r} is not streamed")
 
 
+def _inner(fmt: str, b: bytes) -> list[bytes | memoryview]:
+    """The wire bytes of one non-empty encoded body (views, no copies): CSV lines
+    without orjson's outer brackets plus a newline, JSON rows without the list's
+    brackets (the separating comma is the framer's), an Arrow batch message as is."""
+    if fmt == "csv":
+        return [memoryview(b)[2:-2], b"\n"]
+    if fmt == "json":
+        return [memoryview(b)[1:-1]]
+    return [b]
+
+
+def encode_slice_to(path: str, s: Slice, fmt: str, columns: Sequence[str],
+                    metadata: dict[str, str]) -> int:
+    """Worker task: :func:`encode_slice`'s wire bytes written to ``path``; their length.
+
+    The server streams the file: a result through the pool's pipe would be received
+    and unpickled (three copies of up to 20 MB) by a thread holding the server's GIL.
+    """
+    b = encode_slice(s, fmt, columns, metadata)
+    n = 0
+    with open(path, "wb") as fh:
+        if b:
+            for part in _inner(fmt, b):
+                n += fh.write(part)
+    return n
+
+
 def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
     """Worker task: the whole export in one go (files, envelopes).
 
@@ -544,6 +569,12 @@ def _ping() -> int:
 
 
 # -- the pool (server process) ---------------------------------------------------------
+_SHM = "/dev/shm"  # noqa: S108 - only a private mkdtemp directory is made in it
+_IO_THREADS = 4
+#: bytes per event-loop send of a spooled body: one send never holds the loop long
+SEND_PIECE = 1 << 20
+
+
 class Exporter:
     """A bounded pool of export worker processes (started on first use).
 
@@ -560,7 +591,9 @@ class Exporter:
         self.workers, self.nice = workers, nice
         self._spool_arg = spool_dir
         self._spool: Path | None = None
+        self._shm: Path | None = None
         self._pool: ProcessPoolExecutor | None = None
+        self._io: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
 
     def _executor(self) -> ProcessPoolExecutor:
@@ -582,8 +615,13 @@ class Exporter:
                 self._pool = None
             return self._executor().submit(fn, *args)
 
-    def spool_path(self, suffix: str) -> str:
-        """A new private file (mode 0600) in the spool directory for one export."""
+    def spool_path(self, suffix: str, *, small: bool = False) -> str:
+        """A new private file (mode 0600) in the spool directory for one export.
+
+        ``small``: one slice's body (bounded by ``export_chunk_bytes``, deleted once
+        sent), kept in memory (``/dev/shm``) where there is one; whole files (Parquet,
+        NPZ: up to the whole run) go to the spool directory on disk.
+        """
         with self._lock:
             if self._spool is None:
                 if self._spool_arg is not None:
@@ -591,9 +629,26 @@ class Exporter:
                     self._spool.mkdir(parents=True, exist_ok=True)
                 else:
                     self._spool = Path(tempfile.mkdtemp(prefix="encbilat-export-"))
-        fd, path = tempfile.mkstemp(dir=self._spool, suffix=suffix)
+            where = self._spool
+            if small and self._spool_arg is None and os.path.isdir(_SHM):
+                if self._shm is None:
+                    try:
+                        self._shm = Path(tempfile.mkdtemp(prefix="encbilat-export-",
+                                                          dir=_SHM))
+                    except OSError:
+                        self._shm = self._spool
+                where = self._shm
+        fd, path = tempfile.mkstemp(dir=where, suffix=suffix)
         os.close(fd)
         return path
+
+    def io(self) -> ThreadPoolExecutor:
+        """Threads that read spooled bodies for the event loop (not the app's
+        threadpool: 20 exports reading must not queue the API's sync handlers)."""
+        with self._lock:
+            if self._io is None:
+                self._io = ThreadPoolExecutor(_IO_THREADS, thread_name_prefix="export-io")
+            return self._io
 
     def warm(self) -> None:
         """Start every worker now (the first export otherwise pays the start-up)."""
@@ -605,11 +660,17 @@ class Exporter:
         """Stop the workers (queued tasks are cancelled) and remove the spool directory."""
         with self._lock:
             pool, self._pool = self._pool, None
+            io, self._io = self._io, None
             spool, self._spool = self._spool, None
+            shm, self._shm = self._shm, None
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+        if io is not None:
+            io.shutdown(wait=True, cancel_futures=True)
         if spool is not None and self._spool_arg is None:
             shutil.rmtree(spool, ignore_errors=True)
+        if shm is not None and shm != spool:
+            shutil.rmtree(shm, ignore_errors=True)
 
 
 def iter_local(plan: ExportPlan) -> Iterator[bytes]:
@@ -654,14 +715,12 @@ class Framer:
         without orjson's brackets plus a newline; JSON rows with a separating comma."""
         if not b:
             return []
-        fmt = self.plan.format
+        return [*self.separator(), *_inner(self.plan.format, b)]
+
+    def separator(self) -> list[bytes]:
+        """What goes before the next non-empty body (a comma between JSON bodies)."""
         first, self._first = self._first, False
-        if fmt == "csv":
-            return [memoryview(b)[2:-2], b"\n"]
-        if fmt == "json":
-            inner = memoryview(b)[1:-1]
-            return [inner] if first else [b",", inner]
-        return [b]
+        return [b","] if self.plan.format == "json" and not first else []
 
     def tail(self) -> bytes:
         """What comes after the last body."""

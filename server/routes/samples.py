@@ -14,6 +14,7 @@ import json
 import os
 from collections import deque
 from collections.abc import AsyncIterator
+from concurrent.futures import Future
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query
@@ -25,11 +26,13 @@ from server.deps import AppContext, CtxDep, ViewerDep
 from server.export import (
     FILE_FORMATS,
     MEDIA_TYPES,
+    SEND_PIECE,
     Exporter,
     ExportError,
     ExportPlan,
     Framer,
-    encode_slice,
+    Slice,
+    encode_slice_to,
     encode_whole,
     plan_export,
 )
@@ -57,7 +60,9 @@ def _plan(ctx: AppContext, run_id: int, **kw: object) -> ExportPlan:
 
 async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes | memoryview]:
     # at most ex.workers tasks of this request in flight: one export keeps every worker
-    # busy, its memory stays bounded, and concurrent exports share the pool fairly
+    # busy, its memory stays bounded, and concurrent exports share the pool fairly.
+    # Each task writes its body to a spool file, sent in SEND_PIECE reads: the event
+    # loop never copies a whole 20 MB body in one step (GET /runs waits behind it).
     f = Framer(plan)
     yield f.head()
     if plan.buckets is not None:  # the envelope is small: one task builds and encodes it
@@ -65,26 +70,50 @@ async def _stream(ex: Exporter, plan: ExportPlan) -> AsyncIterator[bytes | memor
         for part in f.body(body):
             yield part
     else:
-        pending: deque[asyncio.Future[bytes]] = deque()
+        pending: deque[tuple[str, asyncio.Future[int]]] = deque()
+        tasks: list[tuple[str, Future[int]]] = []
+
+        def start(s: Slice) -> None:
+            path = ex.spool_path("." + plan.format, small=True)
+            cf = ex.submit(encode_slice_to, path, s, plan.format, plan.columns, plan.metadata)
+            tasks.append((path, cf))
+            pending.append((path, asyncio.wrap_future(cf)))
+
         try:
             for s in plan.slices:
-                pending.append(asyncio.wrap_future(
-                    ex.submit(encode_slice, s, plan.format, plan.columns, plan.metadata)))
+                start(s)
                 if len(pending) < ex.workers:
                     continue
-                body = await pending.popleft()
-                for part in f.body(body):
+                async for part in _send_body(ex, f, *pending.popleft()):
                     yield part
             while pending:
-                body = await pending.popleft()
-                for part in f.body(body):
+                async for part in _send_body(ex, f, *pending.popleft()):
                     yield part
         finally:  # client gone or an error: do not encode the queued slices
-            for fut in pending:
+            for _, fut in pending:
                 fut.cancel()
+            for path, cf in tasks:
+                # a task already running still writes its file: remove it once done
+                cf.add_done_callback(lambda _f, p=path: _unlink(p))
     tail = f.tail()
     if tail:
         yield tail
+
+
+async def _send_body(ex: Exporter, f: Framer, path: str, fut: asyncio.Future[int]
+                     ) -> AsyncIterator[bytes]:
+    """One spooled body, in pieces read off the event loop; the file is removed after."""
+    try:
+        if not await fut:
+            return
+        loop = asyncio.get_running_loop()
+        with open(path, "rb", buffering=0) as fh:
+            for sep in f.separator():
+                yield sep
+            while piece := await loop.run_in_executor(ex.io(), fh.read, SEND_PIECE):
+                yield piece
+    finally:
+        _unlink(path)
 
 
 class SpoolResponse(FileResponse):
