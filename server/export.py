@@ -50,6 +50,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from encbilat.trial.record import column_meta
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -59,6 +61,7 @@ __all__ = [
     "ExportPlan",
     "Exporter",
     "column_units",
+    "csv_header",
     "plan_export",
     "unit_of",
 ]
@@ -86,36 +89,29 @@ class ExportError(Exception):
         super().__init__(detail)
 
 
-# -- units ------------------------------------------------------------------------------
-# A local table until the shared one (encbilat.trial.record.column_meta, issue 13) is on
-# main; it mirrors that table's units (as stored: SI or ms; "" for flags and counters).
-_UNIT_PREFIXES: tuple[tuple[str, str], ...] = (
-    # longest prefixes first: i_cmd_ before i_, tau_d_ before tau_
-    ("i_cmd_", "A"), ("tau_d_", "Nm"), ("tau_e_", "Nm"), ("f_hat_", "Nm"), ("theta_", "rad"),
-    ("omega_", "rad/s"), ("target_", "rad"), ("delta_", "A"), ("tau_", "Nm"),
-    ("i_", "A"), ("compute_ms_", "ms"), ("jitter_ms_", "ms"), ("sat_", ""),
-    ("deadline_miss_", ""), ("stale_input_", ""), ("key_epoch_", ""), ("safety_state_", ""),
-)
-_UNIT_NAMES = {"t": "s", "step": "", "push_nm": "Nm", "contact": "", "sink_deg": "°"}
+# -- units ----------------------------------------------------------------------------
+def column_units(columns: Sequence[str]) -> dict[str, str]:
+    """``{column: unit}`` from the shared column table (``""`` for flags, counters and
+    unknown names; units as stored: SI, ms, °)."""
+    return {m["name"]: str(m.get("unit") or "") for m in column_meta(list(columns))}
 
 
 def unit_of(column: str) -> str:
-    """Unit of a record column as stored (``""`` for flags, counters and unknown names)."""
-    if column in _UNIT_NAMES:
-        return _UNIT_NAMES[column]
-    for prefix, unit in _UNIT_PREFIXES:
-        if column.startswith(prefix):
-            return unit
-    return ""
+    """Unit of one record column as stored (see :func:`column_units`)."""
+    return column_units([column])[column]
 
 
-def column_units(columns: Sequence[str]) -> dict[str, str]:
-    """``{column: unit}``, from the shared column table when the library has it."""
-    try:
-        from encbilat.trial.record import column_meta  # type: ignore[attr-defined]
-    except ImportError:
-        return {c: unit_of(c) for c in columns}
-    return {m["name"]: str(m.get("unit") or "") for m in column_meta(list(columns))}
+def csv_header(columns: Sequence[str], *, units: bool = True) -> list[str]:
+    """CSV column names: ``name [unit]`` (``t [s]``, ``theta_l_yaw [rad]``), the bare
+    name for a column without a unit (``step``); bare names only with ``units=False``.
+
+    One header line, so ``pandas.read_csv`` and ``numpy.genfromtxt(names=True)`` read
+    the file unchanged (genfromtxt turns ``theta_l_yaw [rad]`` into ``theta_l_yaw_rad``).
+    """
+    if not units:
+        return list(columns)
+    u = column_units(columns)
+    return [f"{c} [{u[c]}]" if u[c] else c for c in columns]
 
 
 # -- the plan (server process) ---------------------------------------------------------
@@ -156,6 +152,7 @@ class ExportPlan:
     rows_upper: int  # rows in the overlapping chunks (before the exact window and every)
     buckets: int | None
     metadata: dict[str, str] = field(default_factory=dict)
+    units: bool = True  # CSV header names carry units (``t [s]``)
 
     @property
     def filename(self) -> str:
@@ -183,8 +180,11 @@ def _run_metadata(run: dict[str, Any], columns: list[str], query: dict[str, Any]
 def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "json",
                 t0: float | None = None, t1: float | None = None, every: int = 1,
                 buckets: int | None = None, columns: Sequence[str] | None = None,
-                chunk_bytes: int = 8 << 20, max_bytes: int = 512 << 20) -> ExportPlan:
+                chunk_bytes: int = 8 << 20, max_bytes: int = 512 << 20,
+                units: bool = True) -> ExportPlan:
     """Validate a request against the stored run and split it into slices.
+
+    ``units``: the CSV header's names carry units (:func:`csv_header`).
 
     ``db`` is a reader (sqlite-utils database); the run row and the chunk index are
     read here, the sample data only by the workers.
@@ -217,7 +217,7 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
     if not all_cols:
         out_cols = wanted or ["t"]
         return ExportPlan(run_id, format, out_cols, [], 0, buckets,
-                          _run_metadata(run, out_cols, query))
+                          _run_metadata(run, out_cols, query), units)
     sel = tuple(all_cols.index(w) for w in wanted) if wanted else tuple(range(len(all_cols)))
     out_cols = [all_cols[i] for i in sel]
     where, params = crud.sample_window(run_id, t0, t1)
@@ -243,7 +243,7 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
                 "(export_max_bytes); use format=parquet or format=arrow (streamed), or "
                 "narrow it with t0/t1, columns or every"))
     return ExportPlan(run_id, format, out_cols, slices, total, buckets,
-                      _run_metadata(run, out_cols, query))
+                      _run_metadata(run, out_cols, query), units)
 
 
 # -- the workers ------------------------------------------------------------------------
@@ -702,7 +702,7 @@ class Framer:
         """What comes before the first body."""
         p = self.plan
         if p.format == "csv":
-            return (",".join(p.columns) + "\n").encode()
+            return (",".join(csv_header(p.columns, units=p.units)) + "\n").encode()
         if p.format == "json":
             import orjson
 

@@ -22,6 +22,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from server.export import csv_header
 from server.scene_wire import decode_server_frame
 
 pytestmark = pytest.mark.browser
@@ -280,7 +281,7 @@ def test_run_detail_plots_and_csv_window(page: Any, lab: Any) -> None:
     with api(lab) as c:
         ref = c.get(f"/runs/{run_id}/samples", params={"format": "json", "t0": t0, "t1": t1}).json()
     rows = list(csv.reader(io.StringIO(text)))
-    assert rows[0] == ref["columns"]
+    assert rows[0] == csv_header(ref["columns"])  # names with units: "t [s]", ...
     assert len(rows) - 1 == len(ref["rows"]) > 5
     for got, want in zip(rows[1:], ref["rows"]):
         for g, w in zip(got, want):

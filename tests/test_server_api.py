@@ -16,6 +16,8 @@ import pytest
 import websockets.sync.client
 from test_server_fakes import COLUMNS, FakeTrialBackend, LabServer, lab, wait_run
 
+from server.export import csv_header
+
 __all__ = ["lab"]  # the module-scoped server fixture
 
 
@@ -60,7 +62,7 @@ def test_batch_trial_samples_in_three_formats_match_direct_run(op: httpx.Client)
     np.testing.assert_array_equal(got, ref)
     text = op.get(f"/runs/{run['id']}/samples", params={"format": "csv"}).text
     rows = list(csv.reader(io.StringIO(text)))
-    assert rows[0] == COLUMNS
+    assert rows[0] == csv_header(COLUMNS)  # names with units: "t [s]", ...
     np.testing.assert_array_equal(np.array(rows[1:], dtype=float), ref)
     raw = op.get(f"/runs/{run['id']}/samples", params={"format": "npz"}).content
     with np.load(io.BytesIO(raw)) as z:

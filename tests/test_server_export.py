@@ -26,8 +26,9 @@ import pytest
 from test_server_fakes import LabServer
 
 from encbilat.client import Lab
+from encbilat.trial.record import column_meta
 from server import crud
-from server.export import column_units, unit_of
+from server.export import column_units, csv_header, unit_of
 from server.storage import Storage
 
 COLS = ["t", "theta_l_yaw", "theta_f_yaw", "tau_l_yaw", "delta_l_yaw", "compute_ms_l",
@@ -228,7 +229,7 @@ def test_csv_round_trips_to_17_significant_digits(c: httpx.Client, stored: Any) 
     data, rid, _ = stored
     text = get(c, rid, format="csv").text
     rows = list(csv.reader(io.StringIO(text)))
-    assert rows[0] == COLS and len(rows) == N + 1
+    assert rows[0] == csv_header(COLS) and len(rows) == N + 1
     toks = np.array(rows[1:])
     got = toks.astype(float)
     np.testing.assert_array_equal(bits(got), bits(data))
@@ -327,8 +328,35 @@ def test_units_of_record_columns() -> None:
     assert units["compute_ms_l"] == units["jitter_ms_f"] == "ms"
     assert units["delta_l_yaw"] == "A" and units["sink_deg"] == "°"
     assert units["sat_l_yaw"] == units["step"] == units["contact"] == ""
-    # the local table and the shared one (once merged) agree
+    # the export's units are the shared column table's
+    assert units == {m["name"]: m["unit"] for m in column_meta(cols)}
     assert {c: unit_of(c) for c in cols} == units
+
+
+def test_csv_header_names_carry_units_and_read_unchanged(c: httpx.Client,
+                                                        stored: Any) -> None:
+    import pandas as pd
+
+    data, rid, _ = stored
+    text = get(c, rid, format="csv", t1=2.0).text
+    head = text.split("\n", 1)[0].split(",")
+    assert head == ["t [s]", "theta_l_yaw [rad]", "theta_f_yaw [rad]", "tau_l_yaw [Nm]",
+                    "delta_l_yaw [A]", "compute_ms_l [ms]", "step"]
+    want = expected(data, t1=2.0)
+    # pandas: one header line, the names as written
+    df = pd.read_csv(io.StringIO(text))
+    assert list(df.columns) == head
+    np.testing.assert_array_equal(bits(df.to_numpy()), bits(want))
+    # numpy: genfromtxt(names=True) drops the brackets and joins with "_"
+    rec = np.genfromtxt(io.StringIO(text), delimiter=",", names=True)
+    assert rec.dtype.names == ("t_s", "theta_l_yaw_rad", "theta_f_yaw_rad", "tau_l_yaw_Nm",
+                               "delta_l_yaw_A", "compute_ms_l_ms", "step")
+    np.testing.assert_array_equal(bits(np.column_stack([rec[n] for n in rec.dtype.names])),
+                                  bits(want))
+    # units=false: bare names, same rows
+    bare = get(c, rid, format="csv", t1=2.0, units="false").text
+    assert bare.split("\n", 1)[0].split(",") == COLS
+    assert bare.split("\n", 1)[1] == text.split("\n", 1)[1]
 
 
 def test_empty_run_and_bad_requests(c: httpx.Client, stored: Any) -> None:
@@ -343,7 +371,7 @@ def test_empty_run_and_bad_requests(c: httpx.Client, stored: Any) -> None:
     # a run without samples yet (queued, starting) answers any columns with no rows
     js = get(c, empty, columns="theta_l_yaw").json()
     assert js["columns"] == ["t", "theta_l_yaw"] and js["rows"] == []
-    assert get(c, empty, format="csv", columns="theta_l_yaw").text == "t,theta_l_yaw\n"
+    assert get(c, empty, format="csv", columns="theta_l_yaw").text == "t [s],theta_l_yaw [rad]\n"
     for params, status, needle in [
         ({"format": "parquet", "columns": "nope"}, 422, "unknown columns"),
         ({"format": "arrow", "t0": 2, "t1": 1}, 422, "before t0"),

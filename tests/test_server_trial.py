@@ -11,6 +11,7 @@ import pytest
 from test_server_fakes import COLUMNS, LabServer, wait_for, wait_run
 
 from encbilat.client import Lab, LabError
+from server.export import csv_header
 
 
 @pytest.mark.parametrize("f_model", ["true", None], ids=["f_true", "f_identified_default"])
@@ -41,7 +42,7 @@ def test_real_batch_trial_matches_direct_lock_step_run(tmp_path: Path,
             with server.client(server.admin_token) as c:
                 text = c.get(f"/runs/{run['id']}/samples", params={"format": "csv"}).text
                 js = c.get(f"/runs/{run['id']}/samples").json()
-            assert text.splitlines()[0].split(",") == ref.record.columns
+            assert text.splitlines()[0].split(",") == csv_header(ref.record.columns)
             assert len(text.splitlines()) == len(ref.record) + 1 == len(js["rows"]) + 1
             with pytest.raises(LabError) as exc:
                 lab.start_trial("free-motion", mode="encrypted", group="safe-64")

@@ -141,16 +141,20 @@ async def get_samples(
                                          description="min/max per time bucket")] = None,
     columns: Annotated[str | None, Query(max_length=2000,
                                          description="comma-separated subset")] = None,
+    units: Annotated[bool, Query(description="CSV header names carry units, "
+                                 "e.g. 't [s]' (false: bare names)")] = True,
 ) -> Response:
     """Samples of a run (``format`` = json | csv | npz | parquet | arrow).
 
     Parquet and Arrow carry the run's config, outcome and column units in the schema
-    metadata (``encbilat.*`` keys).
+    metadata (``encbilat.*`` keys); the CSV header names carry units (``t [s]``,
+    ``theta_l_yaw [rad]``, bare ``step``) unless ``units=false``.
     """
     wanted = [c.strip() for c in columns.split(",") if c.strip()] if columns else None
     try:
         plan = await run_in_threadpool(_plan, ctx, run_id, format=format, t0=t0, t1=t1,
-                                       every=every, buckets=buckets, columns=wanted)
+                                       every=every, buckets=buckets, columns=wanted,
+                                       units=units)
     except ExportError as e:
         raise HTTPException(e.status, detail=e.detail) from None
     ex = exporter(ctx)
