@@ -419,7 +419,30 @@ def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clie
         "no_miss_increase": out["deadline_misses"]["increase"] is not None
         and out["deadline_misses"]["increase"] <= 0,
     }
+    out["table"] = issue_table(out, calib=calibration())
     return out
+
+
+def issue_table(out: dict[str, Any], *, calib: dict[str, Any]) -> list[dict[str, Any]]:
+    """Issue 15's target table, one row per measure (value, unit, target, met), each
+    with the calibration measured for it (the machine's speed at that moment)."""
+    conc, dm = out["concurrent"], out["deadline_misses"]
+    rows = [
+        ("one CSV export, alone", out["single"]["csv"]["median_s"], "s", "<= 0.3"),
+        ("one Parquet export, alone", out["single"]["parquet"]["median_s"], "s", "<= 0.1"),
+        (f"{out['parquet_big']['rows']:.0e}-row Parquet export",
+         out["parquet_big"]["median_s"], "s", "<= 1"),
+        (f"{conc['clients']} concurrent exports: GET /runs p99",
+         conc["list_runs"].get("p99_ms"), "ms", "<= 150"),
+        (f"{conc['clients']} concurrent exports: export p99",
+         conc["export_all"].get("p99_ms"), "ms", "<= 5000"),
+        ("real-time ffdhe2048 @ 10 ms: deadline-miss rate, exports running vs idle",
+         {"idle": dm["idle"]["miss_rate"], "with_exports": dm["with_exports"]["miss_rate"],
+          "increase": dm["increase"]}, "misses/step", "no increase"),
+    ]
+    met = list(out["targets"].values())
+    return [{"measure": m, "value": v, "unit": u, "target": t, "met": ok,
+             "calibration": calib} for (m, v, u, t), ok in zip(rows, met)]
 
 
 def _rt_trial(c: httpx.Client, duration: float, period: float) -> dict[str, Any]:
