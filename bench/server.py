@@ -172,6 +172,8 @@ def miss_stats(run: dict[str, Any]) -> dict[str, Any]:
     # deadline_misses counts both nodes' steps
     out = {"status": run["status"], "steps": steps, "deadline_misses": misses,
            "miss_rate": round(misses / (2 * steps), 5) if steps else None}
+    if run.get("forced") or (run.get("config") or {}).get("forced"):
+        out["forced"] = True
     reason = run.get("fault_summary") or (run.get("incomplete_reason")
                                           if run["status"] != "completed" else None)
     if reason:
@@ -446,10 +448,16 @@ def issue_table(out: dict[str, Any], *, calib: dict[str, Any]) -> list[dict[str,
 
 
 def _rt_trial(c: httpx.Client, duration: float, period: float) -> dict[str, Any]:
-    r = c.post("/runs", json={"scenario": "free-motion", "kind": "realtime",
-                              "mode": "encrypted", "group": "ffdhe2048",
-                              "period_s": period, "duration_s": duration})
-    r.raise_for_status()
+    """Start the ffdhe2048 real-time trial; forced when the preflight says this machine
+    cannot keep the period (both trials of the comparison are then forced alike: the
+    measure is the increase of misses, not their level)."""
+    body = {"scenario": "free-motion", "kind": "realtime", "mode": "encrypted",
+            "group": "ffdhe2048", "period_s": period, "duration_s": duration}
+    r = c.post("/runs", json=body)
+    if r.status_code == 422 and "preflight" in r.text:
+        r = c.post("/runs", json={**body, "force": True})
+    if r.status_code >= 400:
+        raise RuntimeError(f"POST /runs: {r.status_code} {r.text[:500]}")
     return dict(r.json())
 
 
