@@ -332,41 +332,70 @@ def _timed(c: httpx.Client, rid: int, fmt: str, repeats: int) -> dict[str, Any]:
             "median_s": round(float(np.median(secs)), 4), "min_s": round(min(secs), 4)}
 
 
+def _client_proc(role: str, url: str, token: str, rid: int, fmt: str, stop: Any,
+                 out: Any, ready: Any) -> None:
+    """One client process: export ``fmt`` in a loop (role "export") or probe
+    ``GET /runs`` every 20 ms (role "probe") until ``stop``; puts its latencies on
+    ``out``. A process of its own: 20 clients reading 1.4 GB in one Python process
+    would make its GIL, not the server, set the probe's latency."""
+    lat: list[float] = []
+    errors: list[str] = []
+    with httpx.Client(base_url=url + "/api/v1", timeout=300,
+                      headers={"Authorization": f"Bearer {token}"}) as c:
+        ready.put(role)
+        while not stop.is_set():
+            try:
+                if role == "export":
+                    dt, _ = _export_once(c, rid, fmt)
+                else:
+                    t0 = time.perf_counter()
+                    c.get("/runs", params={"limit": 50}).raise_for_status()
+                    dt = time.perf_counter() - t0
+                    time.sleep(0.02)
+            except httpx.HTTPError as e:
+                errors.append(repr(e)[:200])
+                continue
+            lat.append(dt)
+    out.put((role, fmt, lat, errors))
+
+
+class _Clients:
+    """The client processes of :func:`concurrent_exports`; ``join`` collects them."""
+
+    def __init__(self, procs: list[Any], stop: Any, out: Any, lat: dict[str, Any]) -> None:
+        self.procs, self.stop, self.out, self.lat = procs, stop, out, lat
+
+    def join(self, timeout: float) -> None:
+        self.stop.set()
+        for _ in self.procs:
+            role, fmt, xs, errs = self.out.get(timeout=timeout)
+            (self.lat["export"][fmt] if role == "export" else self.lat["list_runs"]).extend(xs)
+            self.lat["errors"].extend(errs)
+        for p in self.procs:
+            p.join(timeout)
+
+
 def concurrent_exports(srv: Server, rid: int, clients: int, stop: threading.Event,
                        formats: tuple[str, ...] = ("csv", "parquet")) -> dict[str, Any]:
-    """Start ``clients`` threads exporting in a loop and one ``GET /runs`` probe."""
+    """Start ``clients`` processes exporting in a loop and one ``GET /runs`` probe
+    process, and return once all run; ``lat["_threads"]`` holds one joinable that stops
+    and collects them all once ``stop`` is set."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    mstop, out, ready = ctx.Event(), ctx.Queue(), ctx.Queue()
     lat: dict[str, Any] = {"export": {f: [] for f in formats}, "list_runs": [], "errors": []}
-    lock = threading.Lock()
-
-    def exporter(i: int) -> None:
-        fmt = formats[i % len(formats)]
-        with srv.client() as c:
-            while not stop.is_set():
-                try:
-                    dt, _ = _export_once(c, rid, fmt)
-                except httpx.HTTPError as e:
-                    with lock:
-                        lat["errors"].append(repr(e)[:200])
-                    continue
-                with lock:
-                    lat["export"][fmt].append(dt)
-
-    def probe() -> None:
-        with srv.client() as c:
-            while not stop.is_set():
-                t0 = time.perf_counter()
-                r = c.get("/runs", params={"limit": 50})
-                dt = time.perf_counter() - t0
-                with lock:
-                    (lat["list_runs"] if r.status_code == 200 else lat["errors"]).append(dt)
-                time.sleep(0.02)
-
-    threads = [threading.Thread(target=exporter, args=(i,), daemon=True)
-               for i in range(clients)]
-    threads.append(threading.Thread(target=probe, daemon=True))
-    for t in threads:
-        t.start()
-    lat["_threads"] = threads
+    procs = [ctx.Process(target=_client_proc, daemon=True,
+                         args=("export", srv.url, srv.token, rid, formats[i % len(formats)],
+                               mstop, out, ready)) for i in range(clients)]
+    procs.append(ctx.Process(target=_client_proc, daemon=True,
+                             args=("probe", srv.url, srv.token, rid, "", mstop, out, ready)))
+    for p in procs:
+        p.start()
+    for _ in procs:  # every client is up (spawning 21 takes seconds on a loaded machine)
+        ready.get(timeout=300)
+    threading.Thread(target=lambda: (stop.wait(), mstop.set()), daemon=True).start()
+    lat["_threads"] = [_Clients(procs, mstop, out, lat)]
     return lat
 
 
@@ -388,10 +417,10 @@ def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clie
         out["parquet_big"] = {"rows": big_rows, **_timed(c, rid_big, "parquet", repeats)}
 
         idle = miss_stats(finish(c, _rt_trial(c, duration, period)["id"], duration + 60))
-        rt = _rt_trial(c, duration, period)
         stop = threading.Event()
-        lat = concurrent_exports(srv, rid_1e5, clients, stop)
+        lat = concurrent_exports(srv, rid_1e5, clients, stop)  # the clients first
         t_load = time.perf_counter()
+        rt = _rt_trial(c, duration, period)
         loaded = miss_stats(finish(c, rt["id"], duration + 120))
         stop.set()
         for t in lat.pop("_threads"):
