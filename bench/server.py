@@ -172,6 +172,8 @@ def miss_stats(run: dict[str, Any]) -> dict[str, Any]:
     # deadline_misses counts both nodes' steps
     out = {"status": run["status"], "steps": steps, "deadline_misses": misses,
            "miss_rate": round(misses / (2 * steps), 5) if steps else None}
+    if run.get("forced") or (run.get("config") or {}).get("forced"):
+        out["forced"] = True
     reason = run.get("fault_summary") or (run.get("incomplete_reason")
                                           if run["status"] != "completed" else None)
     if reason:
@@ -273,8 +275,16 @@ def calibration() -> dict[str, Any]:
     return {"source": "encbilat.crypto.bench.calibration", **lib_calibration()}
 
 
-def build_big_run(db: Path, n_samples: int) -> int:
-    """Add a completed run of ``n_samples`` rows × all record columns (bulk ingest)."""
+def build_big_run(db: Path, n_samples: int, *, period: float = 0.001,
+                  batch: int = 100) -> int:
+    """Add a completed run of ``n_samples`` rows × all record columns, stored as a
+    real-time trial at 1/``period`` Hz is: consecutive steps (``step``, ``t`` = step ×
+    period) in chunks of ``batch`` rows (the live rows of one storage-writer interval).
+
+    Both columns matter: the archive orders and slices chunks by their first step, and
+    random values there (an earlier version of this bench) stored one chunk per row
+    under a handful of repeated steps, a shape no trial produces.
+    """
     from server import crud
     from server.storage import Storage
 
@@ -283,13 +293,22 @@ def build_big_run(db: Path, n_samples: int) -> int:
     storage = Storage(db, batch_interval_s=0.05).open()
     try:
         rid = storage.write(lambda d: crud.create_run(
-            d, kind="batch", scenario="free-motion", mode="plain", group="ffdhe2048",
-            period_s=0.001, duration_s=n_samples * 0.001, config={}, operator="bench",
+            d, kind="realtime", scenario="free-motion", mode="plain", group="ffdhe2048",
+            period_s=period, duration_s=n_samples * period, config={}, operator="bench",
             status="completed"))
         for i in range(0, n_samples, 20_000):
-            chunk = rng.standard_normal((min(20_000, n_samples - i), len(cols)))
-            chunk[:, cols.index("t")] = (i + np.arange(chunk.shape[0])) * 0.001
-            storage.write(lambda d, c=chunk: crud.append_samples(d, rid, cols, c))
+            block = rng.standard_normal((min(20_000, n_samples - i), len(cols)))
+            steps = i + np.arange(block.shape[0])
+            block[:, cols.index("t")] = steps * period
+            if "step" in cols:
+                block[:, cols.index("step")] = steps
+
+            def store(d: Any, b: np.ndarray = block) -> None:
+                for j in range(0, b.shape[0], batch):
+                    crud.append_samples(d, rid, cols, b[j:j + batch])
+
+            storage.write(store)
+        storage.write(lambda d: crud.update_run(d, rid, n_samples=n_samples))
         return int(rid)
     finally:
         storage.close()
@@ -313,41 +332,70 @@ def _timed(c: httpx.Client, rid: int, fmt: str, repeats: int) -> dict[str, Any]:
             "median_s": round(float(np.median(secs)), 4), "min_s": round(min(secs), 4)}
 
 
+def _client_proc(role: str, url: str, token: str, rid: int, fmt: str, stop: Any,
+                 out: Any, ready: Any) -> None:
+    """One client process: export ``fmt`` in a loop (role "export") or probe
+    ``GET /runs`` every 20 ms (role "probe") until ``stop``; puts its latencies on
+    ``out``. A process of its own: 20 clients reading 1.4 GB in one Python process
+    would make its GIL, not the server, set the probe's latency."""
+    lat: list[float] = []
+    errors: list[str] = []
+    with httpx.Client(base_url=url + "/api/v1", timeout=300,
+                      headers={"Authorization": f"Bearer {token}"}) as c:
+        ready.put(role)
+        while not stop.is_set():
+            try:
+                if role == "export":
+                    dt, _ = _export_once(c, rid, fmt)
+                else:
+                    t0 = time.perf_counter()
+                    c.get("/runs", params={"limit": 50}).raise_for_status()
+                    dt = time.perf_counter() - t0
+                    time.sleep(0.02)
+            except httpx.HTTPError as e:
+                errors.append(repr(e)[:200])
+                continue
+            lat.append(dt)
+    out.put((role, fmt, lat, errors))
+
+
+class _Clients:
+    """The client processes of :func:`concurrent_exports`; ``join`` collects them."""
+
+    def __init__(self, procs: list[Any], stop: Any, out: Any, lat: dict[str, Any]) -> None:
+        self.procs, self.stop, self.out, self.lat = procs, stop, out, lat
+
+    def join(self, timeout: float) -> None:
+        self.stop.set()
+        for _ in self.procs:
+            role, fmt, xs, errs = self.out.get(timeout=timeout)
+            (self.lat["export"][fmt] if role == "export" else self.lat["list_runs"]).extend(xs)
+            self.lat["errors"].extend(errs)
+        for p in self.procs:
+            p.join(timeout)
+
+
 def concurrent_exports(srv: Server, rid: int, clients: int, stop: threading.Event,
                        formats: tuple[str, ...] = ("csv", "parquet")) -> dict[str, Any]:
-    """Start ``clients`` threads exporting in a loop and one ``GET /runs`` probe."""
+    """Start ``clients`` processes exporting in a loop and one ``GET /runs`` probe
+    process, and return once all run; ``lat["_threads"]`` holds one joinable that stops
+    and collects them all once ``stop`` is set."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    mstop, out, ready = ctx.Event(), ctx.Queue(), ctx.Queue()
     lat: dict[str, Any] = {"export": {f: [] for f in formats}, "list_runs": [], "errors": []}
-    lock = threading.Lock()
-
-    def exporter(i: int) -> None:
-        fmt = formats[i % len(formats)]
-        with srv.client() as c:
-            while not stop.is_set():
-                try:
-                    dt, _ = _export_once(c, rid, fmt)
-                except httpx.HTTPError as e:
-                    with lock:
-                        lat["errors"].append(repr(e)[:200])
-                    continue
-                with lock:
-                    lat["export"][fmt].append(dt)
-
-    def probe() -> None:
-        with srv.client() as c:
-            while not stop.is_set():
-                t0 = time.perf_counter()
-                r = c.get("/runs", params={"limit": 50})
-                dt = time.perf_counter() - t0
-                with lock:
-                    (lat["list_runs"] if r.status_code == 200 else lat["errors"]).append(dt)
-                time.sleep(0.02)
-
-    threads = [threading.Thread(target=exporter, args=(i,), daemon=True)
-               for i in range(clients)]
-    threads.append(threading.Thread(target=probe, daemon=True))
-    for t in threads:
-        t.start()
-    lat["_threads"] = threads
+    procs = [ctx.Process(target=_client_proc, daemon=True,
+                         args=("export", srv.url, srv.token, rid, formats[i % len(formats)],
+                               mstop, out, ready)) for i in range(clients)]
+    procs.append(ctx.Process(target=_client_proc, daemon=True,
+                             args=("probe", srv.url, srv.token, rid, "", mstop, out, ready)))
+    for p in procs:
+        p.start()
+    for _ in procs:  # every client is up (spawning 21 takes seconds on a loaded machine)
+        ready.get(timeout=300)
+    threading.Thread(target=lambda: (stop.wait(), mstop.set()), daemon=True).start()
+    lat["_threads"] = [_Clients(procs, mstop, out, lat)]
     return lat
 
 
@@ -369,10 +417,10 @@ def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clie
         out["parquet_big"] = {"rows": big_rows, **_timed(c, rid_big, "parquet", repeats)}
 
         idle = miss_stats(finish(c, _rt_trial(c, duration, period)["id"], duration + 60))
-        rt = _rt_trial(c, duration, period)
         stop = threading.Event()
-        lat = concurrent_exports(srv, rid_1e5, clients, stop)
+        lat = concurrent_exports(srv, rid_1e5, clients, stop)  # the clients first
         t_load = time.perf_counter()
+        rt = _rt_trial(c, duration, period)
         loaded = miss_stats(finish(c, rt["id"], duration + 120))
         stop.set()
         for t in lat.pop("_threads"):
@@ -402,14 +450,43 @@ def export_cases(srv: Server, rid_1e5: int, rid_big: int, big_rows: int, *, clie
         "no_miss_increase": out["deadline_misses"]["increase"] is not None
         and out["deadline_misses"]["increase"] <= 0,
     }
+    out["table"] = issue_table(out, calib=calibration())
     return out
 
 
+def issue_table(out: dict[str, Any], *, calib: dict[str, Any]) -> list[dict[str, Any]]:
+    """Issue 15's target table, one row per measure (value, unit, target, met), each
+    with the calibration measured for it (the machine's speed at that moment)."""
+    conc, dm = out["concurrent"], out["deadline_misses"]
+    rows = [
+        ("one CSV export, alone", out["single"]["csv"]["median_s"], "s", "<= 0.3"),
+        ("one Parquet export, alone", out["single"]["parquet"]["median_s"], "s", "<= 0.1"),
+        (f"{out['parquet_big']['rows']:.0e}-row Parquet export",
+         out["parquet_big"]["median_s"], "s", "<= 1"),
+        (f"{conc['clients']} concurrent exports: GET /runs p99",
+         conc["list_runs"].get("p99_ms"), "ms", "<= 150"),
+        (f"{conc['clients']} concurrent exports: export p99",
+         conc["export_all"].get("p99_ms"), "ms", "<= 5000"),
+        ("real-time ffdhe2048 @ 10 ms: deadline-miss rate, exports running vs idle",
+         {"idle": dm["idle"]["miss_rate"], "with_exports": dm["with_exports"]["miss_rate"],
+          "increase": dm["increase"]}, "misses/step", "no increase"),
+    ]
+    met = list(out["targets"].values())
+    return [{"measure": m, "value": v, "unit": u, "target": t, "met": ok,
+             "calibration": calib} for (m, v, u, t), ok in zip(rows, met)]
+
+
 def _rt_trial(c: httpx.Client, duration: float, period: float) -> dict[str, Any]:
-    r = c.post("/runs", json={"scenario": "free-motion", "kind": "realtime",
-                              "mode": "encrypted", "group": "ffdhe2048",
-                              "period_s": period, "duration_s": duration})
-    r.raise_for_status()
+    """Start the ffdhe2048 real-time trial; forced when the preflight says this machine
+    cannot keep the period (both trials of the comparison are then forced alike: the
+    measure is the increase of misses, not their level)."""
+    body = {"scenario": "free-motion", "kind": "realtime", "mode": "encrypted",
+            "group": "ffdhe2048", "period_s": period, "duration_s": duration}
+    r = c.post("/runs", json=body)
+    if r.status_code == 422 and "preflight" in r.text:
+        r = c.post("/runs", json={**body, "force": True})
+    if r.status_code >= 400:
+        raise RuntimeError(f"POST /runs: {r.status_code} {r.text[:500]}")
     return dict(r.json())
 
 

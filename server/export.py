@@ -42,13 +42,15 @@ import sqlite3
 import tempfile
 import threading
 from collections.abc import Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
+from encbilat.trial.record import column_meta
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +61,7 @@ __all__ = [
     "ExportPlan",
     "Exporter",
     "column_units",
+    "csv_header",
     "plan_export",
     "unit_of",
 ]
@@ -86,36 +89,29 @@ class ExportError(Exception):
         super().__init__(detail)
 
 
-# -- units ------------------------------------------------------------------------------
-# A local table until the shared one (encbilat.trial.record.column_meta, issue 13) is on
-# main; it mirrors that table's units (as stored: SI or ms; "" for flags and counters).
-_UNIT_PREFIXES: tuple[tuple[str, str], ...] = (
-    # longest prefixes first: i_cmd_ before i_, tau_d_ before tau_
-    ("i_cmd_", "A"), ("tau_d_", "Nm"), ("tau_e_", "Nm"), ("f_hat_", "Nm"), ("theta_", "rad"),
-    ("omega_", "rad/s"), ("target_", "rad"), ("delta_", "A"), ("tau_", "Nm"),
-    ("i_", "A"), ("compute_ms_", "ms"), ("jitter_ms_", "ms"), ("sat_", ""),
-    ("deadline_miss_", ""), ("stale_input_", ""), ("key_epoch_", ""), ("safety_state_", ""),
-)
-_UNIT_NAMES = {"t": "s", "step": "", "push_nm": "Nm", "contact": "", "sink_deg": "°"}
+# -- units ----------------------------------------------------------------------------
+def column_units(columns: Sequence[str]) -> dict[str, str]:
+    """``{column: unit}`` from the shared column table (``""`` for flags, counters and
+    unknown names; units as stored: SI, ms, °)."""
+    return {m["name"]: str(m.get("unit") or "") for m in column_meta(list(columns))}
 
 
 def unit_of(column: str) -> str:
-    """Unit of a record column as stored (``""`` for flags, counters and unknown names)."""
-    if column in _UNIT_NAMES:
-        return _UNIT_NAMES[column]
-    for prefix, unit in _UNIT_PREFIXES:
-        if column.startswith(prefix):
-            return unit
-    return ""
+    """Unit of one record column as stored (see :func:`column_units`)."""
+    return column_units([column])[column]
 
 
-def column_units(columns: Sequence[str]) -> dict[str, str]:
-    """``{column: unit}``, from the shared column table when the library has it."""
-    try:
-        from encbilat.trial.record import column_meta  # type: ignore[attr-defined]
-    except ImportError:
-        return {c: unit_of(c) for c in columns}
-    return {m["name"]: str(m.get("unit") or "") for m in column_meta(list(columns))}
+def csv_header(columns: Sequence[str], *, units: bool = True) -> list[str]:
+    """CSV column names: ``name [unit]`` (``t [s]``, ``theta_l_yaw [rad]``), the bare
+    name for a column without a unit (``step``); bare names only with ``units=False``.
+
+    One header line, so ``pandas.read_csv`` and ``numpy.genfromtxt(names=True)`` read
+    the file unchanged (genfromtxt turns ``theta_l_yaw [rad]`` into ``theta_l_yaw_rad``).
+    """
+    if not units:
+        return list(columns)
+    u = column_units(columns)
+    return [f"{c} [{u[c]}]" if u[c] else c for c in columns]
 
 
 # -- the plan (server process) ---------------------------------------------------------
@@ -123,8 +119,11 @@ def column_units(columns: Sequence[str]) -> dict[str, str]:
 class Slice:
     """Stored chunks of one run, consecutive in step order, and what to keep.
 
-    Chunk numbers follow the order of storage, not of steps: a gap the final merge filled
-    has a later chunk number than the steps after it, so a slice names its chunks.
+    A slice is a range of first steps (``step0`` from ``lo`` to ``hi``, both included)
+    within the request's time window (``where``/``params``, from
+    :func:`server.crud.sample_window`): the worker reads it with one range scan of the
+    ``(run_id, step0)`` index, whatever order the chunks were stored in (a gap the final
+    merge filled has a later chunk number than the steps after it).
     """
 
     db_path: str
@@ -135,7 +134,11 @@ class Slice:
     t0: float | None
     t1: float | None
     every: int
-    chunks: tuple[int, ...]
+    where: str
+    params: tuple[Any, ...]
+    lo: int
+    hi: int
+    rows: int  # rows stored in the slice's chunks (before the exact window and every)
 
 
 @dataclass
@@ -149,6 +152,7 @@ class ExportPlan:
     rows_upper: int  # rows in the overlapping chunks (before the exact window and every)
     buckets: int | None
     metadata: dict[str, str] = field(default_factory=dict)
+    units: bool = True  # CSV header names carry units (``t [s]``)
 
     @property
     def filename(self) -> str:
@@ -176,8 +180,11 @@ def _run_metadata(run: dict[str, Any], columns: list[str], query: dict[str, Any]
 def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "json",
                 t0: float | None = None, t1: float | None = None, every: int = 1,
                 buckets: int | None = None, columns: Sequence[str] | None = None,
-                chunk_bytes: int = 8 << 20, max_bytes: int = 512 << 20) -> ExportPlan:
+                chunk_bytes: int = 8 << 20, max_bytes: int = 512 << 20,
+                units: bool = True) -> ExportPlan:
     """Validate a request against the stored run and split it into slices.
+
+    ``units``: the CSV header's names carry units (:func:`csv_header`).
 
     ``db`` is a reader (sqlite-utils database); the run row and the chunk index are
     read here, the sample data only by the workers.
@@ -210,37 +217,23 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
     if not all_cols:
         out_cols = wanted or ["t"]
         return ExportPlan(run_id, format, out_cols, [], 0, buckets,
-                          _run_metadata(run, out_cols, query))
+                          _run_metadata(run, out_cols, query), units)
     sel = tuple(all_cols.index(w) for w in wanted) if wanted else tuple(range(len(all_cols)))
     out_cols = [all_cols[i] for i in sel]
-    where, params = ["run_id = ?"], [run_id]
-    if t0 is not None:
-        where.append("t1 >= ?")
-        params.append(t0)
-    if t1 is not None:
-        where.append("t0 <= ?")
-        params.append(t1)
-    index = db.execute(
-        "SELECT chunk, n FROM sample_chunks WHERE " + " AND ".join(where)  # noqa: S608
-        + " ORDER BY step0, chunk", params).fetchall()
+    where, params = crud.sample_window(run_id, t0, t1)
     slice_rows = max(1, chunk_bytes // (8 * len(all_cols)))
-    slices: list[Slice] = []
-    part: list[int] = []
-    rows, total = 0, 0
-
-    def close() -> None:
-        slices.append(Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"),
-                            t0, t1, every, tuple(part)))
-
-    for chunk, n in index:
-        if part and rows + n > slice_rows:
-            close()
-            part, rows = [], 0
-        part.append(int(chunk))
-        rows += n
-        total += n
-    if part:
-        close()
+    # Cut the window into slices of about slice_rows rows, inside SQLite: the chunks
+    # grouped by first step (never split across slices), then by the rows before them.
+    # No Python work per chunk: a real-time run stores thousands of small chunks.
+    groups = db.execute(
+        "WITH s AS (SELECT step0, sum(n) AS n FROM sample_chunks WHERE " + where  # noqa: S608
+        + " GROUP BY step0), c AS (SELECT step0, n, sum(n) OVER (ORDER BY step0 ROWS "
+        "UNBOUNDED PRECEDING) - n AS before FROM s) SELECT min(step0), max(step0), sum(n) "
+        "FROM c GROUP BY before / ? ORDER BY 1", [*params, slice_rows]).fetchall()
+    slices = [Slice(str(db_path), run_id, len(all_cols), sel, all_cols.index("t"), t0, t1,
+                    every, where, tuple(params), int(lo), int(hi), int(n))
+              for lo, hi, n in groups]
+    total = sum(sl.rows for sl in slices)
     if format == "npz" and buckets is None:
         need = -(-total // every) * len(sel) * 8
         if need > max_bytes:
@@ -250,11 +243,12 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
                 "(export_max_bytes); use format=parquet or format=arrow (streamed), or "
                 "narrow it with t0/t1, columns or every"))
     return ExportPlan(run_id, format, out_cols, slices, total, buckets,
-                      _run_metadata(run, out_cols, query))
+                      _run_metadata(run, out_cols, query), units)
 
 
 # -- the workers ------------------------------------------------------------------------
 _CONNS: dict[str, sqlite3.Connection] = {}
+_MMAP_BYTES = 1 << 30
 
 
 def _worker_init(nice: int) -> None:
@@ -270,52 +264,96 @@ def _conn(db_path: str) -> sqlite3.Connection:
         conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=30.0,
                                check_same_thread=False)
         conn.execute("PRAGMA query_only = ON")
+        # blobs straight from the mapped file, not copied through the page cache: half
+        # the read time of a large export (measured: 85 MB of chunks 0.17 s -> 0.08 s)
+        conn.execute(f"PRAGMA mmap_size = {_MMAP_BYTES}")
         _CONNS[db_path] = conn
     return conn
 
 
-def read_slice(s: Slice) -> np.ndarray:
-    """The slice's rows in the window, decimated, with the selected columns (float64)."""
-    marks = ",".join("?" * len(s.chunks))
-    rows = _conn(s.db_path).execute(
-        f"SELECT step0, n, data FROM sample_chunks WHERE run_id = ? AND chunk IN ({marks})"  # noqa: S608
-        " ORDER BY step0, chunk", (s.run_id, *s.chunks)).fetchall()
-    if not rows:
-        return np.empty((0, len(s.sel)))
-    arr = np.frombuffer(b"".join(r[2] for r in rows), dtype="<f8").reshape(-1, s.n_cols)
+def _fetch(s: Slice) -> list[tuple[int, int, bytes]]:
+    """``(step0, n, data)`` of the slice's chunks in step order: one index range scan."""
+    return _conn(s.db_path).execute(
+        "SELECT step0, n, data FROM sample_chunks WHERE " + s.where  # noqa: S608
+        + " AND step0 >= ? AND step0 <= ? ORDER BY step0, chunk",
+        (*s.params, s.lo, s.hi)).fetchall()
+
+
+def _keep(s: Slice, t: np.ndarray, steps: np.ndarray | None) -> np.ndarray | None:
+    """Mask of the rows in the exact window and on the decimation grid (None: all)."""
     keep: np.ndarray | None = None
     if s.t0 is not None or s.t1 is not None:
-        t = arr[:, s.ti]
         keep = np.ones(t.shape, bool)
         if s.t0 is not None:
             keep &= t >= s.t0
         if s.t1 is not None:
             keep &= t <= s.t1
     if s.every > 1:
-        steps = np.concatenate([np.arange(step0, step0 + n) for step0, n, _ in rows])
+        assert steps is not None
         on = steps % s.every == 0
         keep = on if keep is None else keep & on
+    return keep
+
+
+#: average rows per chunk from which column-major reads copy chunk by chunk (fewer,
+#: cache-sized copies); below it one joined buffer is cheaper than a Python loop
+_PER_CHUNK_ROWS = 32
+
+
+def read_slice(s: Slice, *, columnar: bool = False) -> np.ndarray:
+    """The slice's rows in the window, decimated, with the selected columns (float64).
+
+    Rows × columns (C order) by default; with ``columnar`` columns × rows, each column
+    contiguous (what Arrow and Parquet take without a copy).
+    """
+    rows = _fetch(s)
+    k = len(s.sel)
+    if not rows:
+        return np.empty((k, 0) if columnar else (0, k))
+    full = s.sel == tuple(range(s.n_cols))
+    sel = list(s.sel)
+    total = sum(r[1] for r in rows)
+    if columnar and total >= _PER_CHUNK_ROWS * len(rows):
+        # transpose chunk by chunk straight into the output: no joined copy of the slice
+        out = np.empty((k, total))
+        pos = 0
+        for step0, n, blob in rows:
+            a = np.frombuffer(blob, dtype="<f8").reshape(n, s.n_cols)
+            keep = _keep(s, a[:, s.ti], np.arange(step0, step0 + n) if s.every > 1 else None)
+            if keep is not None:
+                a = a[keep]
+            m = a.shape[0]
+            out[:, pos:pos + m] = (a if full else a[:, sel]).T
+            pos += m
+        return out[:, :pos]
+    arr = np.frombuffer(b"".join(r[2] for r in rows), dtype="<f8").reshape(-1, s.n_cols)
+    steps = None
+    if s.every > 1:  # each chunk's steps, without a Python loop over the chunks
+        ns = np.fromiter((r[1] for r in rows), np.int64, len(rows))
+        step0s = np.fromiter((r[0] for r in rows), np.int64, len(rows))
+        steps = np.arange(total, dtype=np.int64) + np.repeat(step0s - (np.cumsum(ns) - ns), ns)
+    keep = _keep(s, arr[:, s.ti], steps)
     if keep is not None:
         arr = arr[keep]
-    if s.sel != tuple(range(s.n_cols)):
-        arr = arr[:, list(s.sel)]
+    if not full:
+        arr = arr[:, sel]
+    if columnar:
+        return np.ascontiguousarray(arr.T, dtype=np.float64)
     return np.ascontiguousarray(arr, dtype=np.float64)
 
 
-def _read_ahead(slices: Sequence[Slice]) -> Iterator[np.ndarray]:
+def _read_ahead(slices: Sequence[Slice], *, columnar: bool = False) -> Iterator[np.ndarray]:
     """``read_slice`` of each slice, the next one read in a thread while this one is
     being encoded (SQLite, numpy copies and pyarrow release the GIL: two cores)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     if len(slices) < 2:
-        yield from (read_slice(s) for s in slices)
+        yield from (read_slice(s, columnar=columnar) for s in slices)
         return
     with ThreadPoolExecutor(1, thread_name_prefix="export-read") as pool:
-        nxt = pool.submit(read_slice, slices[0])
+        nxt = pool.submit(read_slice, slices[0], columnar=columnar)
         for i in range(len(slices)):
             arr = nxt.result()
             if i + 1 < len(slices):
-                nxt = pool.submit(read_slice, slices[i + 1])
+                nxt = pool.submit(read_slice, slices[i + 1], columnar=columnar)
             yield arr
 
 
@@ -427,27 +465,55 @@ def arrow_schema(columns: Sequence[str], metadata: dict[str, str]) -> Any:
                      metadata=metadata)
 
 
-def _record_batch(arr: np.ndarray, schema: Any) -> Any:
+def _record_batch(cols: np.ndarray, schema: Any) -> Any:
+    """A record batch of columns × rows (each row of ``cols`` contiguous: zero-copy)."""
     import pyarrow as pa
 
-    cols = np.ascontiguousarray(arr.T)  # one contiguous row per column: zero-copy arrays
     return pa.RecordBatch.from_arrays([pa.array(c) for c in cols], schema=schema)
 
 
 def encode_slice(s: Slice, fmt: str, columns: Sequence[str], metadata: dict[str, str]
                  ) -> bytes:
     """Worker task: one slice as CSV lines, JSON rows or an Arrow IPC batch message."""
+    if fmt == "arrow":
+        cols = read_slice(s, columnar=True)
+        if not cols.shape[1]:
+            return b""
+        batch = _record_batch(cols, arrow_schema(columns, metadata))
+        return bytes(batch.serialize())
     arr = read_slice(s)
     if fmt == "csv":
         return _csv_body(arr)
     if fmt == "json":
         return _json_body(arr)
-    if fmt == "arrow":
-        if not arr.shape[0]:
-            return b""
-        batch = _record_batch(arr, arrow_schema(columns, metadata))
-        return bytes(batch.serialize())
     raise ValueError(f"slice encoding of {fmt!r} is not streamed")
+
+
+def _inner(fmt: str, b: bytes) -> list[bytes | memoryview]:
+    """The wire bytes of one non-empty encoded body (views, no copies): CSV lines
+    without orjson's outer brackets plus a newline, JSON rows without the list's
+    brackets (the separating comma is the framer's), an Arrow batch message as is."""
+    if fmt == "csv":
+        return [memoryview(b)[2:-2], b"\n"]
+    if fmt == "json":
+        return [memoryview(b)[1:-1]]
+    return [b]
+
+
+def encode_slice_to(path: str, s: Slice, fmt: str, columns: Sequence[str],
+                    metadata: dict[str, str]) -> int:
+    """Worker task: :func:`encode_slice`'s wire bytes written to ``path``; their length.
+
+    The server streams the file: a result through the pool's pipe would be received
+    and unpickled (three copies of up to 20 MB) by a thread holding the server's GIL.
+    """
+    b = encode_slice(s, fmt, columns, metadata)
+    n = 0
+    with open(path, "wb") as fh:
+        if b:
+            for part in _inner(fmt, b):
+                n += fh.write(part)
+    return n
 
 
 def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
@@ -467,14 +533,15 @@ def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
         assert path is not None
         with pq.ParquetWriter(path, schema, compression="snappy", use_dictionary=False,
                               write_statistics=True) as w:
-            parts = [env] if env is not None else _read_ahead(plan.slices)
+            parts = ([np.ascontiguousarray(env.T)] if env is not None
+                     else _read_ahead(plan.slices, columnar=True))
             wrote = False
-            for arr in parts:
-                if arr.shape[0]:
-                    w.write_batch(_record_batch(arr, schema))
+            for c in parts:
+                if c.shape[1]:
+                    w.write_batch(_record_batch(c, schema))
                     wrote = True
             if not wrote:
-                w.write_batch(_record_batch(np.empty((0, len(cols))), schema))
+                w.write_batch(_record_batch(np.empty((len(cols), 0)), schema))
         return None
     if fmt == "npz":
         assert path is not None
@@ -493,7 +560,8 @@ def encode_whole(plan: ExportPlan, path: str | None) -> bytes | None:
         return _json_body(env)
     if not env.shape[0]:
         return b""
-    return bytes(_record_batch(env, arrow_schema(cols, plan.metadata)).serialize())
+    return bytes(_record_batch(np.ascontiguousarray(env.T),
+                               arrow_schema(cols, plan.metadata)).serialize())
 
 
 def _ping() -> int:
@@ -501,6 +569,12 @@ def _ping() -> int:
 
 
 # -- the pool (server process) ---------------------------------------------------------
+_SHM = "/dev/shm"  # noqa: S108 - only a private mkdtemp directory is made in it
+_IO_THREADS = 4
+#: bytes per event-loop send of a spooled body: one send never holds the loop long
+SEND_PIECE = 1 << 20
+
+
 class Exporter:
     """A bounded pool of export worker processes (started on first use).
 
@@ -517,7 +591,9 @@ class Exporter:
         self.workers, self.nice = workers, nice
         self._spool_arg = spool_dir
         self._spool: Path | None = None
+        self._shm: Path | None = None
         self._pool: ProcessPoolExecutor | None = None
+        self._io: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
 
     def _executor(self) -> ProcessPoolExecutor:
@@ -539,8 +615,13 @@ class Exporter:
                 self._pool = None
             return self._executor().submit(fn, *args)
 
-    def spool_path(self, suffix: str) -> str:
-        """A new private file (mode 0600) in the spool directory for one export."""
+    def spool_path(self, suffix: str, *, small: bool = False) -> str:
+        """A new private file (mode 0600) in the spool directory for one export.
+
+        ``small``: one slice's body (bounded by ``export_chunk_bytes``, deleted once
+        sent), kept in memory (``/dev/shm``) where there is one; whole files (Parquet,
+        NPZ: up to the whole run) go to the spool directory on disk.
+        """
         with self._lock:
             if self._spool is None:
                 if self._spool_arg is not None:
@@ -548,9 +629,26 @@ class Exporter:
                     self._spool.mkdir(parents=True, exist_ok=True)
                 else:
                     self._spool = Path(tempfile.mkdtemp(prefix="encbilat-export-"))
-        fd, path = tempfile.mkstemp(dir=self._spool, suffix=suffix)
+            where = self._spool
+            if small and self._spool_arg is None and os.path.isdir(_SHM):
+                if self._shm is None:
+                    try:
+                        self._shm = Path(tempfile.mkdtemp(prefix="encbilat-export-",
+                                                          dir=_SHM))
+                    except OSError:
+                        self._shm = self._spool
+                where = self._shm
+        fd, path = tempfile.mkstemp(dir=where, suffix=suffix)
         os.close(fd)
         return path
+
+    def io(self) -> ThreadPoolExecutor:
+        """Threads that read spooled bodies for the event loop (not the app's
+        threadpool: 20 exports reading must not queue the API's sync handlers)."""
+        with self._lock:
+            if self._io is None:
+                self._io = ThreadPoolExecutor(_IO_THREADS, thread_name_prefix="export-io")
+            return self._io
 
     def warm(self) -> None:
         """Start every worker now (the first export otherwise pays the start-up)."""
@@ -562,11 +660,17 @@ class Exporter:
         """Stop the workers (queued tasks are cancelled) and remove the spool directory."""
         with self._lock:
             pool, self._pool = self._pool, None
+            io, self._io = self._io, None
             spool, self._spool = self._spool, None
+            shm, self._shm = self._shm, None
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+        if io is not None:
+            io.shutdown(wait=True, cancel_futures=True)
         if spool is not None and self._spool_arg is None:
             shutil.rmtree(spool, ignore_errors=True)
+        if shm is not None and shm != spool:
+            shutil.rmtree(shm, ignore_errors=True)
 
 
 def iter_local(plan: ExportPlan) -> Iterator[bytes]:
@@ -598,7 +702,7 @@ class Framer:
         """What comes before the first body."""
         p = self.plan
         if p.format == "csv":
-            return (",".join(p.columns) + "\n").encode()
+            return (",".join(csv_header(p.columns, units=p.units)) + "\n").encode()
         if p.format == "json":
             import orjson
 
@@ -611,14 +715,12 @@ class Framer:
         without orjson's brackets plus a newline; JSON rows with a separating comma."""
         if not b:
             return []
-        fmt = self.plan.format
+        return [*self.separator(), *_inner(self.plan.format, b)]
+
+    def separator(self) -> list[bytes]:
+        """What goes before the next non-empty body (a comma between JSON bodies)."""
         first, self._first = self._first, False
-        if fmt == "csv":
-            return [memoryview(b)[2:-2], b"\n"]
-        if fmt == "json":
-            inner = memoryview(b)[1:-1]
-            return [inner] if first else [b",", inner]
-        return [b]
+        return [b","] if self.plan.format == "json" and not first else []
 
     def tail(self) -> bytes:
         """What comes after the last body."""
