@@ -276,6 +276,13 @@ _tables: dict[tuple[int, int, int, int], FixedBaseTable] = {}
 _tables_lock = threading.Lock()
 _key_tables: weakref.WeakValueDictionary[tuple[int, int, int, int], FixedBaseTable] = \
     weakref.WeakValueDictionary()
+#: Tables built in slices (:func:`key_table_steps`) that no holder has taken yet. The
+#: weak cache alone would drop such a table the moment the building generator returns
+#: (a caller that ignores the generator's value, e.g. a real-time loop's slack runner),
+#: and its first user would then rebuild it at once: a 20–40 ms stall on a key switch.
+#: Kept strongly until :func:`key_table` hands it out; bounded (oldest dropped first).
+_handoff: dict[tuple[int, int, int, int], FixedBaseTable] = {}
+_HANDOFF_MAX = 4
 
 
 def _cached(cache: Any, base: Any, p: Any, max_bits: int,
@@ -285,6 +292,9 @@ def _cached(cache: Any, base: Any, p: Any, max_bits: int,
     key = (int(base), int(pm), int(max_bits), w)
     with _tables_lock:
         t = cache.get(key)
+        if cache is _key_tables:
+            pinned = _handoff.pop(key, None)  # the caller holds it from now on
+            t = pinned if t is None else t
     if t is None:
         built = FixedBaseTable(base, p, max_bits, w)  # outside the lock (≈ 0.1 s)
         with _tables_lock:
@@ -320,7 +330,11 @@ def key_table_steps(h: Any, p: Any, max_bits: int, width: int | None = None,
     """:func:`key_table` built in slices (see :meth:`FixedBaseTable.build_steps`).
 
     A table already cached for ``h`` is returned at once; otherwise the generator
-    yields every ``chunk`` entries and caches the finished table.
+    yields every ``chunk`` entries and caches the finished table. The finished table
+    is also kept (strongly) until the next :func:`key_table` call for the same key
+    takes it, so a caller may drop the generator's value: the table's first user (an
+    :class:`~encbilat.crypto.encryptor.Encryptor` under that key, built at a key
+    switch) then finds it instead of rebuilding it inside a period.
     """
     pm = mpz(p)
     w = default_width(int(max_bits), int(pm.bit_length())) if width is None else int(width)
@@ -334,4 +348,8 @@ def key_table_steps(h: Any, p: Any, max_bits: int, width: int | None = None,
         t = _key_tables.get(key)
         if t is None:
             _key_tables[key] = t = built
+        _handoff.pop(key, None)
+        _handoff[key] = t
+        while len(_handoff) > _HANDOFF_MAX:
+            del _handoff[next(iter(_handoff))]
     return t

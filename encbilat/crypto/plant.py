@@ -200,8 +200,9 @@ class PlantSide:
         p = grp.p
         self._g_table = table_for(grp.g, p, self.exponent_bits)
         if chunk:
-            self._h_table = yield from key_table_steps(keypair.public.h, p,
-                                                       self.exponent_bits, chunk=chunk)
+            yield from key_table_steps(keypair.public.h, p, self.exponent_bits, chunk=chunk)
+            # take it from the cache's hand-off (this side holds it; nothing else would)
+            self._h_table = key_table(keypair.public.h, p, self.exponent_bits)
         else:
             self._h_table = key_table(keypair.public.h, p, self.exponent_bits)
         plain = [mpz(phi_bar[e]) % p for e in self._entries]
