@@ -42,7 +42,7 @@ def kp2048() -> KeyPair:
 
 
 def test_key_exponent_lengths(kp128: KeyPair, kp2048: KeyPair) -> None:
-    assert kp2048.exponent_bits == 256 and kp2048._s.bit_length() <= 256
+    assert kp2048.exponent_bits == 225 and kp2048._s.bit_length() <= 225
     assert kp128.exponent_bits == 127
     assert KeyPair.generate(G2048, exponent_bits=4096).exponent_bits == 2047  # clamped
     full = KeyPair.generate(G2048, exponent_bits=2047)

@@ -44,7 +44,10 @@ def test_rfc7919_is_safe_prime_with_generator_of_order_q(name: str, n: int, _c: 
 
 def test_default_exponent_bits() -> None:
     assert [get_group(n).default_exponent_bits for n in ("ffdhe2048", "ffdhe3072",
-                                                        "ffdhe4096")] == [256, 320, 384]
+                                                        "ffdhe4096")] == [225, 275, 325]
+    # RFC 7919 §5.2: at least twice the group's security strength (103/125/150 bits)
+    for name, strength in (("ffdhe2048", 103), ("ffdhe3072", 125), ("ffdhe4096", 150)):
+        assert get_group(name).default_exponent_bits >= 2 * strength
     assert group128().default_exponent_bits == 127  # full length for the seed group
 
 

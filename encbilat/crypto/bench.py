@@ -20,6 +20,7 @@ Run: ``encbilat bench crypto --json`` or ``python bench/crypto.py --json``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -119,19 +120,20 @@ def table_width_cache(widths: Sequence[int] = (8, 10, 11, 12), *, nodes: int = 2
 
     grp = get_group("ffdhe2048")
     p = grp.p
+    eb = grp.default_exponent_bits
     bases = [gmpy2.powmod(grp.g, secrets.randbits(256), p) for _ in range(3 * nodes)]
     out = []
     for w in widths:
         t0 = time.thread_time_ns()
-        tables = [FixedBaseTable(b, p, 256, w) for b in bases]
+        tables = [FixedBaseTable(b, p, eb, w) for b in bases]
         build_ms = (time.thread_time_ns() - t0) / 1e6 / len(tables)
         order = np.random.default_rng(0).integers(0, len(tables), size=exps // 4)
         t0 = time.thread_time_ns()
         for i in order:
-            tables[int(i)].pow_many(random_exponents(grp, 256, 4))
+            tables[int(i)].pow_many(random_exponents(grp, eb, 4))
         us = (time.thread_time_ns() - t0) / (4 * len(order)) / 1e3
         out.append({"width": w, "tables_resident": len(tables),
-                    "mults_per_exp": tables[0].multiplications,
+                    "exponent_bits": eb, "mults_per_exp": tables[0].multiplications,
                     "fixed_base_exp_us": round(us, 2),
                     "us_per_mult": round(us / tables[0].multiplications, 3),
                     "table_mb": round(tables[0].memory_bytes / 1e6, 2),
@@ -289,13 +291,15 @@ def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str
 
 
 def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float = 0.01,
-                calib: dict[str, Any] | None = None) -> dict[str, Any]:
+                calib: dict[str, Any] | None = None,
+                exponent_bits: int | None = None) -> dict[str, Any]:
     """All crypto of one node in one period, as the real-time loop does it, in-process.
 
     A leader and a follower side (yaw and pitch encrypted controllers each, the
     project's Φ at ``period_s``) exchange messages for ``periods`` periods; per side
     the thread CPU time of online (outgoing, step), unmask (incoming), refill is
     measured and given in ms and in modmul-times (``calib["modmul_2048_us"]``).
+    ``exponent_bits`` overrides the group's key and randomizer length (the lever).
     """
     from encbilat.control import controller_matrix, signal_bounds
     from encbilat.control.factory import SideKeys, build_side_controllers
@@ -304,6 +308,8 @@ def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float 
 
     calib = calib or calibration(repeats=3)
     grp = get_group(group)
+    if exponent_bits is not None:
+        grp = dataclasses.replace(grp, _exp_bits=int(exponent_bits))
     lim = DEFAULT_ARM.limits
     phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in ("yaw", "pitch")}
     bounds = {j: signal_bounds(CONTROLLER_PARAMS[j], period_s,
@@ -344,7 +350,8 @@ def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float 
                 ns[role]["online"] += t2 - t1
                 ns[role]["refill"] += t3 - t2
     mm_us = float(calib["modmul_2048_us"])
-    out_: dict[str, Any] = {"group": group, "period_ms": period_s * 1e3, "periods": periods}
+    out_: dict[str, Any] = {"group": group, "period_ms": period_s * 1e3, "periods": periods,
+                            "exponent_bits": grp.default_exponent_bits}
     for role, d in ns.items():
         per = {ph: v / periods for ph, v in d.items()}
         out_[role] = {
@@ -362,6 +369,11 @@ def run(groups: Sequence[str] = DEFAULT_GROUPS, *, widths: bool = True,
     out: dict[str, Any] = {"calibration": calibration(), "bench": "crypto"}
     out["results"] = [bench_group(g, **kw) for g in groups]
     out["node_period"] = node_period(calib=out["calibration"])
+    # the exponent-length lever: the same period with the previous 256-bit exponents
+    full = node_period(calib=out["calibration"], exponent_bits=256)
+    out["levers"] = {"exponent_bits": {
+        str(n["exponent_bits"]): {r: n[r]["total_modmuls"] for r in ("leader", "follower")}
+        for n in (out["node_period"], full)}}
     if widths:
         out["table_width_cache"] = table_width_cache()
     return out

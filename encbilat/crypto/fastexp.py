@@ -24,8 +24,9 @@ exponents (one table; build time on the shared 2-core machine):
 12     22          39        26.2     0.24 s
 =====  ==========  ========  =======  ========
 
-Defaults: ffdhe2048/256-bit w = 12 (26 MB), ffdhe3072/320-bit w = 11 (≈ 27 MB),
-ffdhe4096/384-bit w = 10 (≈ 22 MB); w = 8 for the small fresh groups. The last window
+Defaults (the groups' RFC 7919 exponent lengths): ffdhe2048/225-bit w = 12 (19
+multiplications, ≈ 23 MB), ffdhe3072/275-bit w = 11 (≈ 23 MB), ffdhe4096/325-bit
+w = 10 (≈ 19 MB); w = 8 for the small fresh groups. The last window
 only holds the digits the exponent length can reach.
 
 Tables for a public key ``h`` are shared between every object that encrypts under that

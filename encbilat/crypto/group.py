@@ -15,7 +15,7 @@ Two sources:
 Example:
     >>> g = get_group("ffdhe2048")
     >>> g.bits, g.secure, g.default_exponent_bits
-    (2048, True, 256)
+    (2048, True, 225)
     >>> small = generate_group(64)
     >>> small.secure, small.bits
     (False, 64)
@@ -107,11 +107,15 @@ _FFDHE4096_HEX = (
 )
 
 #: (n, c) of the RFC 7919 formula, hex of p, and the short-exponent default (bits):
-#: RFC 7919 §5.2 minimum 225/275/325 bits, rounded up to a multiple of 64.
+#: RFC 7919 §5.2's figures, 225/275/325 bits (twice the group's security strength,
+#: so Pollard's kangaroo on the exponent costs no less than the index calculus on p).
+#: Security argument: README "Crypto" (short exponents). Every fixed-base
+#: exponentiation costs ceil(bits / w) multiplications, so 225 instead of 256 bits is
+#: 19 instead of 22 at w = 12.
 _FFDHE: dict[str, tuple[int, int, str, int]] = {
-    "ffdhe2048": (2048, 560316, _FFDHE2048_HEX, 256),
-    "ffdhe3072": (3072, 2625351, _FFDHE3072_HEX, 320),
-    "ffdhe4096": (4096, 5736041, _FFDHE4096_HEX, 384),
+    "ffdhe2048": (2048, 560316, _FFDHE2048_HEX, 225),
+    "ffdhe3072": (3072, 2625351, _FFDHE3072_HEX, 275),
+    "ffdhe4096": (4096, 5736041, _FFDHE4096_HEX, 325),
 }
 _FFDHE_BY_P: dict[int, str] = {}
 
@@ -158,7 +162,11 @@ class Group:
 
     @property
     def default_exponent_bits(self) -> int:
-        """Default exponent length: RFC 7919 short exponents, full length (q) otherwise."""
+        """Default length of secret keys and ElGamal randomizers (a group parameter).
+
+        RFC 7919 groups: the §5.2 short-exponent figure (ffdhe2048 225, ffdhe3072 275,
+        ffdhe4096 325 bits). Fresh ``safe-N`` groups: full length (``|q|``).
+        """
         return self._exp_bits or int(self.q.bit_length())
 
     @property

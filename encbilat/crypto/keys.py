@@ -1,8 +1,9 @@
 """ElGamal key pairs: secret exponent ``s``, public key ``h = g^s``.
 
-Exponent length is selectable: the group's default (RFC 7919 short exponents of
-256/320/384 bits for ffdhe2048/3072/4096; full length ``|q|`` for fresh ``safe-N``
-groups) or any length from 64 bits (clamped to ``|q|``) up to full length.
+Exponent length is selectable: the group's default (RFC 7919 §5.2 short exponents of
+225/275/325 bits for ffdhe2048/3072/4096, :attr:`Group.default_exponent_bits`; full
+length ``|q|`` for fresh ``safe-N`` groups) or any length from 64 bits (clamped to
+``|q|``) up to full length. Decryption does not depend on the length.
 
 The secret never appears in ``repr``/``str``, and a :class:`KeyPair` refuses to be
 pickled or copied, so it cannot leak into logs, databases or subprocess arguments by
@@ -12,7 +13,7 @@ Example:
     >>> from encbilat.crypto.group import get_group
     >>> kp = KeyPair.generate(get_group("ffdhe2048"))
     >>> kp.exponent_bits, kp.epoch
-    (256, 0)
+    (225, 0)
     >>> "hidden" in repr(kp)
     True
 """
