@@ -136,7 +136,9 @@ def test_pool_miss_counter_counts(g128) -> None:
         foll.step(0.0, 0.0, 0.0)
         lead.refill(k + 1)
         foll.refill(k + 1)
-    assert lead.pool_misses == 1 and foll.pool_misses == 1  # step 0 before any refill
+    # step 0 before any refill: its cross pair, and the randomizers of θ_own and τ̂_e,own
+    # (which reuse the cross pair's r, prepared by refill) are drawn in the step
+    assert lead.pool_misses == 2 and foll.pool_misses == 2
     # a shrunk pool misses every step; so does a step whose cross pair was not prepared
     lead0, foll0, _, _ = _pair(g128, pool_steps=0)
     for k in range(3):
@@ -223,3 +225,77 @@ def test_slice_built_rotation_gives_bit_identical_decoded_values(g128) -> None:
         assert _drive(ref_l, ref_f, k, th) == _drive(rot_l, rot_f, k, th), k
     assert rot_l.epoch == 1 and rot_f.epoch == 1 and ref_l.epoch == 0
     assert rot_l.peer_epoch == 1 and rot_f.peer_epoch == 1
+
+
+@pytest.mark.parametrize("name", ["safe-128", "ffdhe2048"])
+def test_own_theta_and_tau_reuse_the_cross_randomizers(name: str, g128) -> None:
+    """θ_own and τ̂_e,own in ξ take the r of the cross values (one g^r for two keys)."""
+    from encbilat.control.interface import XI_TAU_OWN, XI_THETA_OWN
+
+    group = g128 if name == "safe-128" else get_group(name)
+    lead, foll, kl, _ = _pair(group)
+    plant = lead._sides.plant
+    assert plant.shared_columns == {XI_THETA_OWN, XI_TAU_OWN}
+    assert all(g is None for g in (plant._pool[0][0][XI_THETA_OWN],
+                                   plant._pool[0][0][XI_TAU_OWN]))  # not pooled
+    seen = []
+    real = plant.encrypt_inputs
+
+    def spy(xi, foreign=None, shared=None):
+        out = real(xi, foreign, shared)
+        seen.append(out)
+        return out
+
+    plant.encrypt_inputs = spy
+    ref_l, ref_f, _, _ = _pair(group)
+    for k in range(4):
+        th = 0.1 + 0.02 * k
+        msg = lead.outgoing(th, k)
+        foll.incoming(msg)
+        lead.incoming(foll.outgoing(-th, k))
+        ref_f.incoming(ref_l.outgoing(th, k))
+        ref_l.incoming(ref_f.outgoing(-th, k))
+        out = lead.step(th, 0.0, 0.0)
+        ref = ref_l.step(th, 0.0, 0.0)
+        foll.step(-th, 0.0, 0.0)
+        ref_f.step(-th, 0.0, 0.0)
+        assert plant.last_decoded_ints == ref_l._sides.plant.last_decoded_ints  # bit-exact
+        assert out.current == ref.current
+        enc = seen[-1]
+        if k:  # refilled after the previous step: the same g^r as this step's cross values
+            assert enc[XI_THETA_OWN].c1 == msg.theta.c1
+            assert enc[XI_TAU_OWN].c1 == msg.tau_e.c1
+            # an ordinary ElGamal ciphertext under our key: the secret key decrypts it
+            m = reference.decrypt(kl, enc[XI_THETA_OWN])
+            assert plant.encoder_p.decode_real(m) == pytest.approx(th, abs=1e-12)
+        lead.refill(k + 1)
+        foll.refill(k + 1)
+        ref_l.refill(k + 1)
+        ref_f.refill(k + 1)
+    # steady state: only step 0 (before any refill) drew randomizers in the step
+    assert lead.pool_misses == 2
+
+
+def test_shared_randomizers_are_used_once_and_checked(g128) -> None:
+    from encbilat.errors import KeyEpochError
+
+    phi, bound = _phi_bound()
+    kp, other = KeyPair.generate(g128), KeyPair.generate(g128)
+    kw = dict(gamma_c=1e16, gamma_p=1e16, xi_bound=bound, foreign_columns=(5, 8),
+              shared_columns=(6, 9))
+    plant = PlantSide(kp, phi, **kw)
+    plant2 = PlantSide(other, phi, **kw)
+    enc = Encryptor(other.public, 1e16, pool_capacity=0)
+    rs = [12345, 67890]
+    pairs = enc.randomizer_pairs(rs)
+    sh = plant.shared_randomizers((6, 9), rs, [g for g, _ in pairs])
+    with pytest.raises(KeyEpochError):
+        plant2.encrypt_inputs(np.zeros(11), None, sh)  # another plant side's set
+    with pytest.raises(ConfigError, match="not shared_columns"):
+        plant.shared_randomizers((7,), rs[:1], [pairs[0][0]])
+    with pytest.raises(ConfigError, match="declared foreign too"):
+        PlantSide(kp, phi, **{**kw, "shared_columns": (5,)})
+    before = plant.pool_misses
+    out = plant.encrypt_inputs(np.full(11, 0.5), None, sh)
+    assert plant.pool_misses == before and out[6].c1 == pairs[0][0]
+    assert plant.encoder_p.decode_real(reference.decrypt(kp, out[9])) == pytest.approx(0.5)

@@ -65,6 +65,10 @@ from encbilat.errors import ConfigError, KeyEpochError
 __all__ = ["EncryptedJointController"]
 
 _FOREIGN = (XI_THETA_PEER, XI_TAU_PEER)
+#: Own ξ columns that are also sent to the peer (θ_own, τ̂_e,own): they reuse the cross
+#: values' randomizers r, whose g^r is computed anyway (multi-recipient ElGamal; see
+#: :mod:`encbilat.crypto.plant`), in the order of the cross columns (0 = θ, 1 = τ̂_e).
+_SHARED = (XI_THETA_OWN, XI_TAU_OWN)
 
 
 @dataclass(slots=True)
@@ -102,7 +106,7 @@ def _build_sides_steps(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: f
 
     # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
     kw = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound, foreign_columns=_FOREIGN,
-              pool_steps=pool_steps)
+              shared_columns=_SHARED, pool_steps=pool_steps)
     if chunk:
         plant = yield from PlantSide.build_steps(keypair, phi, chunk=chunk, **kw)
     else:
@@ -187,6 +191,7 @@ class EncryptedJointController:
         self._note_peer_key(peer_public_key)
         self._seq = -1  # last cross-value index used (when the caller gives no step)
         self._pre: tuple[int, int, int, list[Any]] | None = None
+        self._pre_own: Any = None  # the shared columns' randomizers (SharedRandomizers)
         #: cross-value randomizer pairs computed inside :meth:`outgoing` (not ready)
         self.cross_misses = 0
         #: peer values whose sender key had to be searched (a rotation in progress)
@@ -365,9 +370,12 @@ class EncryptedJointController:
         return self._old if self._old is not None else self._sides
 
     def _cross_pairs(self, index: int) -> list[Any]:
+        return self._cross_rs_pairs(index)[1]
+
+    def _cross_rs_pairs(self, index: int) -> tuple[list[int], list[Any]]:
         ck = self._cross_key(self._sending_sides(), self._to_peer.public_key)
         rs = [ck.exponent(self.role, index, self.joint, c) for c in (0, 1)]
-        return self._to_peer.randomizer_pairs(rs)
+        return rs, self._to_peer.randomizer_pairs(rs)
 
     def _sent_index(self, step: int | None) -> int:
         index = self._seq + 1 if step is None else int(step)
@@ -481,7 +489,10 @@ class EncryptedJointController:
             foreign = {}
         else:
             foreign = self._foreign
-        enc_xi = sides.plant.encrypt_inputs(xi, foreign)
+        shared, self._pre_own = self._pre_own, None  # each r once under our key
+        if shared is not None and shared.epoch != sides.epoch:
+            shared = None  # prepared before a key switch
+        enc_xi = sides.plant.encrypt_inputs(xi, foreign, shared)
         products = sides.controller.multiply(enc_xi)
         psi = sides.plant.decrypt_sum(products)
         compute_s = time.perf_counter() - t0
@@ -530,7 +541,13 @@ class EncryptedJointController:
         pre = self._pre
         key = (index, self._sending_sides().epoch, self._peer_epoch)
         if pre is None or pre[:3] != key:
-            self._pre = (*key, self._cross_pairs(index))
+            rs, pairs = self._cross_rs_pairs(index)
+            self._pre = (*key, pairs)
+            # θ_own and τ̂_e,own of our next ξ reuse these r (their g^r is in the pairs)
+            plant = self._sides.plant
+            if plant.shared_columns:
+                self._pre_own = plant.shared_randomizers(
+                    _SHARED, rs, [gr for gr, _ in pairs])
 
     def __reduce_ex__(self, protocol: Any) -> Any:
         raise TypeError("EncryptedJointController holds secret keys; it cannot be pickled")

@@ -291,16 +291,31 @@ def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str
 
 
 def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float = 0.01,
-                calib: dict[str, Any] | None = None,
-                exponent_bits: int | None = None) -> dict[str, Any]:
+                calib: dict[str, Any] | None = None, exponent_bits: int | None = None,
+                share_cross: bool = True) -> dict[str, Any]:
     """All crypto of one node in one period, as the real-time loop does it, in-process.
 
     A leader and a follower side (yaw and pitch encrypted controllers each, the
     project's Φ at ``period_s``) exchange messages for ``periods`` periods; per side
     the thread CPU time of online (outgoing, step), unmask (incoming), refill is
     measured and given in ms and in modmul-times (``calib["modmul_2048_us"]``).
-    ``exponent_bits`` overrides the group's key and randomizer length (the lever).
+    ``exponent_bits`` overrides the group's key and randomizer length, and
+    ``share_cross=False`` gives θ_own and τ̂_e,own their own randomizers instead of the
+    cross values' (the levers).
     """
+    from encbilat.control import encrypted
+
+    saved = encrypted._SHARED
+    if not share_cross:
+        encrypted._SHARED = ()
+    try:
+        return _node_period(group, periods, period_s, calib, exponent_bits, share_cross)
+    finally:
+        encrypted._SHARED = saved
+
+
+def _node_period(group: str, periods: int, period_s: float, calib: dict[str, Any] | None,
+                 exponent_bits: int | None, share_cross: bool) -> dict[str, Any]:
     from encbilat.control import controller_matrix, signal_bounds
     from encbilat.control.factory import SideKeys, build_side_controllers
     from encbilat.plant.arm import DEFAULT_ARM
@@ -351,7 +366,8 @@ def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float 
                 ns[role]["refill"] += t3 - t2
     mm_us = float(calib["modmul_2048_us"])
     out_: dict[str, Any] = {"group": group, "period_ms": period_s * 1e3, "periods": periods,
-                            "exponent_bits": grp.default_exponent_bits}
+                            "exponent_bits": grp.default_exponent_bits,
+                            "share_cross_randomizers": share_cross}
     for role, d in ns.items():
         per = {ph: v / periods for ph, v in d.items()}
         out_[role] = {
@@ -369,11 +385,20 @@ def run(groups: Sequence[str] = DEFAULT_GROUPS, *, widths: bool = True,
     out: dict[str, Any] = {"calibration": calibration(), "bench": "crypto"}
     out["results"] = [bench_group(g, **kw) for g in groups]
     out["node_period"] = node_period(calib=out["calibration"])
-    # the exponent-length lever: the same period with the previous 256-bit exponents
-    full = node_period(calib=out["calibration"], exponent_bits=256)
-    out["levers"] = {"exponent_bits": {
-        str(n["exponent_bits"]): {r: n[r]["total_modmuls"] for r in ("leader", "follower")}
-        for n in (out["node_period"], full)}}
+    # the levers, each against the same period without it (modmul-times per period)
+    cal = out["calibration"]
+    long_exp = node_period(calib=cal, exponent_bits=256)
+    unshared = node_period(calib=cal, share_cross=False)
+
+    def total(n: dict[str, Any]) -> dict[str, Any]:
+        return {r: n[r]["total_modmuls"] for r in ("leader", "follower")} | {
+            "refill": {r: n[r]["phase_modmuls"]["refill"] for r in ("leader", "follower")}}
+
+    out["levers"] = {
+        "exponent_bits": {str(n["exponent_bits"]): total(n)
+                          for n in (out["node_period"], long_exp)},
+        "shared_cross_randomizers": {"on": total(out["node_period"]),
+                                     "off": total(unshared)}}
     if widths:
         out["table_width_cache"] = table_width_cache()
     return out

@@ -29,6 +29,16 @@ from one ``secrets`` call, its inverses :math:`h^{-r_j}` from one inversion
 (Montgomery's trick), and :meth:`PlantSide.prepare_foreign_many` unmasks several
 foreign values in one GIL-free ``gmpy2.powmod_base_list`` call.
 
+Columns declared with ``shared_columns`` (θ_own and τ̂_e,own in the bilateral
+controller) take the randomizer ``r`` of the cross value this side sends its peer,
+which already has ``g^r``: :meth:`PlantSide.shared_randomizers` adds only ``h^r`` (one
+fixed-base exponentiation instead of two per column). Reusing one ``r`` for ciphertexts
+under two *different* public keys is multi-recipient ElGamal, IND-CPA secure
+(Kurosawa, PKC 2002; Bellare–Boldyreva–Staddon, PKC 2003); each ``r`` serves at most
+one ciphertext per key. Since the peer derives that ``r`` too, whoever may read the
+cross values (the peer, a holder of the shared key) can read these two ξ entries,
+which are the same signals (θ_own,k and τ̂_e,own,k−1 are sent to the peer anyway).
+
 The fast path uses the plant's own record of ``c1`` instead of the ``c1`` the
 controller returns; this equals the textbook decryption whenever the controller is
 honest (``c1_prod = c1(Φ) c1(ξ)``). A dishonest controller can alter ``c2`` anyway;
@@ -87,7 +97,7 @@ from encbilat.errors import (
     KeyEpochError,
 )
 
-__all__ = ["ForeignInput", "PlantSide"]
+__all__ = ["ForeignInput", "PlantSide", "SharedRandomizers"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +113,20 @@ class ForeignInput:
     owner: int = field(repr=False)
     column: int | None = None
     d_col: tuple[Any, ...] | None = field(default=None, repr=False)
+
+
+@dataclass(frozen=True, slots=True)
+class SharedRandomizers:
+    """Randomizers of the shared columns for one step (:meth:`PlantSide.shared_randomizers`).
+
+    ``pairs``: column → ``(g^r, h^r)``; ``d``: entry → combined mask. Secret-derived:
+    never logged (hidden from repr).
+    """
+
+    epoch: int
+    owner: int = field(repr=False)
+    pairs: dict[int, tuple[Any, Any]] = field(repr=False)
+    d: dict[int, Any] = field(repr=False)
 
 
 class PlantSide:
@@ -123,6 +147,9 @@ class PlantSide:
             (default none). Pooled step sets skip them; if such a column is
             nevertheless encrypted here (no foreign input given), its randomizer is
             drawn on the spot (counted in ``foreign_fallbacks``).
+        shared_columns: own ξ columns whose randomizers the caller supplies per step
+            (:meth:`shared_randomizers`, passed to :meth:`encrypt_inputs`); pooled step
+            sets skip them, and a step without them draws them on the spot (a pool miss).
 
     Raises:
         OverflowRiskError: the configuration can overflow (see :func:`check_overflow`).
@@ -132,11 +159,13 @@ class PlantSide:
     def __init__(self, keypair: KeyPair, phi: npt.ArrayLike, *, gamma_c: float,
                  gamma_p: float, xi_bound: npt.ArrayLike, exponent_bits: int | None = None,
                  pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None,
-                 foreign_columns: Collection[int] = ()) -> None:
+                 foreign_columns: Collection[int] = (),
+                 shared_columns: Collection[int] = ()) -> None:
         for _ in self._init(keypair, phi, gamma_c=gamma_c, gamma_p=gamma_p,
                             xi_bound=xi_bound, exponent_bits=exponent_bits,
                             pool_steps=pool_steps, encrypted_phi=encrypted_phi,
-                            foreign_columns=foreign_columns, chunk=0):
+                            foreign_columns=foreign_columns,
+                            shared_columns=shared_columns, chunk=0):
             pass
 
     @classmethod
@@ -156,7 +185,8 @@ class PlantSide:
     def _init(self, keypair: KeyPair, phi: npt.ArrayLike, *, gamma_c: float,
               gamma_p: float, xi_bound: npt.ArrayLike, exponent_bits: int | None = None,
               pool_steps: int = 4, encrypted_phi: EncryptedMatrix | None = None,
-              foreign_columns: Collection[int] = (), chunk: int = 0
+              foreign_columns: Collection[int] = (),
+              shared_columns: Collection[int] = (), chunk: int = 0
               ) -> Generator[None, None, None]:
         if not isinstance(keypair, KeyPair):
             raise ConfigError(f"keypair: expected a KeyPair, got {type(keypair).__name__}")
@@ -190,10 +220,18 @@ class PlantSide:
         ends = np.cumsum(counts)
         self._row_slices = [(int(e - c), int(e)) for c, e in zip(counts, ends)]
         self.foreign_columns: frozenset[int] = self._foreign_set(foreign_columns)
+        self.shared_columns: frozenset[int] = self._foreign_set(shared_columns,
+                                                                "shared_columns")
+        if self.shared_columns & self.foreign_columns:
+            raise ConfigError(
+                f"shared_columns: {sorted(self.shared_columns & self.foreign_columns)} "
+                "are declared foreign too; a column is either the peer's or our own"
+            )
         # Columns of Φ without a nonzero entry are never multiplied: no randomizer for
         # them (e.g. ė at T = 10 ms, where the pseudo-derivative's a = 0).
         self._own_cols = [j for j in range(self.shape[1])
-                          if j not in self.foreign_columns and self._col_entries[j]]
+                          if j not in self.foreign_columns and j not in self.shared_columns
+                          and self._col_entries[j]]
         phi_bar = {(i, j): self.encoder_c.quantize(float(phi_a[i, j])) for i, j in self._entries}
         bounds = product_bounds(phi_bar, self.encoder_p.gamma, bound)
         self._bounds = [bounds[e] for e in self._entries]
@@ -297,14 +335,15 @@ class PlantSide:
     def __reduce_ex__(self, protocol: Any) -> Any:
         raise TypeError("PlantSide holds a secret key and cannot be pickled or copied")
 
-    def _foreign_set(self, cols: Collection[int]) -> frozenset[int]:
+    def _foreign_set(self, cols: Collection[int],
+                     what: str = "foreign_columns") -> frozenset[int]:
         ncols = self.shape[1]
         out: set[int] = set()
         for j in cols:
             if isinstance(j, bool) or not isinstance(j, (int, np.integer)) \
                     or not 0 <= int(j) < ncols:
                 raise ConfigError(
-                    f"foreign_columns: expected column indices 0..{ncols - 1}, got {j!r}; "
+                    f"{what}: expected column indices 0..{ncols - 1}, got {j!r}; "
                     "pass the ξ positions the peer supplies, e.g. {5, 8}"
                 )
             out.add(int(j))
@@ -350,9 +389,45 @@ class PlantSide:
             d[k] = mk * ninv[t] % p
         return grs, hrs, d
 
+    def shared_randomizers(self, columns: Sequence[int], exponents: Sequence[int],
+                           g_r: Sequence[Any]) -> SharedRandomizers:
+        """Randomizers for ``shared_columns`` from exponents whose ``g^r`` is known.
+
+        ``g_r[t]`` must be ``g^exponents[t]`` (the caller computed it for the cross
+        value it sends under the peer's key). Adds ``h^r`` from this key's table, the
+        inverses (one inversion) and the combined masks of the columns' entries. Use
+        the result in one :meth:`encrypt_inputs` call only (each ``r`` once per key).
+
+        Raises:
+            ConfigError: a column not declared shared, or lengths differ.
+        """
+        cols = [int(j) for j in columns]
+        exps = [int(r) for r in exponents]
+        grs = list(g_r)
+        if not len(cols) == len(exps) == len(grs):
+            raise ConfigError(
+                f"shared_randomizers: expected one exponent and g^r per column ({len(cols)}), "
+                f"got {len(exps)} and {len(grs)}"
+            )
+        bad = [j for j in cols if j not in self.shared_columns]
+        if bad:
+            raise ConfigError(f"shared_randomizers: columns {bad} are not shared_columns")
+        used = [t for t, j in enumerate(cols) if self._col_entries[j]]
+        p = self.group.p
+        hrs = self._h_table.pow_many([exps[t] for t in used])
+        ninv = batch_invert(hrs, p)
+        pairs: dict[int, tuple[Any, Any]] = {}
+        d: dict[int, Any] = {}
+        for n, t in enumerate(used):
+            j = cols[t]
+            pairs[j] = (grs[t], hrs[n])
+            for k in self._col_entries[j]:
+                d[k] = self._M[k] * ninv[n] % p
+        return SharedRandomizers(self.epoch, id(self), pairs, d)
+
     def _fallback_column(self, j: int, grs: list[Any], hrs: list[Any],
                          d: list[Any]) -> None:
-        """Randomizer for a declared foreign column that is encrypted here after all."""
+        """Randomizer for a declared foreign or shared column not supplied this step."""
         grp = self.group
         p = grp.p
         r = random_exponent(grp, self.exponent_bits)
@@ -362,7 +437,8 @@ class PlantSide:
         ninv = gmpy2.invert(hr, p)
         for k in self._col_entries[j]:
             d[k] = self._M[k] * ninv % p
-        self.foreign_fallbacks += 1
+        if j not in self.shared_columns:  # (a missing shared set: one pool miss per step)
+            self.foreign_fallbacks += 1
 
     def refill(self, n: int | None = None) -> int:
         """Top the pool up to ``n`` step sets (default ``pool_steps``); returns sets added.
@@ -568,12 +644,16 @@ class PlantSide:
     # -- online work -------------------------------------------------------------------
 
     def encrypt_inputs(self, xi: npt.ArrayLike,
-                       foreign: Mapping[int, ForeignInput] | None = None) -> list[Ciphertext]:
+                       foreign: Mapping[int, ForeignInput] | None = None,
+                       shared: SharedRandomizers | None = None) -> list[Ciphertext]:
         """Encrypt ξ for one step; entries in ``foreign`` are the peer's ciphertexts as given.
 
         Args:
             xi: the input vector (values at foreign positions are ignored).
             foreign: column → :class:`ForeignInput` from :meth:`prepare_foreign`.
+            shared: randomizers of the ``shared_columns`` from
+                :meth:`shared_randomizers` (consumed; without them those columns'
+                randomizers are drawn here, counted as pool misses).
 
         Raises:
             DecodeBoundError: an own entry exceeds its declared bound (the overflow
@@ -597,9 +677,23 @@ class PlantSide:
             )
         if self._pool:
             grs, hrs, d = self._pool.popleft()
+            if shared is None and any(self._col_entries[j] and j not in fmap
+                                      for j in self.shared_columns):
+                self.pool_misses += 1  # the shared columns' randomizers drawn in the step
         else:
             self.pool_misses += 1
             grs, hrs, d = self._step_set()
+        if shared is not None:
+            if shared.owner != id(self) or shared.epoch != self.epoch:
+                raise KeyEpochError(
+                    f"encrypt_inputs: shared randomizers for key epoch {shared.epoch} of "
+                    f"another PlantSide; this one is epoch {self.epoch}"
+                )
+            for j, (gr, hr) in shared.pairs.items():
+                if j not in fmap:
+                    grs[j], hrs[j] = gr, hr
+            for k, v in shared.d.items():
+                d[k] = v
         p = self.group.p
         encode = self.encoder_p.encode
         out: list[Ciphertext | None] = [None] * ncols
