@@ -263,7 +263,5 @@ def test_joint_controller_pools_no_foreign_randomizers() -> None:
         assert abs(oa.delta) < 1e-9 and abs(ob.delta) < 1e-9  # shadow plaintext agrees
         a.refill()
         b.refill()
-    # step 0 ran before any refill: θ_own and τ̂_e,own, which reuse the cross values'
-    # randomizers that refill prepares, were drawn in that step (one pool miss)
-    assert plant.foreign_fallbacks == 0 and plant.pool_misses == 1
+    assert plant.foreign_fallbacks == 0 and plant.pool_misses == 0
     assert a._foreign[5].d_col is not None  # column masks prepared on arrival

@@ -136,9 +136,9 @@ def test_pool_miss_counter_counts(g128) -> None:
         foll.step(0.0, 0.0, 0.0)
         lead.refill(k + 1)
         foll.refill(k + 1)
-    # step 0 before any refill: its cross pair, and the randomizers of θ_own and τ̂_e,own
-    # (which reuse the cross pair's r, prepared by refill) are drawn in the step
-    assert lead.pool_misses == 2 and foll.pool_misses == 2
+    # step 0 comes before any refill: the constructor prepared its cross pair and the
+    # randomizers of θ_own and τ̂_e,own (which reuse the cross pair's r)
+    assert lead.pool_misses == 0 and foll.pool_misses == 0
     # a shrunk pool misses every step; so does a step whose cross pair was not prepared
     lead0, foll0, _, _ = _pair(g128, pool_steps=0)
     for k in range(3):
@@ -148,7 +148,7 @@ def test_pool_miss_counter_counts(g128) -> None:
     assert foll0.pool_misses == 3
     lead0.refill(10)
     lead0.outgoing(0.0, 11)  # 10 was prepared, 11 is sent
-    assert lead0.pool_misses == 4  # 3 outgoing at steps 0..2 had no pair, plus this one
+    assert lead0.pool_misses == 3  # outgoing at steps 1, 2 had no pair (0 had), plus this one
 
 
 def test_node_counts_pool_misses_and_logs_events(g128) -> None:
@@ -262,18 +262,17 @@ def test_own_theta_and_tau_reuse_the_cross_randomizers(name: str, g128) -> None:
         assert plant.last_decoded_ints == ref_l._sides.plant.last_decoded_ints  # bit-exact
         assert out.current == ref.current
         enc = seen[-1]
-        if k:  # refilled after the previous step: the same g^r as this step's cross values
-            assert enc[XI_THETA_OWN].c1 == msg.theta.c1
-            assert enc[XI_TAU_OWN].c1 == msg.tau_e.c1
-            # an ordinary ElGamal ciphertext under our key: the secret key decrypts it
-            m = reference.decrypt(kl, enc[XI_THETA_OWN])
-            assert plant.encoder_p.decode_real(m) == pytest.approx(th, abs=1e-12)
+        # the same g^r as this step's cross values (step 0: prepared by the constructor)
+        assert enc[XI_THETA_OWN].c1 == msg.theta.c1
+        assert enc[XI_TAU_OWN].c1 == msg.tau_e.c1
+        # an ordinary ElGamal ciphertext under our key: the secret key decrypts it
+        m = reference.decrypt(kl, enc[XI_THETA_OWN])
+        assert plant.encoder_p.decode_real(m) == pytest.approx(th, abs=1e-12)
         lead.refill(k + 1)
         foll.refill(k + 1)
         ref_l.refill(k + 1)
         ref_f.refill(k + 1)
-    # steady state: only step 0 (before any refill) drew randomizers in the step
-    assert lead.pool_misses == 2
+    assert lead.pool_misses == 0  # nothing drawn inside a step
 
 
 def test_shared_randomizers_are_used_once_and_checked(g128) -> None:

@@ -203,6 +203,9 @@ class EncryptedJointController:
         # and their plaintext values (the plant side may decrypt them; used by the shadow).
         self._foreign: dict[int, Any] = {}
         self._peer_values = np.zeros(2)
+        # The first period's cross pairs and shared randomizers (index 0), so that a
+        # step before the first refill draws nothing inside the period either.
+        self.refill(0)
 
     def _peer_encryptor(self, peer_public_key: Any) -> Any:
         from encbilat.crypto import Encryptor
