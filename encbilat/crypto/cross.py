@@ -11,7 +11,7 @@ else can: the Diffie–Hellman value of the two sides' ElGamal keys,
 
 run through HKDF-SHA256 per pair of key epochs. ``r`` is then
 ``HMAC(K', direction ‖ index ‖ joint ‖ column)``, so the receiver knows ``r`` as well
-and computes the mask ``h_own^r`` with its own fixed-base table (22 multiplications at
+and computes the mask ``h_own^r`` with its own fixed-base table (19 multiplications at
 ffdhe2048) instead of the variable-base ``c1^s`` (≈ 200). The secret key still decrypts
 the ciphertext by the textbook path: nothing about the ciphertext changes.
 

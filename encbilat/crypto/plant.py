@@ -537,7 +537,7 @@ class PlantSide:
 
         The peer derived ``r`` from the key both plant sides share
         (:class:`~encbilat.crypto.cross.CrossKey`), so the mask is ``h^r`` from this
-        key's fixed-base table (≈ 22 multiplications at ffdhe2048) instead of the
+        key's fixed-base table (≈ 19 multiplications at ffdhe2048) instead of the
         variable-base ``c1^s`` (≈ 200). If ``c1 = g^r`` the result is bit for bit the
         one of :meth:`prepare_foreign`; a ciphertext made with another ``r`` (a sender
         without the shared key) decrypts to garbage, which the caller's bound check
