@@ -113,6 +113,9 @@ def _trial(srv: Any, args: argparse.Namespace, rotate_at: list[float]) -> dict[s
         "fault_events": sum(1 for k in kinds if "fault" in k),
         "safe_hold_steps": safety.get("safe_hold_steps"), "faults": safety.get("faults"),
         "key_events": {k: kinds.count(k) for k in _KEY_EVENTS if k in kinds},
+        # what went wrong, if anything (the first few such events as the run stored them)
+        "incidents": [e for e, k in zip(events, kinds)
+                      if any(w in k for w in ("safe_hold", "fault", "stall", "fail"))][:8],
         "stored_periods": stored, "expected_periods": expected,
         "stored_share": round(stored / expected, 4) if expected else None,
         "tracking_error_max_deg": metrics.get("tracking_error_max_deg"),
