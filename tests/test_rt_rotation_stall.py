@@ -103,3 +103,22 @@ def test_peer_key_switch_uses_the_slice_built_table(monkeypatch) -> None:
     assert built == []  # the switch builds nothing
     assert lead.peer_epoch == 1
     assert lead.outgoing(0.1, 0).epoch == 1
+
+
+def test_peer_key_build_goes_ahead_of_our_own_rotation() -> None:
+    """Both nodes rotate at once: the peer's key (short) must not wait for our own (long).
+
+    The peer retires its old key after its grace window; if our table of its new key
+    waited behind our own key's 23 MB table in the slack queue (slices starve on a
+    loaded host), we would still send under the retired key and the peer would hold.
+    """
+    from encbilat.node.loop import RealtimeNode
+
+    node = RealtimeNode.__new__(RealtimeNode)  # only the slack queue under test
+    own_build = iter(range(1000))
+    node._slack = [("key_rotation", own_build, lambda exc: None)]
+    node._ctrl = {}
+    node._peer_pk = None
+    node._prepare_peer_key(KeyPair.generate(generate_group(64)).public)
+    assert [name for name, _, _ in node._slack] == ["peer_key", "key_rotation"]
+    assert node._slack[1][1] is own_build  # our own build resumes where it was

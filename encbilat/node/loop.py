@@ -441,7 +441,9 @@ class RealtimeNode:
             self._release(previous)
             self._event("peer_key_in_use", f"peer epoch {pk.epoch}")
 
-        self._add_slack("peer_key", build(), done)
+        # ahead of our own (much longer) key build: the peer drops its old key after its
+        # grace window, and until this is done we still encrypt under that key
+        self._slack.insert(0, ("peer_key", build(), done))
 
     # ------------------------------------------------------------------ receive
     def _receive(self) -> None:
