@@ -288,7 +288,8 @@ def create_app(settings: Settings | None = None, *,
     if s.viser_enabled:
         from server.scene_feed import SceneBridge
 
-        bridge = SceneBridge(hub, supervisor, port=s.viser_port, rate_hz=s.scene_hz)
+        bridge = SceneBridge(hub, supervisor, port=s.viser_port, rate_hz=s.scene_hz,
+                             min_hz=s.scene_min_hz)
         ctx.extra["scene_bridge"] = bridge
 
     @contextlib.asynccontextmanager
@@ -303,6 +304,9 @@ def create_app(settings: Settings | None = None, *,
             exporter = ctx.extra.get("exporter")
             if exporter is not None:  # export workers (server.export), if any started
                 exporter.close()
+            replays = ctx.extra.get("replays")
+            if replays is not None:  # 3D replay scenes (server.scene_replay)
+                replays.close_all()
             if bridge is not None:
                 try:
                     bridge.close()
@@ -378,7 +382,10 @@ def _mount_scene(app: FastAPI, ctx: AppContext, bridge: Any) -> None:
 
     mount_viser(app, lambda: bridge.port, require_role("viewer"), can_control=can_control,
                 allowed_origins=tuple(ctx.settings.allowed_origins),
-                upstream_headers=bridge.relay_headers)
+                upstream_headers=bridge.relay_headers, rate=bridge.rate)
+    from server.routes.replay import mount_replay_relay
+
+    mount_replay_relay(app, ctx)  # /viser-replay/<id>/: archived runs, read-only
 
 
 def schema_version(ctx: AppContext) -> str | None:

@@ -399,6 +399,9 @@ class Scene:
         geometry: arm dimensions and joint range (both arms).
         default_arms: add the ``leader`` (with the drag gizmo) and ``follower`` arms.
         verbose: let viser print its connection log.
+        controls: build the E-STOP button and the leader's drag gizmo. False for a
+            scene that commands nothing (an archived run's replay, see
+            :mod:`server.scene_replay`): no safety control is shown at all there.
 
     Raises:
         ConfigError: non-loopback ``host``, bad port or rate.
@@ -414,6 +417,7 @@ class Scene:
         geometry: ArmGeometry | None = None,
         default_arms: bool = True,
         verbose: bool = False,
+        controls: bool = True,
     ) -> None:
         if not _is_loopback(host):
             raise ConfigError(
@@ -427,6 +431,8 @@ class Scene:
             raise ConfigError(f"max_rate_hz must be > 0; got {max_rate_hz!r}")
         self.geometry = geometry if geometry is not None else ArmGeometry()
         self._min_interval = 1.0 / float(max_rate_hz)
+        self._controls = bool(controls)
+        self._feed_period = 1.0 / 30.0
         self._lock = threading.RLock()
         self._last_push = -math.inf
         self._closed = False
@@ -473,7 +479,8 @@ class Scene:
         self._gizmo: Any = None
         self._gizmo_arm: ArmHandle | None = None
         if default_arms:
-            self.add_arm("leader", default_T_world_base("leader"), "Leader", target_gizmo=True)
+            self.add_arm("leader", default_T_world_base("leader"), "Leader",
+                         target_gizmo=self._controls)
             self.add_arm("follower", default_T_world_base("follower"), "Follower")
             self._place_environment()
 
@@ -529,10 +536,11 @@ class Scene:
             raise ConfigError(f"rate_hz must be in (0, 60] Hz; got {rate_hz!r}")
         if self._feed_thread is not None:
             raise ConfigError("a telemetry feed is already running; call it once per Scene")
-        period = 1.0 / rate_hz
+        self._feed_period = 1.0 / rate_hz
 
         def loop() -> None:
-            while not self._feed_stop.wait(period):
+            # the period is read every round: :attr:`feed_rate_hz` may change it (back-off)
+            while not self._feed_stop.wait(self._feed_period):
                 try:
                     tel = source()
                     if tel:
@@ -542,6 +550,22 @@ class Scene:
 
         self._feed_thread = threading.Thread(target=loop, name="encbilat-scene-feed", daemon=True)
         self._feed_thread.start()
+
+    @property
+    def feed_rate_hz(self) -> float:
+        """The telemetry feed's current rate (Hz); setting it takes effect next round.
+
+        The lab server lowers it while a viewer lags behind (see
+        :class:`server.scene_rate.SceneRate`) and raises it back when it catches up.
+        """
+        return 1.0 / self._feed_period
+
+    @feed_rate_hz.setter
+    def feed_rate_hz(self, value: float) -> None:
+        hz = float(value)
+        if not (math.isfinite(hz) and 0.0 < hz <= 60.0):
+            raise ConfigError(f"feed_rate_hz must be in (0, 60] Hz; got {value!r}")
+        self._feed_period = 1.0 / hz
 
     def __enter__(self) -> Scene:
         return self
@@ -607,12 +631,15 @@ class Scene:
 
     def _build_gui(self) -> None:
         gui = self._server.gui
-        self._estop = gui.add_button("E-STOP", color="red", hint="Stop the running trial now")
+        self._estop: Any = None
+        if self._controls:
+            self._estop = gui.add_button("E-STOP", color="red",
+                                         hint="Stop the running trial now")
 
-        async def _on_click(_: viser.GuiEvent) -> None:
-            self._fire_estop()
+            async def _on_click(_: viser.GuiEvent) -> None:
+                self._fire_estop()
 
-        self._estop.on_click(_on_click)
+            self._estop.on_click(_on_click)
         self._status_md = gui.add_markdown(self._status_markdown())
         self._status_label = self._server.scene.add_label(
             "/status", self._status_text(), position=(0.0, 0.0, 0.75), anchor="bottom-center"
@@ -777,7 +804,7 @@ class Scene:
     def _status_markdown(self) -> str:
         st = self._state
         safety = str(st["safety"])
-        bad = safety.upper() not in ("IDLE", "RUNNING", "READY", "OK", "DONE")
+        bad = safety.upper() not in ("IDLE", "RUNNING", "READY", "OK", "DONE", "REPLAY")
         badge = f"**⚠ {safety}**" if bad else f"**{safety}**"
         return (
             f"**Safety:** {badge}  \n"

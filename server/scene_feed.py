@@ -26,6 +26,7 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from server.scene import TELEMETRY_KEYS
+from server.scene_rate import SceneRate
 
 if TYPE_CHECKING:
     from server.live import LiveHub
@@ -134,15 +135,19 @@ class SceneBridge:
         hub: the live-state hub (source of postures, torques, safety, key epochs).
         supervisor: receives the scene's E-STOP and drag targets.
         port: the scene's loopback port (0 = a free one).
-        rate_hz: feed rate (≤ 60 Hz).
+        rate_hz: feed rate (≤ 60 Hz), the ceiling of the back-off.
+        min_hz: the back-off's floor (see :class:`server.scene_rate.SceneRate`).
         scene_factory: builds the scene (tests may substitute one).
     """
 
     def __init__(self, hub: LiveHub, supervisor: Supervisor, *, port: int = 0,
-                 rate_hz: float = 30.0,
+                 rate_hz: float = 30.0, min_hz: float = 2.0,
                  scene_factory: Callable[..., Scene] | None = None) -> None:
         self.hub, self.supervisor = hub, supervisor
         self.port_setting, self.rate_hz = int(port), float(min(rate_hz, 60.0))
+        # the relay reports every viewer's lag here; the feed slows while one lags
+        self.rate = SceneRate(self.rate_hz, min_hz=min(float(min_hz), self.rate_hz),
+                              on_change=self._rate_changed)
         self._factory = scene_factory
         self.scene: Scene | None = None
         self._last_version = -1
@@ -164,6 +169,12 @@ class SceneBridge:
         scene.start_feed(self._source, rate_hz=self.rate_hz)
         self.scene = scene
         return scene
+
+    def _rate_changed(self, hz: float) -> None:
+        log.info("scene: push rate now %.1f Hz (a viewer %s)", hz,
+                 "lags" if hz < self.rate_hz else "caught up")
+        if self.scene is not None:
+            self.scene.feed_rate_hz = hz
 
     @property
     def port(self) -> int:

@@ -124,6 +124,14 @@ class Settings(BaseSettings):
     viser_port: int = Field(
         0, ge=0, le=65535, description="loopback port of the Viser scene (0 = a free one)"
     )
+    scene_min_hz: float = Field(2.0, ge=0.5, le=60, description="floor of the live scene's "
+                                "back-off while a viewer lags (scene_hz is the ceiling)")
+    replay_max_sessions: int = Field(4, ge=1, le=32, description="3D replays open at once "
+                                     "(each is a loopback viser server of its own)")
+    replay_idle_s: float = Field(900.0, ge=10, le=86400, description="a 3D replay unused "
+                                 "this long is closed")
+    replay_max_rows: int = Field(2_000_000, ge=1000, le=50_000_000, description="longest run "
+                                 "(samples) a 3D replay loads")
     viser_control_role: str = Field(
         "operator", pattern=r"^(viewer|operator|admin)$",
         description="least role whose scene drags/clicks (target, E-STOP) reach the arm; "

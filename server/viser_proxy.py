@@ -53,9 +53,12 @@ Examples:
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import inspect
+import itertools
 import logging
+import time
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, Any
 
@@ -67,13 +70,14 @@ from fastapi.responses import RedirectResponse, Response
 from starlette.requests import HTTPConnection, Request
 from starlette.websockets import WebSocketDisconnect
 
+from server.scene_rate import REPORT_INTERVAL_S, SceneRate
 from server.scene_roles import ViewerFrameFilter
 
 if TYPE_CHECKING:
     from server.scene import Scene
 
 __all__ = ["DROPPED_VIEW_ONLY", "VIEW_ONLY_CLIENT_MESSAGES", "build_viser_router",
-           "mount_viser", "ws_guard"]
+           "mount_viser", "relay_http", "relay_ws", "ws_guard"]
 
 _log = logging.getLogger(__name__)
 
@@ -81,6 +85,8 @@ _PASS_HEADERS = ("content-type", "content-encoding", "cache-control", "last-modi
 _UPSTREAM_HOST = "127.0.0.1"
 _WS_POLICY_VIOLATION = 1008
 _WS_UPSTREAM_DOWN = 1011
+_WS_TRY_AGAIN = 1013
+_CLIENT_IDS = itertools.count(1)
 
 VIEW_ONLY_CLIENT_MESSAGES: frozenset[str] = frozenset(
     {"ViewerCameraMessage", "GetRenderResponseMessage"}
@@ -184,6 +190,7 @@ def build_viser_router(
     allowed_origins: tuple[str, ...] = (),
     can_control: Callable[[HTTPConnection], Any] | None = None,
     upstream_headers: dict[str, str] | Callable[[], dict[str, str]] | None = None,
+    rate: SceneRate | None = None,
 ) -> APIRouter:
     """The relay's routes (see the module docstring) as an ``APIRouter``.
 
@@ -203,6 +210,8 @@ def build_viser_router(
         upstream_headers: headers sent to viser on every relayed request and handshake
             (the scene's access key); default: ``target.relay_headers()`` if the target
             has it.
+        rate: the scene's :class:`~server.scene_rate.SceneRate`: every connection's
+            lag is reported to it (``scene_hz`` back-off).
     """
     if not prefix.startswith("/") or prefix.endswith("/"):
         raise ValueError(f"prefix must start and not end with '/'; got {prefix!r}")
@@ -220,28 +229,7 @@ def build_viser_router(
     @router.get(prefix + "/{path:path}")
     async def viser_http(request: Request, path: str) -> Response:
         """Relay viser's static client (index.html)."""
-        if any(seg == ".." for seg in path.split("/")):
-            raise HTTPException(status_code=404, detail="not found")
-        url = f"http://{_UPSTREAM_HOST}:{get_port()}/{path}"
-        headers = {**get_headers(),
-                   "accept-encoding": request.headers.get("accept-encoding", "identity")}
-        try:
-            async with httpx.AsyncClient(timeout=10.0) as client:
-                req = client.build_request("GET", url, params=request.query_params, headers=headers)
-                upstream = await client.send(req, stream=True)
-                try:
-                    body = b"".join([chunk async for chunk in upstream.aiter_raw()])
-                finally:
-                    await upstream.aclose()
-        except httpx.HTTPError as exc:
-            _log.warning("viser upstream unreachable at %s: %s", url, exc)
-            raise HTTPException(
-                status_code=502,
-                detail="the 3D scene server is not reachable; is the scene running?",
-            ) from exc
-        out = {k: v for k, v in upstream.headers.items() if k.lower() in _PASS_HEADERS}
-        out.setdefault("cache-control", "no-store")
-        return Response(content=body, status_code=upstream.status_code, headers=out)
+        return await relay_http(request, path, get_port(), get_headers())
 
     async def viser_ws(websocket: WebSocket, path: str = "") -> None:
         """Relay viser's WebSocket (subprotocol and binary frames both ways)."""
@@ -257,7 +245,7 @@ def build_viser_router(
                 allowed_ctl = await allowed_ctl
             read_only = not allowed_ctl
         await _relay_ws(websocket, f"ws://{_UPSTREAM_HOST}:{get_port()}/{path}",
-                        read_only=read_only, headers=get_headers())
+                        read_only=read_only, headers=get_headers(), rate=rate)
 
     router.add_api_websocket_route(prefix, viser_ws)
     router.add_api_websocket_route(prefix + "/{path:path}", viser_ws)
@@ -273,6 +261,7 @@ def mount_viser(
     allowed_origins: tuple[str, ...] = (),
     can_control: Callable[[HTTPConnection], Any] | None = None,
     upstream_headers: dict[str, str] | Callable[[], dict[str, str]] | None = None,
+    rate: SceneRate | None = None,
 ) -> None:
     """Add the authenticated ``/viser/`` relay to ``app``.
 
@@ -289,6 +278,7 @@ def mount_viser(
             arms)? False makes it read-only (see the module docstring).
         upstream_headers: headers for viser (the scene's access key); default
             ``target.relay_headers()`` when ``target`` is a Scene.
+        rate: per-connection lag goes to this controller (``scene_hz`` back-off).
 
     Examples:
         >>> from fastapi import FastAPI
@@ -300,8 +290,47 @@ def mount_viser(
     app.include_router(
         build_viser_router(target, auth_dependency, prefix=prefix,
                            allowed_origins=allowed_origins, can_control=can_control,
-                           upstream_headers=upstream_headers)
+                           upstream_headers=upstream_headers, rate=rate)
     )
+
+
+async def relay_http(request: Request, path: str, port: int,
+                     headers: dict[str, str]) -> Response:
+    """Relay one GET of viser's static client from ``127.0.0.1:port`` (with its key)."""
+    if any(seg == ".." for seg in path.split("/")):
+        raise HTTPException(status_code=404, detail="not found")
+    url = f"http://{_UPSTREAM_HOST}:{port}/{path}"
+    headers = {**headers,
+               "accept-encoding": request.headers.get("accept-encoding", "identity")}
+    try:
+        async with httpx.AsyncClient(timeout=10.0) as client:
+            req = client.build_request("GET", url, params=request.query_params, headers=headers)
+            upstream = await client.send(req, stream=True)
+            try:
+                body = b"".join([chunk async for chunk in upstream.aiter_raw()])
+            finally:
+                await upstream.aclose()
+    except httpx.HTTPError as exc:
+        _log.warning("viser upstream unreachable at %s: %s", url, exc)
+        raise HTTPException(
+            status_code=502,
+            detail="the 3D scene server is not reachable; is the scene running?",
+        ) from exc
+    out = {k: v for k, v in upstream.headers.items() if k.lower() in _PASS_HEADERS}
+    out.setdefault("cache-control", "no-store")
+    return Response(content=body, status_code=upstream.status_code, headers=out)
+
+
+async def relay_ws(websocket: WebSocket, port: int, path: str, *, read_only: bool,
+                   headers: dict[str, str], allowed_origins: tuple[str, ...] = (),
+                   rate: SceneRate | None = None) -> None:
+    """Relay one WebSocket to viser at ``127.0.0.1:port`` (Origin check first)."""
+    allowed = frozenset(o.rstrip("/").lower() for o in allowed_origins)
+    if not _same_origin(websocket, allowed):
+        await websocket.close(code=_WS_POLICY_VIOLATION, reason="origin not allowed")
+        return
+    await _relay_ws(websocket, f"ws://{_UPSTREAM_HOST}:{port}/{path}", read_only=read_only,
+                    headers=headers, rate=rate)
 
 
 def _same_origin(websocket: WebSocket, allowed: frozenset[str]) -> bool:
@@ -317,7 +346,8 @@ def _same_origin(websocket: WebSocket, allowed: frozenset[str]) -> bool:
 
 
 async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool = False,
-                    headers: dict[str, str] | None = None) -> None:
+                    headers: dict[str, str] | None = None,
+                    rate: SceneRate | None = None) -> None:
     offered = [p for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
     try:
         upstream = await websockets.connect(
@@ -355,20 +385,81 @@ async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool 
 
     # a viewer's browser gets the E-STOP disabled, not a button that does nothing
     viewer_frames = ViewerFrameFilter() if read_only else None
+    # Frames wait in a per-connection queue: the age of the oldest unsent one is this
+    # client's lag, which the scene's rate controller reads (see server.scene_rate).
+    pending: collections.deque[tuple[float, bytes | str]] = collections.deque()
+    pending_bytes = [0]
+    wake = asyncio.Event()
+    client_id = f"ws-{next(_CLIENT_IDS)}"
+    backlog_limit = rate.max_backlog_bytes if rate is not None else None
+    too_slow: list[bool] = []
 
-    async def upstream_to_client() -> None:
+    def lag_now() -> float:
+        return time.monotonic() - pending[0][0] if pending else 0.0
+
+    async def upstream_reader() -> None:
         try:
             async for data in upstream:
-                if isinstance(data, bytes):
-                    if viewer_frames is not None:
-                        data = viewer_frames(data)
-                    await websocket.send_bytes(data)
-                else:
-                    await websocket.send_text(data)
+                if isinstance(data, bytes) and viewer_frames is not None:
+                    data = viewer_frames(data)
+                pending.append((time.monotonic(), data))
+                pending_bytes[0] += len(data)
+                wake.set()
+                if backlog_limit is not None and pending_bytes[0] > backlog_limit:
+                    # viser's frames are incremental: rather than drop some, make the
+                    # browser reconnect and fetch the whole scene afresh
+                    too_slow.append(True)
+                    close_code.append((_WS_TRY_AGAIN, "client too slow for the 3D scene"))
+                    return
         except websockets.exceptions.ConnectionClosed:
             pass
         code = upstream.close_code
         close_code.append((code, upstream.close_reason or "") if code is not None else (1000, ""))
+
+    async def client_sender() -> None:
+        while True:
+            while not pending:
+                wake.clear()
+                await wake.wait()
+            _, data = pending[0]
+            if isinstance(data, bytes):
+                await websocket.send_bytes(data)
+            else:
+                await websocket.send_text(data)
+            pending.popleft()
+            pending_bytes[0] -= len(data)
+            if rate is not None:
+                rate.report(client_id, lag_now())
+
+    async def lag_reporter() -> None:
+        # a client whose send blocks completes no send: report its lag from here too
+        while True:
+            await asyncio.sleep(REPORT_INTERVAL_S)
+            if rate is not None:
+                rate.report(client_id, lag_now())
+
+    async def upstream_to_client() -> None:
+        inner = [asyncio.create_task(upstream_reader()), asyncio.create_task(client_sender())]
+        if rate is not None:
+            inner.append(asyncio.create_task(lag_reporter()))
+        try:
+            done, _ = await asyncio.wait(inner[:2], return_when=asyncio.FIRST_COMPLETED)
+            if inner[0] in done and not too_slow:
+                # upstream ended: flush what is queued before closing the browser's side
+                while pending and not inner[1].done():
+                    await asyncio.sleep(0.01)
+        finally:
+            for t in inner:
+                t.cancel()
+            for t in inner:
+                with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect,
+                                         websockets.exceptions.ConnectionClosed, RuntimeError):
+                    await t
+            if rate is not None:
+                if too_slow:
+                    rate.disconnected_for_backlog(client_id)
+                else:
+                    rate.release(client_id)
 
     tasks = [
         asyncio.create_task(client_to_upstream()),

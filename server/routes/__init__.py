@@ -14,6 +14,7 @@ from server.routes import (
     model_fit,
     models,
     preflight,
+    replay,
     runs,
     safety,
     samples,
@@ -31,4 +32,5 @@ ROUTERS: list[APIRouter] = [
     sweeps.router,
     trajectories.router,
     columns.router, model_fit.router,
+    replay.router,
 ]
