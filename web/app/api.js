@@ -34,7 +34,7 @@ function detailText(body, status) {
 }
 
 /** fetch() JSON from the API; throws ApiError with the server's detail on failure. */
-export async function request(method, path, { body, query, raw = false } = {}) {
+export async function request(method, path, { body, query, raw = false, keepalive = false } = {}) {
   let url = path.startsWith("/") ? path : `${API}/${path}`;
   if (query) {
     const qs = new URLSearchParams();
@@ -48,7 +48,7 @@ export async function request(method, path, { body, query, raw = false } = {}) {
   if (body !== undefined) headers["Content-Type"] = "application/json";
   if (method !== "GET" && method !== "HEAD" && csrf) headers[CSRF_HEADER] = csrf;
   const resp = await fetch(url, {
-    method, headers, credentials: "same-origin",
+    method, headers, credentials: "same-origin", keepalive,
     body: body === undefined ? undefined : JSON.stringify(body),
   });
   if (raw && resp.ok) return resp;
@@ -105,6 +105,11 @@ export const keys = () => get("keys");
 export const keyHistory = () => get("keys/history");
 export const keyRotations = () => get("keys/rotations");
 export const rotateKeys = (node) => post("keys/rotate", { node });
+export const openReplay = (id) => post(`runs/${id}/replay`);
+export const replayState = (rid) => get(`replays/${rid}`);
+export const seekReplay = (rid, at) => put(`replays/${rid}/cursor`, at);
+export const closeReplay = (rid, keepalive = false) => request("DELETE", `replays/${rid}`, { keepalive });
+export const sceneState = () => get("scene");
 export const estop = () => post("safety/estop");
 export const resume = () => post("safety/resume");
 export const safety = () => get("safety");

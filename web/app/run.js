@@ -6,6 +6,7 @@ import { REFERENCES, flatten, getPath, plotGroups, toPlot } from "./channels.js"
 import { runMeta, signalChooser } from "./columns.js";
 import { isInsecure } from "./live.js";
 import { LinkedX, fitWidth, timePlot } from "./plots.js";
+import { replayCard } from "./replay.js";
 import { sideColor } from "./sides.js";
 import { clear, fmt, fmtTime, h, outcomeOf, pill, requireRole, toast } from "./util.js";
 
@@ -75,6 +76,10 @@ export async function render(main, { parts, session }) {
   const resetBtn = h("button.btn", { type: "button", on: { click: () => link.apply(null, tMin, tMax) } }, "Reset zoom");
   const timeline = h("ol.timeline#events");
   const chooserSlot = h("div#run-chooser");
+  const link = new LinkedX();
+  const plots = [];
+  // archived runs only: a running one is watched live
+  const replay = run.n_samples && !["queued", "running"].includes(run.status) ? replayCard(h, id, { plots, link }) : null;
   main.append(
     h("div.page-head", h("h1", `Run ${id}`, " ", pill(outcomeOf(run))), h("div.actions", h("a.btn", { href: "#/runs" }, "‹ Runs"),
       h("a.btn", { href: `#/compare?ids=${id}` }, "Compare with…"))),
@@ -85,6 +90,7 @@ export async function render(main, { parts, session }) {
         otherRows.length ? h("details", h("summary", `all metrics (${otherRows.length} more)`), h("table.compact#all-metrics", h("tbody", otherRows))) : null),
       h("section.card", h("h2", "Tags & notes"), annot,
         h("details", h("summary", "configuration"), h("pre.config", JSON.stringify(run.config, null, 2))))),
+    replay ? replay.el : null,
     h("section.card",
       h("div.card-head", h("h2", "Signals ", h("small.muted", "drag to zoom · wheel zooms · shift-drag pans · double-click resets")),
         h("div.actions", windowInfo, resetBtn, csvLink, parquetLink, npzLink, pngBtn)),
@@ -102,8 +108,6 @@ export async function render(main, { parts, session }) {
   if (!events.length) timeline.append(h("li.muted", "No events (faults, safe holds, rotations) in this run."));
 
   // ---- plots ------------------------------------------------------------------------
-  const link = new LinkedX();
-  const plots = [];
   let tMin = 0, tMax = 0;
   function setWindow(min, max) {
     const full = Math.abs(min - tMin) < 1e-9 && Math.abs(max - tMax) < 1e-9;
@@ -166,5 +170,9 @@ export async function render(main, { parts, session }) {
     }
   }
 
-  return () => { removeEventListener("resize", onResize); for (const u of plots) u.destroy(); };
+  return () => {
+    removeEventListener("resize", onResize);
+    if (replay) replay.destroy();
+    for (const u of plots) u.destroy();
+  };
 }
