@@ -9,10 +9,13 @@ database) and prints one JSON object with:
   the live WebSocket ``/api/v1/live`` (same host, same clock);
 - ``deadline_miss_rate``: the trial's miss rate with no browser and with three headless
   Chromium browsers on the console's Live page (target: no rise);
-- ``click_latency_ms``: p50/p99 from a click (the input event's time stamp) to the first
-  frame painted after the console's response (double ``requestAnimationFrame``), with a
-  real-time trial running and one browser on the Live page with its 3D scene — clicks
-  on the live plots' "Signals" chooser, which opens and closes (target: p99 ≤ 300 ms).
+- ``click_latency_ms``: p50/p99/max and ``n`` (clicks measured) from a click (the input
+  event's time stamp) to the first frame painted after the console's visible response
+  (a MutationObserver sees it, then a double ``requestAnimationFrame``), all measured in
+  the page, with a real-time trial running throughout and one browser on the Live page
+  with its 3D scene on — ``--clicks`` (≥ 30) clicks on the live plots' "Signals"
+  chooser, which opens and closes (target: p99 ≤ 300 ms). ``click_phase`` says how
+  many clicks were sent, seen and measured, and the live scene's back-off state.
 
 Numbers from one run are comparable with each other only (the machine is shared).
 """
@@ -200,22 +203,41 @@ def _browsers(srv: Server, n: int) -> Any:
             browser.close()
 
 
-# In the page: for each click, the time from the event's time stamp to the second
-# animation frame after it (the first frame that shows the response), in ms.
-_CLICK_PROBE = """() => {
-  window.__clickLat = [];
+# Measured inside the page (no Playwright timing): a capture listener notes the input
+# event's time stamp (performance.now() clock, when the browser got the input); a
+# MutationObserver on the chooser sees the console's response (the <details> opening or
+# closing); the double requestAnimationFrame after that mutation is the first frame that
+# shows it. One entry per click that got a visible response, in ms.
+_CLICK_PROBE = """(sel) => {
+  window.__clickLat = []; window.__clicks = 0;
+  const target = document.querySelector(sel);
+  let t0 = null;
   document.addEventListener('click', (e) => {
-    const t0 = e.timeStamp;
-    requestAnimationFrame(() => requestAnimationFrame(() =>
-      window.__clickLat.push(performance.now() - t0)));
+    if (e.target.closest(sel)) { t0 = e.timeStamp; window.__clicks += 1; }
   }, true);
+  new MutationObserver(() => {
+    if (t0 === null) return;
+    const start = t0; t0 = null;
+    requestAnimationFrame(() => requestAnimationFrame(() =>
+      window.__clickLat.push(performance.now() - start)));
+  }).observe(target, { attributes: true, attributeFilter: ['open'], subtree: true });
 }"""
+_CHOOSER = "#live-chooser"
 
 
 def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
-    """Clicks on the Live page while a real-time trial runs (one browser, 3D scene on)."""
+    """Clicks on the Live page while a real-time trial runs (one browser, 3D scene on).
+
+    The trial runs until every click is done (then it is stopped), so every click
+    happens with the trial running. Clicks go through the browser's input pipeline
+    (``page.mouse.click`` at the chooser's position, no Playwright actionability wait);
+    their latency is measured in the page (see :data:`_CLICK_PROBE`).
+    """
+    from playwright.sync_api import TimeoutError as PwTimeout
     from playwright.sync_api import sync_playwright
 
+    lost = 0
+    scene_state: dict[str, Any] | None = None
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
@@ -224,30 +246,48 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
             page.goto(srv.url + "/#/live")
             page.fill("#login-token", srv.token)
             page.click("#login-form button[type=submit]")
-            page.wait_for_selector("#live-chooser summary")
+            page.wait_for_selector(f"{_CHOOSER} summary")
             if page.inner_text("#scene-toggle") == "Show 3D":
-                page.click("#scene-toggle")  # measured with the 3D scene on
-            run_id, _ = _run_trial(srv, args)  # after the page is up: it sees the trial
+                page.click("#scene-toggle")  # measured with the 3D scene on, as users have it
+            # long enough for every click; stopped once they are done
+            long = argparse.Namespace(**{**vars(args),
+                                         "duration": max(args.duration, 600.0)})
+            run_id, _ = _run_trial(srv, long)  # after the page is up: it sees the trial
             page.wait_for_function("Number(document.querySelector('#live-plots')"
                                    ".dataset.samples) > 10")
-            page.evaluate(_CLICK_PROBE)
-            end = time.monotonic() + max(3.0, args.duration - 6.0)
-            n = 0
-            while time.monotonic() < end and n < args.clicks:
-                page.click("#live-chooser summary")
-                n += 1
-                page.wait_for_function(f"window.__clickLat.length >= {n}")
-                time.sleep(0.2)
+            page.evaluate(_CLICK_PROBE, _CHOOSER)
+            box = page.locator(f"{_CHOOSER} summary").bounding_box()
+            assert box is not None, "the signal chooser is not on the page"
+            x, y = box["x"] + min(20.0, box["width"] / 2), box["y"] + box["height"] / 2
+            for n in range(1, args.clicks + 1):
+                page.mouse.click(x, y)
+                try:
+                    page.wait_for_function(f"window.__clickLat.length >= {n - lost}",
+                                           timeout=60_000, polling=50)
+                except PwTimeout:
+                    lost += 1  # no visible response within a minute
+                time.sleep(0.15)  # a user's pace, not a flood
             lat = page.evaluate("window.__clickLat")
+            seen = int(page.evaluate("window.__clicks"))
+            with contextlib.suppress(httpx.HTTPError):
+                scene_state = srv.api("GET", "/scene")["rate"]
         finally:
             browser.close()
-    run = _wait_run(srv, run_id, args.duration + 60)
+    running = srv.api("GET", f"/runs/{run_id}").get("status") == "running"
+    with contextlib.suppress(httpx.HTTPError):
+        srv.api("POST", f"/runs/{run_id}/stop")
+    run = _wait_run(srv, run_id, 120)
     arr = np.array(lat, dtype=float) if lat else np.array([np.nan])
-    return {"run_id": run_id, "status": run.get("status"), "clicks": len(lat),
+    return {"run_id": run_id, "status": run.get("status"),
+            "trial_running_throughout": running,
+            "clicks_sent": args.clicks, "clicks_seen_by_page": seen,
+            "clicks_measured": len(lat), "clicks_without_response": lost,
             "miss_rate": _miss_rate(run),
+            "scene_rate": scene_state,
             "click_latency_ms": {"p50": round(float(np.nanpercentile(arr, 50)), 1),
                                  "p99": round(float(np.nanpercentile(arr, 99)), 1),
-                                 "max": round(float(np.nanmax(arr)), 1)}}
+                                 "max": round(float(np.nanmax(arr)), 1),
+                                 "n": len(lat)}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -261,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clicks", type=int, default=30, help="clicks in the click-latency phase")
     p.add_argument("--only-clicks", action="store_true", help="only the click-latency phase")
     args = p.parse_args(argv)
+    if args.clicks < 1:
+        p.error("--clicks must be >= 1 (30 or more for a p99)")
     from encbilat.crypto.bench import calibration
 
     calib = calibration()  # issue 9: every bench JSON starts with the calibration

@@ -134,6 +134,15 @@ export async function render(main, ctx = {}) {
   const sceneNote = h("p.muted.small#scene-note", { hidden: sceneOn || !software || !!stored },
     "3D scene paused: this browser draws WebGL in software (no GPU), which would slow the console. “Show 3D” turns it on.");
   sceneToggle.addEventListener("click", () => { sceneNote.hidden = true; });
+  // A hidden tab gets no scene updates at all: the scene disconnects (its WebSocket
+  // and WebGL stop; the server then sends one viewer less) and reconnects when shown.
+  const onSceneVisibility = () => {
+    if (!sceneOn) return;
+    const want = document.hidden ? "about:blank" : "/viser/";
+    if (!scene.src.endsWith(want)) scene.src = want;
+    scene.dataset.paused = document.hidden ? "hidden-tab" : "";
+  };
+  document.addEventListener("visibilitychange", onSceneVisibility);
   const plotsEl = h("div.plots#live-plots", { dataset: { samples: "0" } });
   const counters = h("dl.counters#counters");
   const runBox = h("div#active-run", h("p.muted", "No trial running."));
@@ -491,7 +500,11 @@ export async function render(main, ctx = {}) {
   requireRole(document.getElementById("stop"), user, "operator", "Stopping a trial");
   if (!requireRole(null, user, "operator")) for (const el of form.elements) if (el.tagName !== "BUTTON") el.disabled = true;
   disposers.push(feed.subscribe(onLive));
-  return () => { for (const d of disposers) d(); for (const { u } of plots) u.destroy(); };
+  return () => {
+    document.removeEventListener("visibilitychange", onSceneVisibility);
+    for (const d of disposers) d();
+    for (const { u } of plots) u.destroy();
+  };
 }
 
 export function short(fp) {
