@@ -87,7 +87,8 @@ class Server:
     def api(self, method: str, path: str, **kw: Any) -> Any:
         r = httpx.request(method, self.url + "/api/v1" + path, headers=self.headers,
                           timeout=30, **kw)
-        r.raise_for_status()
+        if r.status_code >= 400:
+            raise RuntimeError(f"{method} {path}: HTTP {r.status_code}: {r.text[:500]}")
         return r.json()
 
     def stop(self) -> None:
@@ -269,12 +270,12 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
                 time.sleep(0.15)  # a user's pace, not a flood
             lat = page.evaluate("window.__clickLat")
             seen = int(page.evaluate("window.__clicks"))
-            with contextlib.suppress(httpx.HTTPError):
+            with contextlib.suppress(httpx.HTTPError, RuntimeError):
                 scene_state = srv.api("GET", "/scene")["rate"]
         finally:
             browser.close()
     running = srv.api("GET", f"/runs/{run_id}").get("status") == "running"
-    with contextlib.suppress(httpx.HTTPError):
+    with contextlib.suppress(httpx.HTTPError, RuntimeError):
         srv.api("POST", f"/runs/{run_id}/stop")
     run = _wait_run(srv, run_id, 120)
     arr = np.array(lat, dtype=float) if lat else np.array([np.nan])

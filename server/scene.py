@@ -507,6 +507,14 @@ class Scene:
         """Arms by name (a copy of the mapping)."""
         return dict(self._arms)
 
+    @property
+    def environment(self) -> dict[str, Any]:
+        """What the scene shows of the follower's world: ``kind`` (free, hard, soft),
+        ``angle_rad`` of the contact face, the sponge's ``sink_deg`` and ``contact``."""
+        with self._lock:
+            return {"kind": self._env_kind, "angle_rad": self._env_angle,
+                    "sink_deg": self._env_sink_deg, "contact": bool(self._state.get("contact"))}
+
     def close(self) -> None:
         """Stop the feed thread (if any) and viser, and free the port. Idempotent."""
         with self._lock:

@@ -235,6 +235,7 @@ class ReplaySession:
             "period_s": _f(float(np.median(np.diff(tr.t)))) if len(tr) > 1 else None,
             "pose": pose,
             "environment": self._env,
+            "scene_environment": self.scene.environment,
             "sample": tr.frame(self.index),
         }
 

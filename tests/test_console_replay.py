@@ -30,6 +30,7 @@ shot = bh.shot
 
 T = 60_000  # ms: waits are for conditions, never fixed sleeps
 STATE: dict[str, Any] = {}
+VISIBLE_PLOT = "#run-plots .plot-box:not([hidden])"
 SCENE_OFF = """for (const n of ['bootstrap-admin', 'replay-viewer'])
   localStorage.setItem('encbilat.scene.' + n, 'off');"""
 
@@ -127,10 +128,10 @@ def test_replay_scrub_pose_equals_stored_theta(admin: Any, lab: Any) -> None:
     assert abs(st["t"] - t_want) <= 0.5 * float(np.median(np.diff(cols["t"]))) + 1e-9
     assert_pose_is_sample(st, cols)
     # the plots show the cursor at that time
-    left = pg.evaluate("""() => { const u = document.querySelector('#run-plots .plot-box:not([hidden])').uplot;
+    left = pg.evaluate("""(t) => { const u = document.querySelector(PLOT).uplot;
         const d = u.over.querySelector('.replay-cursor');
-        return d && !d.hidden ? [parseFloat(d.style.left), u.valToPos(%r, 'x')] : null; }"""
-                       % float(cols["t"][k]))
+        return d && !d.hidden ? [parseFloat(d.style.left), u.valToPos(t, 'x')] : null; }"""
+                       .replace("PLOT", repr(VISIBLE_PLOT)), float(cols["t"][k]))
     assert left is not None and left[0] == pytest.approx(left[1], abs=0.5)
     shot(pg, "replay-01-scrubbed")
     # step forward and back: one stored sample each
@@ -147,7 +148,7 @@ def test_replay_scrub_pose_equals_stored_theta(admin: Any, lab: Any) -> None:
     bb = box.bounding_box()
     assert bb is not None
     x = 0.25 * bb["width"]
-    t_click = pg.evaluate("(x) => document.querySelector('#run-plots .plot-box:not([hidden])').uplot"
+    t_click = pg.evaluate(f"(x) => document.querySelector({VISIBLE_PLOT!r}).uplot"
                           ".posToVal(x, 'x')", x)
     box.click(position={"x": x, "y": 0.5 * bb["height"]})
     k2 = int(np.argmin(np.abs(cols["t"] - t_click)))
@@ -206,6 +207,30 @@ def test_replay_scene_messages_carry_the_stored_pose(lab: Any) -> None:
     with api(lab) as c:
         assert c.delete(f"/replays/{sid}").status_code == 204
         assert c.get(f"/replays/{sid}").status_code == 404
+
+
+def test_replay_draws_the_contact_block_and_contact_from_the_stored_samples(lab: Any) -> None:
+    with api(lab) as c:
+        rid = finished_batch_run(c, scenario="hard-contact", duration_s=4.0)
+        cols = stored(c, rid)
+        assert "contact" in cols and cols["contact"].max() == 1, "the run never touched"
+        r = c.post(f"/runs/{rid}/replay")
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        try:
+            st = r.json()
+            assert st["environment"]["kind"] == "hard"
+            assert st["scene_environment"]["kind"] == "hard"
+            assert st["scene_environment"]["angle_rad"] == pytest.approx(
+                st["environment"]["angle_rad"])
+            for k in (int(np.argmax(cols["contact"] == 1)), int(np.argmax(cols["contact"] == 0))):
+                st = c.put(f"/replays/{sid}/cursor", json={"index": k}).json()
+                assert_pose_is_sample(st, cols)
+                touching = bool(cols["contact"][k] == 1)
+                assert st["pose"]["follower"]["contact"] is touching
+                assert st["scene_environment"]["contact"] is touching
+        finally:
+            c.delete(f"/replays/{sid}")
 
 
 def test_viewer_may_replay_read_only_and_not_others_sessions(browser: Any, lab: Any) -> None:
