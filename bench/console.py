@@ -103,7 +103,8 @@ class Server:
 def _run_trial(srv: Server, args: argparse.Namespace) -> tuple[int, dict]:
     run = srv.api("POST", "/runs", json={
         "scenario": "free-motion", "kind": "realtime", "mode": "encrypted",
-        "group": args.group, "period_s": args.period_ms / 1000, "duration_s": args.duration})
+        "group": args.group, "period_s": args.period_ms / 1000, "duration_s": args.duration,
+        **({"force": True} if args.force else {})})
     return int(run["id"]), run
 
 
@@ -301,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--browsers", type=int, default=3, help="browsers in the loaded phase")
     p.add_argument("--clicks", type=int, default=30, help="clicks in the click-latency phase")
     p.add_argument("--only-clicks", action="store_true", help="only the click-latency phase")
+    p.add_argument("--force", action="store_true", help="start the trials even if the "
+                   "preflight finds the period too short on this (busy) machine; recorded "
+                   "on the runs, and the figures are then not the target configuration's")
     args = p.parse_args(argv)
     if args.clicks < 1:
         p.error("--clicks must be >= 1 (30 or more for a p99)")
@@ -313,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
             phases: dict[str, Any] = {}
             clicks = _click_latency(srv, args)
             if args.only_clicks:
-                out = {"benchmark": "console", "group": args.group,
+                out = {"benchmark": "console", "group": args.group, "forced": args.force,
                        "period_ms": args.period_ms, "duration_s": args.duration,
                        "click_latency_ms": clicks.pop("click_latency_ms"),
                        "click_phase": clicks}
@@ -335,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             srv.stop()
     out = {"calibration": calib,
            "benchmark": "console", "group": args.group, "period_ms": args.period_ms,
+           "forced": args.force,
            "duration_s": args.duration, **measured, "deadline_miss_rate": phases,
            "click_latency_ms": clicks.pop("click_latency_ms"), "click_phase": clicks}
     if args.json:

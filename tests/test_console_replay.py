@@ -313,3 +313,26 @@ def test_replay_while_a_realtime_trial_runs_leaves_it_untouched(lab: Any) -> Non
         wait_until(lambda: c.get(f"/runs/{live_id}").json()["status"] not in
                    ("queued", "running"), 120, "the real-time trial to end")
         assert c.get(f"/runs/{live_id}").json()["outcome"] in ("stopped", "completed")
+
+
+def test_replays_are_limited_and_closed_on_delete(lab: Any) -> None:
+    rid = STATE["rid"]
+    opened: list[str] = []
+    with api(lab) as c:
+        try:
+            for _ in range(10):
+                r = c.post(f"/runs/{rid}/replay")
+                if r.status_code == 429:
+                    assert "replay_max_sessions" in r.json()["detail"]
+                    break
+                assert r.status_code == 201, r.text
+                opened.append(r.json()["id"])
+            else:
+                raise AssertionError("10 replays opened: no limit")
+            assert 1 <= len(opened) <= 4
+        finally:
+            for sid in opened:
+                assert c.delete(f"/replays/{sid}").status_code == 204
+        r = c.post(f"/runs/{rid}/replay")
+        assert r.status_code == 201, r.text
+        assert c.delete(f"/replays/{r.json()['id']}").status_code == 204

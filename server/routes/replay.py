@@ -54,7 +54,7 @@ def replays(ctx: AppContext) -> ReplayManager:
     if m is None:
         s = ctx.settings
         if not s.viser_enabled:
-            raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+            raise HTTPException(status.HTTP_409_CONFLICT,
                                 detail="the 3D scene is off on this server (viser_enabled)")
         m = ctx.extra.setdefault("replays", ReplayManager(
             max_sessions=s.replay_max_sessions, idle_s=s.replay_idle_s,
@@ -93,7 +93,7 @@ async def open_replay(run_id: DbId, who: ViewerDep, ctx: CtxDep) -> dict[str, An
             try:
                 return manager.open(db, run, who.name).state()
             except ReplayLimit as exc:
-                raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+                raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
                                     detail=str(exc)) from exc
             except ValueError as exc:
                 raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from exc
@@ -133,7 +133,7 @@ def live_scene(_: ViewerDep, ctx: CtxDep) -> dict[str, Any]:
     """The live scene: push rate and back-off (``scene_hz``), the pose its arms hold."""
     bridge = ctx.extra.get("scene_bridge")
     if bridge is None or bridge.scene is None:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+        raise HTTPException(status.HTTP_409_CONFLICT,
                             detail="the 3D scene is off on this server (viser_enabled)")
     scene = bridge.scene
     pose = {name: {"yaw": a.joint_angles[0], "pitch": a.joint_angles[1]}
