@@ -238,6 +238,8 @@ class ArmHandle:
         self._tau_e = (0.0, 0.0)
         self._contact = False
         self._visible = True
+        self._angles_sent = self._tau_sent = False
+        self._ring_sent: list[tuple[float, bool] | None] = [None, None]
         g = geometry
         h, L = g.column_height, g.link_length
         root = f"/arms/{name}"
@@ -322,6 +324,8 @@ class ArmHandle:
         yaw, pitch = (float(v) for v in value)
         if not (math.isfinite(yaw) and math.isfinite(pitch)):
             raise ConfigError(f"joint_angles must be finite (yaw, pitch) in rad; got {value!r}")
+        if (yaw, pitch) == self._joint_angles and self._angles_sent:
+            return  # unchanged: no message (the browser re-renders on every one)
         self._joint_angles = (yaw, pitch)
         self._apply_angles()
 
@@ -335,6 +339,8 @@ class ArmHandle:
         ty, tp = (float(v) for v in value)
         if not (math.isfinite(ty) and math.isfinite(tp)):
             raise ConfigError(f"tau_e must be finite (yaw, pitch) in Nm; got {value!r}")
+        if (ty, tp) == self._tau_e and self._tau_sent:
+            return
         self._tau_e = (ty, tp)
         self._apply_tau()
 
@@ -345,6 +351,8 @@ class ArmHandle:
 
     @contact.setter
     def contact(self, value: bool) -> None:
+        if bool(value) == self._contact:
+            return
         self._contact = bool(value)
         self._ee.color = _EE_CONTACT if self._contact else _EE_IDLE
 
@@ -374,17 +382,27 @@ class ArmHandle:
         self._yaw.wxyz = _wxyz_about("z", yaw)
         # Pitch raises the +x link from horizontal: rotation about −y.
         self._pitch.wxyz = _wxyz_about("y", -pitch)
+        self._angles_sent = True
 
     def _tau_text(self) -> str:
         ty, tp = self._tau_e
         return f"τ̂e yaw {ty:+.3f} Nm\nτ̂e pitch {tp:+.3f} Nm"
 
     def _apply_tau(self) -> None:
-        for ring, tau in ((self._ring_yaw, self._tau_e[0]), (self._ring_pitch, self._tau_e[1])):
+        # Only what changed is sent: every message costs the viewer's main thread.
+        rings = ((self._ring_yaw, self._tau_e[0]), (self._ring_pitch, self._tau_e[1]))
+        for j, (ring, tau) in enumerate(rings):
             r = min(_RING_BASE_SCALE + _RING_M_PER_NM * abs(tau), _RING_MAX)
-            ring.scale = (r, r, 0.006)
-            ring.color = _TAU_POS if tau >= 0.0 else _TAU_NEG
-        self._tau_label.text = self._tau_text()
+            last = self._ring_sent[j]
+            if last is None or last[0] != r:
+                ring.scale = (r, r, 0.006)
+            if last is None or last[1] != (tau >= 0.0):
+                ring.color = _TAU_POS if tau >= 0.0 else _TAU_NEG
+            self._ring_sent[j] = (r, tau >= 0.0)
+        text = self._tau_text()
+        if text != self._tau_label.text or not self._tau_sent:
+            self._tau_label.text = text
+        self._tau_sent = True
 
 
 class Scene:
@@ -451,6 +469,7 @@ class Scene:
         self._env_kind: str = "free"
         self._env_angle = 0.0
         self._env_sink_deg = 0.0
+        self._env_sent: tuple[Any, ...] | None = None
         self._feed_stop = threading.Event()
         self._feed_thread: threading.Thread | None = None
         self.last_target: tuple[float, float] | None = None
@@ -744,6 +763,7 @@ class Scene:
             self._env_kind, self._env_angle, self._env_sink_deg = kind, a, s
             self._state["sink_deg"] = s
             self._place_environment()
+            self._env_sent = (kind, a, s, bool(self._state.get("contact")))
 
     def _place_environment(self) -> None:
         follower = self._arms.get("follower")
@@ -824,8 +844,11 @@ class Scene:
         )
 
     def _apply_status(self) -> None:
-        self._status_md.content = self._status_markdown()
-        self._status_label.text = self._status_text()
+        md, text = self._status_markdown(), self._status_text()
+        if md != self._status_md.content:
+            self._status_md.content = md
+        if text != self._status_label.text:
+            self._status_label.text = text
 
     # -- telemetry ----------------------------------------------------------------------
     def update(self, telemetry: Mapping[str, Any], *, force: bool = False) -> bool:
@@ -898,5 +921,8 @@ class Scene:
                     arm.contact = bool(st["contact"])
             if self._env_kind == "soft" and st["sink_deg"] != self._env_sink_deg:
                 self._env_sink_deg = max(0.0, float(st["sink_deg"]))
-            self._place_environment()
+            env_key = (self._env_kind, self._env_angle, self._env_sink_deg, bool(st["contact"]))
+            if env_key != self._env_sent:
+                self._place_environment()
+                self._env_sent = env_key
             self._apply_status()
