@@ -118,6 +118,19 @@ def _wait_run(srv: Server, run_id: int, timeout: float) -> dict:
     raise TimeoutError(f"run {run_id} did not finish")
 
 
+def _stop_run(srv: Server, run_id: int, timeout: float) -> dict:
+    """Stop a run (asking again while it still runs: a busy machine is slow) and wait."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(httpx.HTTPError, RuntimeError):
+            run = srv.api("GET", f"/runs/{run_id}")
+            if run.get("status") not in ("queued", "running"):
+                return run
+            srv.api("POST", f"/runs/{run_id}/stop")
+        time.sleep(2.0)
+    raise TimeoutError(f"run {run_id} did not stop within {timeout:.0f} s")
+
+
 def _miss_rate(run: dict) -> float | None:
     metrics = run.get("metrics") or {}
     misses = metrics.get("deadline_misses")
@@ -276,9 +289,7 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
         finally:
             browser.close()
     running = srv.api("GET", f"/runs/{run_id}").get("status") == "running"
-    with contextlib.suppress(httpx.HTTPError, RuntimeError):
-        srv.api("POST", f"/runs/{run_id}/stop")
-    run = _wait_run(srv, run_id, 120)
+    run = _stop_run(srv, run_id, 300.0)
     arr = np.array(lat, dtype=float) if lat else np.array([np.nan])
     return {"run_id": run_id, "status": run.get("status"),
             "trial_running_throughout": running,

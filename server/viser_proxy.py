@@ -445,8 +445,9 @@ async def _relay_ws(websocket: WebSocket, upstream_url: str, *, read_only: bool 
         try:
             done, _ = await asyncio.wait(inner[:2], return_when=asyncio.FIRST_COMPLETED)
             if inner[0] in done and not too_slow:
-                # upstream ended: flush what is queued before closing the browser's side
-                while pending and not inner[1].done():
+                # upstream ended: flush what is queued (for a while) before closing
+                flush_until = time.monotonic() + 5.0
+                while pending and not inner[1].done() and time.monotonic() < flush_until:
                     await asyncio.sleep(0.01)
         finally:
             for t in inner:
