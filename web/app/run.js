@@ -90,11 +90,11 @@ export async function render(main, { parts, session }) {
         otherRows.length ? h("details", h("summary", `all metrics (${otherRows.length} more)`), h("table.compact#all-metrics", h("tbody", otherRows))) : null),
       h("section.card", h("h2", "Tags & notes"), annot,
         h("details", h("summary", "configuration"), h("pre.config", JSON.stringify(run.config, null, 2))))),
-    replay ? replay.el : null,
     h("section.card",
       h("div.card-head", h("h2", "Signals ", h("small.muted", "drag to zoom · wheel zooms · shift-drag pans · double-click resets")),
         h("div.actions", windowInfo, resetBtn, csvLink, parquetLink, npzLink, pngBtn)),
       chooserSlot, plotsEl),
+    replay ? replay.el : null,
     h("section.card", h("h2", `Events (${events.length})`), timeline));
 
   for (const e of events) {
