@@ -82,9 +82,13 @@ ANY_SESSION = {("GET", "/api/v1/auth/me"), ("POST", "/api/v1/auth/logout")}
 
 def required_role(method: str, path: str) -> str | None:
     """The least role each operation must demand: reads need a viewer, writes an
-    operator, token management and deleting runs an admin; login and health are open."""
+    operator, token management and deleting runs an admin; login and health are open.
+    3D replays of archived runs are read-only (no safety control, no effect on a running
+    trial): opening, moving and closing one needs a viewer (docs/server.md)."""
     if (method, path) in PUBLIC:
         return None
+    if path.startswith("/api/v1/replays/") or path == "/api/v1/runs/{run_id}/replay":
+        return "viewer"
     if (method, path) in ANY_SESSION:
         return "viewer"
     if path.startswith("/api/v1/tokens"):
