@@ -238,6 +238,8 @@ class ArmHandle:
         self._tau_e = (0.0, 0.0)
         self._contact = False
         self._visible = True
+        self._angles_sent = self._tau_sent = False
+        self._ring_sent: list[tuple[float, bool] | None] = [None, None]
         g = geometry
         h, L = g.column_height, g.link_length
         root = f"/arms/{name}"
@@ -322,6 +324,8 @@ class ArmHandle:
         yaw, pitch = (float(v) for v in value)
         if not (math.isfinite(yaw) and math.isfinite(pitch)):
             raise ConfigError(f"joint_angles must be finite (yaw, pitch) in rad; got {value!r}")
+        if (yaw, pitch) == self._joint_angles and self._angles_sent:
+            return  # unchanged: no message (the browser re-renders on every one)
         self._joint_angles = (yaw, pitch)
         self._apply_angles()
 
@@ -335,6 +339,8 @@ class ArmHandle:
         ty, tp = (float(v) for v in value)
         if not (math.isfinite(ty) and math.isfinite(tp)):
             raise ConfigError(f"tau_e must be finite (yaw, pitch) in Nm; got {value!r}")
+        if (ty, tp) == self._tau_e and self._tau_sent:
+            return
         self._tau_e = (ty, tp)
         self._apply_tau()
 
@@ -345,6 +351,8 @@ class ArmHandle:
 
     @contact.setter
     def contact(self, value: bool) -> None:
+        if bool(value) == self._contact:
+            return
         self._contact = bool(value)
         self._ee.color = _EE_CONTACT if self._contact else _EE_IDLE
 
@@ -374,17 +382,27 @@ class ArmHandle:
         self._yaw.wxyz = _wxyz_about("z", yaw)
         # Pitch raises the +x link from horizontal: rotation about −y.
         self._pitch.wxyz = _wxyz_about("y", -pitch)
+        self._angles_sent = True
 
     def _tau_text(self) -> str:
         ty, tp = self._tau_e
         return f"τ̂e yaw {ty:+.3f} Nm\nτ̂e pitch {tp:+.3f} Nm"
 
     def _apply_tau(self) -> None:
-        for ring, tau in ((self._ring_yaw, self._tau_e[0]), (self._ring_pitch, self._tau_e[1])):
+        # Only what changed is sent: every message costs the viewer's main thread.
+        rings = ((self._ring_yaw, self._tau_e[0]), (self._ring_pitch, self._tau_e[1]))
+        for j, (ring, tau) in enumerate(rings):
             r = min(_RING_BASE_SCALE + _RING_M_PER_NM * abs(tau), _RING_MAX)
-            ring.scale = (r, r, 0.006)
-            ring.color = _TAU_POS if tau >= 0.0 else _TAU_NEG
-        self._tau_label.text = self._tau_text()
+            last = self._ring_sent[j]
+            if last is None or last[0] != r:
+                ring.scale = (r, r, 0.006)
+            if last is None or last[1] != (tau >= 0.0):
+                ring.color = _TAU_POS if tau >= 0.0 else _TAU_NEG
+            self._ring_sent[j] = (r, tau >= 0.0)
+        text = self._tau_text()
+        if text != self._tau_label.text or not self._tau_sent:
+            self._tau_label.text = text
+        self._tau_sent = True
 
 
 class Scene:
@@ -399,6 +417,9 @@ class Scene:
         geometry: arm dimensions and joint range (both arms).
         default_arms: add the ``leader`` (with the drag gizmo) and ``follower`` arms.
         verbose: let viser print its connection log.
+        controls: build the E-STOP button and the leader's drag gizmo. False for a
+            scene that commands nothing (an archived run's replay, see
+            :mod:`server.scene_replay`): no safety control is shown at all there.
 
     Raises:
         ConfigError: non-loopback ``host``, bad port or rate.
@@ -414,6 +435,7 @@ class Scene:
         geometry: ArmGeometry | None = None,
         default_arms: bool = True,
         verbose: bool = False,
+        controls: bool = True,
     ) -> None:
         if not _is_loopback(host):
             raise ConfigError(
@@ -427,6 +449,8 @@ class Scene:
             raise ConfigError(f"max_rate_hz must be > 0; got {max_rate_hz!r}")
         self.geometry = geometry if geometry is not None else ArmGeometry()
         self._min_interval = 1.0 / float(max_rate_hz)
+        self._controls = bool(controls)
+        self._feed_period = 1.0 / 30.0
         self._lock = threading.RLock()
         self._last_push = -math.inf
         self._closed = False
@@ -445,6 +469,7 @@ class Scene:
         self._env_kind: str = "free"
         self._env_angle = 0.0
         self._env_sink_deg = 0.0
+        self._env_sent: tuple[Any, ...] | None = None
         self._feed_stop = threading.Event()
         self._feed_thread: threading.Thread | None = None
         self.last_target: tuple[float, float] | None = None
@@ -473,7 +498,8 @@ class Scene:
         self._gizmo: Any = None
         self._gizmo_arm: ArmHandle | None = None
         if default_arms:
-            self.add_arm("leader", default_T_world_base("leader"), "Leader", target_gizmo=True)
+            self.add_arm("leader", default_T_world_base("leader"), "Leader",
+                         target_gizmo=self._controls)
             self.add_arm("follower", default_T_world_base("follower"), "Follower")
             self._place_environment()
 
@@ -499,6 +525,14 @@ class Scene:
     def arms(self) -> dict[str, ArmHandle]:
         """Arms by name (a copy of the mapping)."""
         return dict(self._arms)
+
+    @property
+    def environment(self) -> dict[str, Any]:
+        """What the scene shows of the follower's world: ``kind`` (free, hard, soft),
+        ``angle_rad`` of the contact face, the sponge's ``sink_deg`` and ``contact``."""
+        with self._lock:
+            return {"kind": self._env_kind, "angle_rad": self._env_angle,
+                    "sink_deg": self._env_sink_deg, "contact": bool(self._state.get("contact"))}
 
     def close(self) -> None:
         """Stop the feed thread (if any) and viser, and free the port. Idempotent."""
@@ -529,10 +563,11 @@ class Scene:
             raise ConfigError(f"rate_hz must be in (0, 60] Hz; got {rate_hz!r}")
         if self._feed_thread is not None:
             raise ConfigError("a telemetry feed is already running; call it once per Scene")
-        period = 1.0 / rate_hz
+        self._feed_period = 1.0 / rate_hz
 
         def loop() -> None:
-            while not self._feed_stop.wait(period):
+            # the period is read every round: :attr:`feed_rate_hz` may change it (back-off)
+            while not self._feed_stop.wait(self._feed_period):
                 try:
                     tel = source()
                     if tel:
@@ -542,6 +577,22 @@ class Scene:
 
         self._feed_thread = threading.Thread(target=loop, name="encbilat-scene-feed", daemon=True)
         self._feed_thread.start()
+
+    @property
+    def feed_rate_hz(self) -> float:
+        """The telemetry feed's current rate (Hz); setting it takes effect next round.
+
+        The lab server lowers it while a viewer lags behind (see
+        :class:`server.scene_rate.SceneRate`) and raises it back when it catches up.
+        """
+        return 1.0 / self._feed_period
+
+    @feed_rate_hz.setter
+    def feed_rate_hz(self, value: float) -> None:
+        hz = float(value)
+        if not (math.isfinite(hz) and 0.0 < hz <= 60.0):
+            raise ConfigError(f"feed_rate_hz must be in (0, 60] Hz; got {value!r}")
+        self._feed_period = 1.0 / hz
 
     def __enter__(self) -> Scene:
         return self
@@ -607,12 +658,15 @@ class Scene:
 
     def _build_gui(self) -> None:
         gui = self._server.gui
-        self._estop = gui.add_button("E-STOP", color="red", hint="Stop the running trial now")
+        self._estop: Any = None
+        if self._controls:
+            self._estop = gui.add_button("E-STOP", color="red",
+                                         hint="Stop the running trial now")
 
-        async def _on_click(_: viser.GuiEvent) -> None:
-            self._fire_estop()
+            async def _on_click(_: viser.GuiEvent) -> None:
+                self._fire_estop()
 
-        self._estop.on_click(_on_click)
+            self._estop.on_click(_on_click)
         self._status_md = gui.add_markdown(self._status_markdown())
         self._status_label = self._server.scene.add_label(
             "/status", self._status_text(), position=(0.0, 0.0, 0.75), anchor="bottom-center"
@@ -709,6 +763,7 @@ class Scene:
             self._env_kind, self._env_angle, self._env_sink_deg = kind, a, s
             self._state["sink_deg"] = s
             self._place_environment()
+            self._env_sent = (kind, a, s, bool(self._state.get("contact")))
 
     def _place_environment(self) -> None:
         follower = self._arms.get("follower")
@@ -777,7 +832,7 @@ class Scene:
     def _status_markdown(self) -> str:
         st = self._state
         safety = str(st["safety"])
-        bad = safety.upper() not in ("IDLE", "RUNNING", "READY", "OK", "DONE")
+        bad = safety.upper() not in ("IDLE", "RUNNING", "READY", "OK", "DONE", "REPLAY")
         badge = f"**⚠ {safety}**" if bad else f"**{safety}**"
         return (
             f"**Safety:** {badge}  \n"
@@ -789,8 +844,11 @@ class Scene:
         )
 
     def _apply_status(self) -> None:
-        self._status_md.content = self._status_markdown()
-        self._status_label.text = self._status_text()
+        md, text = self._status_markdown(), self._status_text()
+        if md != self._status_md.content:
+            self._status_md.content = md
+        if text != self._status_label.text:
+            self._status_label.text = text
 
     # -- telemetry ----------------------------------------------------------------------
     def update(self, telemetry: Mapping[str, Any], *, force: bool = False) -> bool:
@@ -863,5 +921,8 @@ class Scene:
                     arm.contact = bool(st["contact"])
             if self._env_kind == "soft" and st["sink_deg"] != self._env_sink_deg:
                 self._env_sink_deg = max(0.0, float(st["sink_deg"]))
-            self._place_environment()
+            env_key = (self._env_kind, self._env_angle, self._env_sink_deg, bool(st["contact"]))
+            if env_key != self._env_sent:
+                self._place_environment()
+                self._env_sent = env_key
             self._apply_status()
