@@ -50,11 +50,12 @@ from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, Safe
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
 from encbilat.node.safety import SafetyMonitor, SafetyState
-from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder
+from encbilat.node.side import Side
+from encbilat.steprow import JOINTS
+from encbilat.trial.record import NodeRecordBuilder
 
-__all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
+__all__ = ["JOINTS", "DeadlineMisses", "NodeResult", "RealtimeNode"]
 
-JOINTS = ("yaw", "pitch")
 _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
 _SPIN_MIN_S = 0.00005  # never spin less than this (timer slack, the final perf_counter)
 _MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
@@ -113,6 +114,17 @@ class RealtimeNode:
         self.tx = LinkSender(link_secret, link_cfg, self.role)
         self.rx = LinkReceiver(link_secret, link_cfg, self.role)
         self.counters: Counter[str] = Counter()
+        #: the arm's joint names (record and packet order)
+        self.joints: tuple[str, ...] = tuple(getattr(setup, "joints", JOINTS))
+        lim = setup.limits
+        # The period's phases (sense, controllers, limits, actuate, outgoing): the same
+        # Side the lock-step runner steps; the controllers come with the handshake.
+        self.side = Side(
+            self.role, arm, {}, setup.f_models, config.period_s,
+            dict(zip(self.joints, setup.g_p)), joints=self.joints,
+            current_max=dict(zip(self.joints, lim.current_max.tolist())),
+            angle_min=dict(zip(self.joints, lim.angle_min.tolist())),
+            angle_max=dict(zip(self.joints, lim.angle_max.tolist())))
         self.record = NodeRecordBuilder(self.role)
         self.keys_log: list[dict] = []
         self._commands: list[dict] = []
@@ -274,6 +286,7 @@ class RealtimeNode:
         self._ctrl = build_side_controllers(
             self.cfg.mode, self.role, self.setup.phis, keys=keys, gamma_c=self.cfg.gamma_c,
             gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True)
+        self.side.set_controllers(self._ctrl)
 
     # ------------------------------------------------------------------ rotation
     def _start_rotation(self) -> None:
@@ -485,15 +498,14 @@ class RealtimeNode:
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=0))
         if newest is not None:
             values = newest.payload.values
+            enc = self.cfg.mode == "encrypted"
             # (the link parsed the ciphertexts with Ciphertext.from_bytes: validated)
-            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch, newest.step,
-                                       self.cfg.mode == "encrypted"),
-                    "pitch": PeerMessage(values[2], values[3], newest.epoch, newest.step,
-                                         self.cfg.mode == "encrypted")}
+            msgs = {joint: PeerMessage(values[2 * n], values[2 * n + 1], newest.epoch,
+                                       newest.step, enc)
+                    for n, joint in enumerate(self.joints)}
             t_in = time.thread_time_ns()
             try:
-                for joint, msg in msgs.items():
-                    self._ctrl[joint].incoming(msg)
+                self.side.incoming(msgs)
                 self._last_peer_data_step = newest.step
                 self._peer_fresh = True
             except KeyEpochError as exc:
@@ -556,19 +568,6 @@ class RealtimeNode:
         # the current keys (a new Enc(Φ) is prepared, the keys do not change).
         self._build_controllers()
 
-    def _limits(self, theta: np.ndarray, currents: np.ndarray) -> tuple[np.ndarray, bool]:
-        lim = self.setup.limits
-        currents = np.where(np.isfinite(currents), currents, 0.0)
-        out = np.clip(currents, -lim.current_max, lim.current_max)
-        saturated = bool(np.any(out != currents))
-        # At a joint limit, refuse current that pushes further out.
-        beyond_low = (theta <= lim.angle_min) & (out < 0)
-        beyond_high = (theta >= lim.angle_max) & (out > 0)
-        if np.any(beyond_low | beyond_high):
-            out = np.where(beyond_low | beyond_high, 0.0, out)
-            self.counters["joint_limit_events"] += 1
-        return out, saturated
-
     def _hold_currents(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
                        ) -> np.ndarray:
         comp = f_hat / self.setup.torque_constant  # gravity + spring + friction compensation
@@ -582,7 +581,7 @@ class RealtimeNode:
             # from the encrypted controller's decrypted state; the error starts at 0.
             self._hold_angles = theta.copy()
             self._hold_ctrl = {}
-            for j, joint in enumerate(JOINTS):
+            for j, joint in enumerate(self.joints):
                 _, _, q, z, i = getattr(self._ctrl[joint], "state", (0.0,) * 5)
                 # Same estimates τ̂_d = q − J g_d ω, τ̂_e = z − J g_r ω under the hold's J.
                 dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
@@ -590,8 +589,8 @@ class RealtimeNode:
                 x0 = [0.0, 0.0, q + dj * prm.g_d * omega[j], z + dj * prm.g_r * omega[j], i]
                 self._hold_ctrl[joint] = PlainJointController(
                     self.setup.hold_phis[joint], "follower", x0=x0)
-        out = np.zeros(2)
-        for j, joint in enumerate(JOINTS):
+        out = np.zeros(len(self.joints))
+        for j, joint in enumerate(self.joints):
             hc = self._hold_ctrl[joint]
             # Peer = the held angle, and a peer reaction of −τ̂_e,own: the force channel
             # sums to zero, so the loop only holds position (stiff, with the DOB).
@@ -612,7 +611,7 @@ class RealtimeNode:
         ramp = self._resync
         assert ramp is not None
         cmd = self._hold_currents(theta, omega, f_hat)
-        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in JOINTS]
+        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in self.joints]
         if any(p is None for p in peer):
             return cmd  # no leader angle yet: hold where the arm is
         self._hold_angles = ramp.step(peer, theta)
@@ -627,8 +626,6 @@ class RealtimeNode:
     # ------------------------------------------------------------------ loop
     def run(self) -> NodeResult:
         """Enable the arm, run until the duration, a stop command or the peer's stop."""
-        from encbilat.control.observers import PseudoDerivative
-
         cfg = self.cfg
         T = cfg.period_s
         # Servo-on settling as in the lock-step runner: the arm on its holding brake
@@ -636,7 +633,6 @@ class RealtimeNode:
         pre = self.setup.preroll_steps
         brake = getattr(self.arm, "set_brake", None)
         n_steps = None if cfg.duration_s is None else pre + round(cfg.duration_s / T)
-        diff = [PseudoDerivative(self.setup.g_p[j], T) for j in range(2)]
         if cfg.rotate_every_s:
             self._next_rotation_k = max(1, round(cfg.rotate_every_s / T))
         if cfg.realtime_priority is not None:
@@ -680,11 +676,12 @@ class RealtimeNode:
             self._k = min(pre, math.ceil(late / T))
         last_tele = 0
         batch: list[list[float]] = []
-        columns = list(NODE_COLUMNS)
+        columns = list(self.record.columns)
+        side = self.side
+        n_joints = len(self.joints)
+        deadlines = DeadlineMisses(self.counters)
         supervisor_lost_at: int | None = None
-        after_skip = False
         gap_periods = 1  # periods since the previous executed step (1 without a skip)
-        last_theta: np.ndarray | None = None
         stop_reason = "duration reached"
         self.phase_ns.clear()
         executed = 0
@@ -701,9 +698,7 @@ class RealtimeNode:
                     skipped = int(late // T)
                     if not simulated:
                         gap_periods = skipped + 1
-                    self.counters["skipped_periods"] += skipped
-                    self.counters["deadline_misses"] += skipped
-                    after_skip = True  # this step is flagged: the periods before it were lost
+                    deadlines.skipped(skipped)
                     self._k += skipped
                     k = self._k
                     if n_steps is not None and k >= n_steps:
@@ -717,24 +712,14 @@ class RealtimeNode:
                 t_start = time.perf_counter()
                 c_start = time.thread_time_ns()
                 jitter = t_start - deadline
-                theta = np.asarray(self.arm.read_angles(), dtype=float)
-                if gap_periods > 1 and last_theta is not None:
-                    # After skipped periods the derivative would see the whole gap as
-                    # one step (a spike past ω's declared bound): use the mean speed
-                    # over the real elapsed time and restart the filter there.
-                    omega = (theta - last_theta) / (gap_periods * T)
-                    for j in range(2):
-                        diff[j].reset(float(theta[j]), float(omega[j]))
-                else:
-                    omega = np.array([diff[0].step(theta[0]), diff[1].step(theta[1])])
-                last_theta = theta
+                side.sense(gap_periods)
                 gap_periods = 1
-                f_hat = self.setup.f_hat(theta, omega)
+                theta = np.array(side.theta)
+                omega = np.array(side.omega)
+                f_hat = np.array(side.f_hat)
                 state = self.monitor.state
-                cmd = np.zeros(2)
-                delta = np.full(2, np.nan)
-                tau_e = np.full(2, np.nan)
-                tau_d = np.full(2, np.nan)
+                cmd: list[float] = [0.0] * n_joints
+                outs = None
                 stale = not self._peer_fresh
                 if stale:
                     self.counters["stale_inputs"] += 1
@@ -742,49 +727,48 @@ class RealtimeNode:
                 if state == SafetyState.RUNNING and self._last_peer_data_step < 0:
                     # No peer input yet: stepping Φ on a made-up θ_peer = 0 would kick the
                     # error states. Hold still (on the brake in the pre-roll) until it comes.
-                    cmd = self._hold_currents(theta, omega, f_hat) if k >= pre else cmd
+                    if k >= pre:
+                        cmd = self._hold_currents(theta, omega, f_hat).tolist()
                 elif state == SafetyState.RUNNING and self._resync is not None:
-                    cmd = self._resync_step(theta, omega, f_hat)
+                    cmd = self._resync_step(theta, omega, f_hat).tolist()
                 elif state == SafetyState.RUNNING:
                     if self._bumpless:
                         # First step after a resume: e = θ_peer − θ_own, ė = 0, and the
                         # observers where the hold left them (a jump would be a fault).
                         self._bumpless = False
-                        for j, joint in enumerate(JOINTS):
+                        for j, joint in enumerate(self.joints):
                             self._ctrl[joint].restart(  # type: ignore[attr-defined]
                                 float(theta[j]), self._observers.get(joint, (0.0, 0.0, 0.0)))
                     try:
-                        for j, joint in enumerate(JOINTS):
-                            out = self._ctrl[joint].step(float(theta[j]), float(omega[j]),
-                                                         float(f_hat[j]))
-                            cmd[j] = out.current
-                            delta[j], tau_e[j], tau_d[j] = out.delta, out.tau_e, out.tau_d
+                        outs = side.control()
+                        cmd = [o.current for o in outs]
                     except DecodeBoundError as exc:
+                        outs = None
                         self._fault(f"decoded value beyond its bound: {exc}")
                         state = self.monitor.state
                 if state == SafetyState.SAFE_HOLD:
-                    cmd = self._hold_currents(theta, omega, f_hat)
+                    cmd = self._hold_currents(theta, omega, f_hat).tolist()
                 elif state in (SafetyState.ESTOP, SafetyState.STOPPED):
-                    cmd = np.zeros(2)
-                applied, saturated = self._limits(theta, cmd)
-                self.arm.write_currents(float(applied[0]), float(applied[1]))
+                    cmd = [0.0] * n_joints
+                lim = side.limit(cmd)
+                if lim.nonfinite:
+                    self.counters["nonfinite_currents"] += 1
+                if lim.joint_limit:
+                    self.counters["joint_limit_events"] += 1
+                side.apply(lim.applied)
                 t_written = time.perf_counter()
                 c_written = time.thread_time_ns()
                 self.phase_ns["online"] += c_written - c_start
                 compute = t_written - t_start
-                # A miss: the current of step k was not applied within period k, or
-                # periods right before it were skipped.
-                late_step = (t_written - deadline) > T
-                miss = late_step or after_skip
-                after_skip = False
+                miss = deadlines.step((t_written - deadline) > T)
                 if state == SafetyState.RUNNING and self._ctrl and self._resync is None:
+                    msgs = side.outgoing(k)
                     values: list[Any] = []
-                    for j, joint in enumerate(JOINTS):
-                        msg = self._ctrl[joint].outgoing(float(theta[j]), k)
-                        values += [msg.theta, msg.tau_e]
+                    for joint in self.joints:
+                        values += [msgs[joint].theta, msgs[joint].tau_e]
                     # the epoch of the peer key the values are under (the controllers
                     # move to a rotated peer key once its table is ready)
-                    epoch = int(msg.epoch)
+                    epoch = int(msgs[self.joints[-1]].epoch)
                     self.transport.send(self.tx.pack_data(k, values, epoch=epoch))
                 elif k % 5 == 0:
                     self.transport.send(self.tx.pack_heartbeat(
@@ -792,19 +776,16 @@ class RealtimeNode:
                 self.phase_ns["send"] += time.thread_time_ns() - c_written
                 if simulated:
                     self.arm.advance(T)
-                if late_step:  # (skipped periods were counted when they were skipped)
-                    self.counters["deadline_misses"] += 1
-                if saturated:
+                if lim.saturated:
                     self.counters["saturation_steps"] += 1
-                sat = applied != cmd
-                row = (k - pre, (k - pre) * T, theta[0], theta[1], omega[0], omega[1], applied[0],
-                       applied[1], cmd[0], cmd[1], tau_e[0], tau_e[1], tau_d[0], tau_d[1],
-                       delta[0], delta[1], f_hat[0], f_hat[1], compute * 1e3, int(sat[0]),
-                       int(sat[1]), jitter * 1e3, int(miss), int(stale), state.code,
-                       self._epoch())
                 if k >= pre:
-                    self.record.append_row(row)
-                    batch.append(row)
+                    row = side.row(k - pre, cmd, lim, outs, compute_ms=compute * 1e3,
+                                   jitter_ms=jitter * 1e3, deadline_miss=int(miss),
+                                   stale_input=int(stale), safety_state=state.code,
+                                   key_epoch=self._epoch())
+                    values_row = row.values()
+                    self.record.append_row(values_row)
+                    batch.append(values_row)
                 # ---- between periods: everything that does not need the newest reading
                 self._silent_steps += 1
                 self._receive()
@@ -844,7 +825,7 @@ class RealtimeNode:
                 self._k += 1
         finally:
             cpu1, wall1 = time.process_time(), time.perf_counter()
-            self.arm.write_currents(0.0, 0.0)
+            self.side.apply([0.0] * len(self.joints))
             self.arm.disable()
             gc.unfreeze()
             if gc_was_enabled:
@@ -978,6 +959,35 @@ class RealtimeNode:
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0
+
+
+class DeadlineMisses:
+    """Deadline misses, counted one way (the ``deadline_misses`` counter and the record).
+
+    A miss is a period whose current was not applied within it: each skipped period
+    (a stall longer than a period; :meth:`skipped`) and each step whose current was
+    written more than T after its deadline (:meth:`step`). The record's
+    ``deadline_miss`` flag marks the steps that were late or came right after skipped
+    periods.
+    """
+
+    def __init__(self, counters: Counter[str]) -> None:
+        self._counters = counters
+        self._after_skip = False
+
+    def skipped(self, periods: int) -> None:
+        """``periods`` periods were dropped; the next step is flagged."""
+        self._counters["skipped_periods"] += periods
+        self._counters["deadline_misses"] += periods
+        self._after_skip = True
+
+    def step(self, late: bool) -> bool:
+        """One executed step (``late``: its current came after the period); its flag."""
+        if late:
+            self._counters["deadline_misses"] += 1
+        flag = late or self._after_skip
+        self._after_skip = False
+        return flag
 
 
 def _set_scheduler(priority: int | None, tid: int = 0) -> str | None:

@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from encbilat.errors import ConfigError
+from encbilat.steprow import JOINTS, StepRow
 
 __all__ = [
     "INT_COLUMNS",
@@ -48,16 +49,8 @@ __all__ = [
 
 Array = npt.NDArray[Any]
 
-#: Per-node columns, in order.
-NODE_COLUMNS: tuple[str, ...] = (
-    "step", "t",
-    "theta_yaw", "theta_pitch", "omega_yaw", "omega_pitch",
-    "i_yaw", "i_pitch", "i_cmd_yaw", "i_cmd_pitch",
-    "tau_e_yaw", "tau_e_pitch", "tau_d_yaw", "tau_d_pitch",
-    "delta_yaw", "delta_pitch", "f_hat_yaw", "f_hat_pitch",
-    "compute_ms", "sat_yaw", "sat_pitch",
-    "jitter_ms", "deadline_miss", "stale_input", "safety_state", "key_epoch",
-)  # fmt: skip
+#: Per-node columns, in order: :class:`~encbilat.steprow.StepRow`'s fields × the joints.
+NODE_COLUMNS: tuple[str, ...] = StepRow.columns(JOINTS)
 #: Columns stored as integers (default 0); all others are float (default NaN).
 INT_COLUMNS: frozenset[str] = frozenset(
     {"step", "sat_yaw", "sat_pitch", "deadline_miss", "stale_input", "safety_state",
@@ -292,8 +285,9 @@ class NodeRecord(_Columnar):
 class NodeRecordBuilder:
     """Collects rows cheaply during a run; :meth:`build` makes the :class:`NodeRecord`.
 
-    Rows are either dicts (missing columns get defaults) via :meth:`append`, or tuples in
-    ``columns`` order via :meth:`append_row` (the fast path of the lock-step runner).
+    Rows are :class:`~encbilat.steprow.StepRow` via :meth:`append_step` (the stepping
+    loops), dicts (missing columns get defaults) via :meth:`append`, or tuples in
+    ``columns`` order via :meth:`append_row`.
     """
 
     def __init__(self, role: str, columns: Sequence[str] = NODE_COLUMNS,
@@ -309,8 +303,12 @@ class NodeRecordBuilder:
         return len(self._rows)
 
     def append_row(self, row: tuple[Any, ...]) -> None:
-        """Append one step as a tuple in column order (the fast path of the runner)."""
+        """Append one step as a tuple in column order (e.g. ``StepRow.values()``)."""
         self._rows.append(row)
+
+    def append_step(self, row: StepRow) -> None:
+        """Append one :class:`~encbilat.steprow.StepRow` (its values in column order)."""
+        self._rows.append(row.values())
 
     def append(self, values: Mapping[str, Any]) -> None:
         """Append one step given as ``{column: value}``; absent columns get defaults."""

@@ -33,9 +33,9 @@ from typing import Any
 from encbilat.control.bilateral import controller_matrix, signal_bounds
 from encbilat.control.factory import JOINTS, SideKeys, build_side_controllers
 from encbilat.control.interface import JointController, PeerMessage, Role
-from encbilat.control.observers import PseudoDerivative
 from encbilat.control.params import SEED_PITCH, SEED_YAW, ControllerParams
 from encbilat.errors import ConfigError
+from encbilat.node.side import Side, StepRow
 from encbilat.plant.arm import DEFAULT_ARM, ArmParams, SimulatedArm
 from encbilat.plant.driver import ArmDriver
 from encbilat.plant.environment import Block
@@ -90,15 +90,16 @@ class TrialResult:
 
 
 class SideCore:
-    """One side's plant-side step logic (arm I/O, ω, f̂, controllers, saturation).
+    """One side's lock-step period: a :class:`~encbilat.node.side.Side` plus phase timing.
 
     Args:
         role: "leader" or "follower".
         arm: any :class:`~encbilat.plant.ArmDriver`.
-        controllers: {"yaw": JointController, "pitch": JointController}.
-        f_hat: {"yaw": FModel, "pitch": FModel} used as f̂(θ, ω).
+        controllers: joint name → JointController.
+        f_hat: joint name → FModel used as f̂(θ, ω).
         period_s: T.
-        g_p: {"yaw": g_p, "pitch": g_p} pseudo-derivative cut-offs.
+        g_p: joint name → pseudo-derivative cut-off.
+        joints: the arm's joint names (default the seed's yaw, pitch).
     """
 
     def __init__(
@@ -109,24 +110,24 @@ class SideCore:
         f_hat: dict[str, FModel],
         period_s: float,
         g_p: dict[str, float],
+        joints: tuple[str, ...] = JOINTS,
     ) -> None:
         self.role = role
         self.arm = arm
-        self.ctrl_yaw = controllers["yaw"]
-        self.ctrl_pitch = controllers["pitch"]
-        self.f_yaw = f_hat["yaw"]
-        self.f_pitch = f_hat["pitch"]
-        self.pd_yaw = PseudoDerivative(g_p["yaw"], period_s)
-        self.pd_pitch = PseudoDerivative(g_p["pitch"], period_s)
         lim = arm.limits
-        self.imax_yaw = lim.yaw.current_max
-        self.imax_pitch = lim.pitch.current_max
+        # Saturation at the rated current only: the lock-step trials reproduce the seed's
+        # equations (tests/data/reference), which have no joint-range guard; the
+        # real-time node adds it (same Side.limit, with angle limits).
+        self.side = Side(
+            role, arm, controllers, f_hat, period_s, g_p, joints=joints,
+            current_max={j: lim[j].current_max for j in joints},
+        )  # fmt: skip
         self.T = period_s
-        self._sense: tuple[float, ...] = (0.0,) * 6
         self._last_peer: dict[str, PeerMessage] | None = None
         # encrypted controllers: randomizer pools refilled between steps (off the clock)
-        self._refills = [c.refill for c in (self.ctrl_yaw, self.ctrl_pitch)  # type: ignore[attr-defined]
+        self._refills = [c.refill for c in controllers.values()  # type: ignore[attr-defined]
                          if callable(getattr(c, "refill", None))]  # fmt: skip
+        self._first = next(iter(controllers.values()))
         #: CPU time (ns) per phase: online (outgoing + steps), unmask (incoming), refill
         self.phase_ns: dict[str, int] = {"online": 0, "unmask": 0, "refill": 0}
 
@@ -142,24 +143,17 @@ class SideCore:
         self.phase_ns["refill"] += _cpu_ns() - t0
 
     def sense(self, step: int | None = None) -> dict[str, PeerMessage]:
-        """Steps 1–2: read θ_k, compute ω_k and f̂_k, return the outgoing messages."""
-        th_y, th_p = self.arm.read_angles()
-        w_y = self.pd_yaw.step(th_y)
-        w_p = self.pd_pitch.step(th_p)
-        f_y = self.f_yaw(th_y, w_y)
-        f_p = self.f_pitch(th_p, w_p)
-        self._sense = (th_y, th_p, w_y, w_p, f_y, f_p)
+        """Read θ_k, compute ω_k and f̂_k, return the outgoing messages (θ_k, τ̂_e,k−1)."""
+        self.side.sense()
         t0 = _cpu_ns()
-        out = {"yaw": self.ctrl_yaw.outgoing(th_y, step),
-               "pitch": self.ctrl_pitch.outgoing(th_p, step)}
+        out = self.side.outgoing(step)
         self.phase_ns["online"] += _cpu_ns() - t0
         return out
 
-    def actuate(self, step: int, peer: dict[str, PeerMessage] | None) -> tuple[Any, ...]:
-        """Steps 3–4: feed the peer's messages, step the controllers, write currents.
+    def actuate(self, step: int, peer: dict[str, PeerMessage] | None) -> StepRow:
+        """Feed the peer's messages, step the controllers, limit and write the currents.
 
         ``peer`` None (nothing arrived) holds the last input and flags ``stale_input``.
-        Returns the record row in :data:`~encbilat.trial.record.NODE_COLUMNS` order.
         """
         stale = 0
         if peer is None:
@@ -170,39 +164,24 @@ class SideCore:
                     f"{self.role}: no peer message at step {step} (none ever received)"
                 )
         self._last_peer = peer
-        th_y, th_p, w_y, w_p, f_y, f_p = self._sense
-        cy, cp = self.ctrl_yaw, self.ctrl_pitch
+        side = self.side
         t0 = _cpu_ns()
-        cy.incoming(peer["yaw"])
-        cp.incoming(peer["pitch"])
+        side.incoming(peer)
         t1 = _cpu_ns()
-        oy = cy.step(th_y, w_y, f_y)
-        op = cp.step(th_p, w_p, f_p)
+        outs = side.control()
         self.phase_ns["unmask"] += t1 - t0
         self.phase_ns["online"] += _cpu_ns() - t1
-        iy, ip = oy.current, op.current
-        my, mp = self.imax_yaw, self.imax_pitch
-        sy = sp = 0
-        if iy > my:
-            iy, sy = my, 1
-        elif iy < -my:
-            iy, sy = -my, 1
-        if ip > mp:
-            ip, sp = mp, 1
-        elif ip < -mp:
-            ip, sp = -mp, 1
-        if not (math.isfinite(iy) and math.isfinite(ip)):
+        cmd = [o.current for o in outs]
+        lim = side.limit(cmd)
+        if lim.nonfinite:
             self.arm.disable()
             raise ConfigError(
                 f"{self.role}: controller produced a non-finite current at step {step}"
             )
-        self.arm.write_currents(iy, ip)
-        epoch = getattr(cy, "epoch", 0)  # this side's own key epoch (0 in plaintext)
-        return (
-            step, step * self.T, th_y, th_p, w_y, w_p, iy, ip, oy.current, op.current,
-            oy.tau_e, op.tau_e, oy.tau_d, op.tau_d, oy.delta, op.delta, f_y, f_p,
-            (oy.compute_s + op.compute_s) * 1e3, sy, sp, math.nan, 0, stale, 0, epoch,
-        )  # fmt: skip
+        side.apply(lim.applied)
+        epoch = getattr(self._first, "epoch", 0)  # this side's own key epoch (0 in plaintext)
+        return side.row(step, cmd, lim, outs, compute_ms=sum(o.compute_s for o in outs) * 1e3,
+                        stale_input=stale, key_epoch=epoch)  # fmt: skip
 
 
 def _trajectory(sc: Scenario, axis: str, rng: random.Random) -> Trajectory:
@@ -415,7 +394,8 @@ def run_trial(
                                      "scenario": sc.name, "mode": config.mode}]  # fmt: skip
     hand_y, hand_p = scene.hands["yaw"], scene.hands["pitch"]
     block = scene.block
-    block_idx = 0 if sc.block_axis == "yaw" else 1
+    block_idx = JOINTS.index(sc.block_axis)
+    sat_names = [f"{s}_{j}" for s in ("l", "f") for j in JOINTS]
     arm_l, arm_f = scene.leader_arm, scene.follower_arm
     arm_l.enable()
     arm_f.enable()
@@ -440,7 +420,7 @@ def run_trial(
         arm_.t = 0.0
     every = max(1, n // 100)
     in_contact = False
-    sat_prev = (0, 0, 0, 0)
+    sat_prev = (0,) * len(sat_names)
     wall0 = time.perf_counter()
     k = 0
     try:
@@ -458,15 +438,15 @@ def run_trial(
             ep_f.send(k, mf)
             row_l = leader.actuate(k, _recv_step(ep_l, k))
             row_f = follower.actuate(k, _recv_step(ep_f, k))
-            rec_l.append_row(row_l)
-            rec_f.append_row(row_f)
+            rec_l.append_step(row_l)
+            rec_f.append_step(row_f)
             # the hand's target for this period is sampled inside advance(); record it after
             arm_l.advance(T)
             arm_f.advance(T)
             sink = 0.0
             contact = 0
             if block is not None:
-                pen = block.penetration(row_f[2 + block_idx])
+                pen = block.penetration(row_f.theta[block_idx])
                 sink = math.degrees(pen)
                 contact = 1 if pen > 0.0 else 0
                 if contact != in_contact:
@@ -477,13 +457,12 @@ def run_trial(
                 (hand_y.last_target[0], hand_p.last_target[0], hand_y.last_target[2] +
                  hand_p.last_target[2], contact, sink)
             )  # fmt: skip
-            sat = (row_l[19], row_l[20], row_f[19], row_f[20])
+            sat = row_l.sat + row_f.sat
             if sat != sat_prev:
                 if any(s and not p for s, p in zip(sat, sat_prev)):
                     events.append({"step": k, "t": k * T, "event": "saturation",
-                                   "which": [n_ for n_, s, p in zip(
-                                       ("l_yaw", "l_pitch", "f_yaw", "f_pitch"), sat, sat_prev)
-                                       if s and not p]})  # fmt: skip
+                                   "which": [n_ for n_, s, p in zip(sat_names, sat, sat_prev)
+                                             if s and not p]})  # fmt: skip
                 sat_prev = sat
             if progress is not None and k % every == 0:
                 progress(k / n)
