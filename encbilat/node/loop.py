@@ -49,6 +49,7 @@ from encbilat.control.plain import PlainJointController
 from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
+from encbilat.node.rotation import KeyRotation, RotationState
 from encbilat.node.safety import SafetyMonitor, SafetyState
 from encbilat.node.side import Side
 from encbilat.steprow import JOINTS
@@ -60,7 +61,6 @@ _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spi
 _SPIN_MIN_S = 0.00005  # never spin less than this (timer slack, the final perf_counter)
 _MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
 _SLACK_STARVED = 50  # periods without a slack slice before one is forced
-_MAX_GRACE_S = 3.0  # longest wait (beyond grace_steps) for the peer to use a new key
 
 
 @dataclass
@@ -146,11 +146,9 @@ class RealtimeNode:
         self._hold_ctrl: dict[str, PlainJointController] | None = None
         self._observers: dict[str, tuple[float, float, float]] = {}
         self._start_wall: float | None = None
-        self._rotation: dict[str, Any] | None = None
+        #: the own-key rotation's state (the crypto calls stay in this class)
+        self.rotation = KeyRotation(config.period_s, config.grace_steps)
         self._next_rotation_k: int | None = None
-        self._retire_at: int | None = None
-        self._retire_by = 0
-        self._peer_on_epoch = -1  # newest own-key epoch the peer's data came under
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
         self._bumpless = False
@@ -290,11 +288,10 @@ class RealtimeNode:
 
     # ------------------------------------------------------------------ rotation
     def _start_rotation(self) -> None:
-        if self.cfg.mode != "encrypted" or self._rotation is not None:
+        if self.cfg.mode != "encrypted" or self.rotation.state is not RotationState.IDLE:
             return
         epoch = self._keypair.epoch + 1
         kp = self._new_keypair(epoch)
-        state: dict[str, Any] = {"keypair": kp, "ready": threading.Event(), "error": None}
         ctrls = list(self._ctrl.values())
 
         def build() -> Any:
@@ -304,12 +301,8 @@ class RealtimeNode:
             for ctrl in ctrls:
                 yield from ctrl.prepare_rotation_steps(kp)  # type: ignore[attr-defined]
 
-        def done(exc: BaseException | None) -> None:
-            state["error"] = exc
-            state["ready"].set()
-
-        self._add_slack("key_rotation", build(), done)
-        self._rotation = state
+        self.rotation.start(kp)
+        self._add_slack("key_rotation", build(), self.rotation.built)
         self._event("key_rotation_started", f"epoch {epoch}")
 
     def _release(self, tables: list[Any]) -> None:
@@ -373,55 +366,42 @@ class RealtimeNode:
         return ran
 
     def _rotation_tick(self) -> None:
-        rot = self._rotation
+        rot = self.rotation
         k = self._k
-        if rot is not None:
-            if rot["ready"].is_set() and "switch_step" not in rot:
-                if rot["error"] is not None:
-                    self._event("key_rotation_failed", str(rot["error"]))
-                    self._rotation = None
-                    return
-                kp = rot["keypair"]
-                lead = max(3, math.ceil(0.03 / self.cfg.period_s))
-                rot["switch_step"] = k + lead
-                self.rx.set_valid_epochs({self._keypair.epoch, kp.epoch})
+        if rot.ready:
+            if rot.error is not None:
+                self._event("key_rotation_failed", str(rot.error))
+                rot.fail()
+                return
+            kp = rot.keypair
+            switch_step = rot.announce(k)
+            self.rx.set_valid_epochs({self._keypair.epoch, kp.epoch})
+            self.transport.send(self.tx.pack_key_announce(
+                k, public_key=kp.public, epoch=kp.epoch, switch_step=switch_step))
+            self._event("key_announced", f"epoch {kp.epoch}, switch at step {switch_step}")
+        elif rot.state is RotationState.ANNOUNCED:
+            if rot.reannounce_due(k):
+                # Re-announce until acked, as a fresh packet (same bytes would be a replay).
+                kp = rot.keypair
                 self.transport.send(self.tx.pack_key_announce(
-                    k, public_key=kp.public, epoch=kp.epoch, switch_step=rot["switch_step"]))
-                self._event("key_announced", f"epoch {kp.epoch}, switch at step "
-                            f"{rot['switch_step']}")
-            elif "switch_step" in rot:
-                if not rot.get("acked") and (k - rot["switch_step"]) % 5 == 0:
-                    # Re-announce until acked, as a fresh packet (same bytes would be a replay).
-                    kp = rot["keypair"]
-                    self.transport.send(self.tx.pack_key_announce(
-                        k, public_key=kp.public, epoch=kp.epoch, switch_step=rot["switch_step"]))
-                if k >= rot["switch_step"]:
-                    for ctrl in self._ctrl.values():
-                        ctrl.switch_own_key()  # type: ignore[attr-defined]
-                    old = self._keypair
-                    self._keypair = rot["keypair"]
-                    self._retire_at = k + self.cfg.grace_steps
-                    # The peer moves to our new key once ITS table of it is built (in
-                    # its slack): keep the old key until its data comes under the new
-                    # epoch, for at most _MAX_GRACE_S beyond the grace window.
-                    self._retire_by = self._retire_at + math.ceil(
-                        _MAX_GRACE_S / self.cfg.period_s)
-                    self._peer_on_epoch = -1
-                    self._retiring_epoch = old.epoch
-                    self._rotation = None
-                    self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
-        if self._retire_at is not None and k >= self._retire_at and (
-                self._peer_on_epoch >= self._keypair.epoch or k >= self._retire_by):
+                    k, public_key=kp.public, epoch=kp.epoch, switch_step=rot.switch_step))
+            if rot.switch_due(k):
+                for ctrl in self._ctrl.values():
+                    ctrl.switch_own_key()  # type: ignore[attr-defined]
+                old = self._keypair
+                self._keypair = rot.switched(k, old.epoch)
+                self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
+        if rot.retire_due(k, self._keypair.epoch):
             retired: list[Any] = []
             for ctrl in self._ctrl.values():
                 retired += ctrl.retire_old_key() or []  # type: ignore[attr-defined]
             self._release(retired)
             self.rx.set_valid_epochs({self._keypair.epoch})
+            epoch = rot.retired()
             for entry in self.keys_log:
-                if entry["epoch"] == self._retiring_epoch and entry["retired"] is None:
+                if entry["epoch"] == epoch and entry["retired"] is None:
                     entry["retired"] = time.time()
-            self._retire_at = None
-            self._event("key_retired", f"epoch {self._retiring_epoch} dropped")
+            self._event("key_retired", f"epoch {epoch} dropped")
         if (self.cfg.rotate_every_s and self._next_rotation_k is not None
                 and k >= self._next_rotation_k):
             self._next_rotation_k = k + max(1, round(self.cfg.rotate_every_s / self.cfg.period_s))
@@ -474,7 +454,7 @@ class RealtimeNode:
             self._silent_steps = 0
             t = pkt.type
             if t == PacketType.DATA:
-                self._peer_on_epoch = max(self._peer_on_epoch, int(pkt.epoch))
+                self.rotation.note_peer_epoch(int(pkt.epoch))
                 if pkt.step > self._last_peer_data_step and (
                         newest is None or pkt.step > newest.step):
                     newest = pkt
@@ -488,8 +468,7 @@ class RealtimeNode:
                     self._event("peer_key", f"peer epoch {pay.epoch}")
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=pay.epoch))
             elif t == PacketType.KEY_ACK:
-                if self._rotation is not None and pkt.epoch == self._rotation["keypair"].epoch:
-                    self._rotation["acked"] = True
+                self.rotation.ack(int(pkt.epoch))
             elif t == PacketType.STOP:
                 self._peer_stopped = True
                 self._event("peer_stop", f"reason {pkt.payload.reason}")
