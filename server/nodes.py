@@ -428,22 +428,18 @@ class NodeBackend:
             state[f"error_{ax}"] = None if tl is None or tf is None else tl - tf
         from encbilat.node.safety import SafetyState
 
-        states = list(SafetyState)
         for side, role in (("l", "leader"), ("f", "follower")):
             node = self._nodes[role]
             code = (lrow if side == "l" else frow)[ix["safety_state"]] \
                 if "safety_state" in ix else None
-            state[f"safety_{side}"] = states[int(code)].value if code is not None else node.state
+            state[f"safety_{side}"] = SafetyState.from_code(int(code)).value \
+                if code is not None else node.state
             state[f"link_{side}"] = node.link
             key = self._keys.get(role)
             state[f"epoch_{side}"] = key["epoch"] if key else None
             state[f"fingerprint_{side}"] = key["fingerprint"] if key else None
             state[f"deadline_misses_{side}"] = node.misses
-        worst = "running"
-        for s in (state["safety_l"], state["safety_f"]):
-            if s in ("estop", "safe_hold"):
-                worst = s if worst != "estop" else worst
-        state["safety"] = worst
+        state["safety"] = SafetyState.worst((state["safety_l"], state["safety_f"])).value
         if self._failure is not None:
             state["status"], state["failure"] = "failed", self._failure
         return state

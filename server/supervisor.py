@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.safety_state import SafetyState
 from server import crud
 from server.executors import Executor, LocalPoolExecutor
 from server.live import LiveHub
@@ -192,7 +193,7 @@ class Supervisor:
         self._queue: deque[tuple[int, dict[str, Any]]] = deque()
         self._active: dict[int, _Active] = {}
         self._realtime_run: int | None = None
-        self._safety = "normal"
+        self._safety: SafetyState = SafetyState.NORMAL
         self._shutting_down = False
         self._threads: list[threading.Thread] = []
         #: ``fn(active_run_ids)``: imports recovery files left after a restart (see app)
@@ -251,8 +252,8 @@ class Supervisor:
         with self._cv:
             if self._shutting_down:
                 raise Conflict("the server is shutting down; no new trials")
-            if self._safety != "normal":
-                raise Conflict(f"safety state is {self._safety!r}; "
+            if self._safety != SafetyState.NORMAL:
+                raise Conflict(f"safety state is {self._safety.value!r}; "
                                "POST /api/v1/safety/resume before starting trials")
             if kind == "realtime" and self._realtime_run is not None:
                 raise Conflict(f"real-time run {self._realtime_run} is active; there is "
@@ -325,7 +326,7 @@ class Supervisor:
     def estop(self, *, actor: str) -> dict[str, Any]:
         """Emergency stop: every trial stops, the queue holds until :meth:`resume`."""
         with self._cv:
-            self._safety = "estop"
+            self._safety = SafetyState.ESTOP
             active = list(self._active.values())
             rt = self._realtime_run
         self.realtime.estop()
@@ -335,8 +336,8 @@ class Supervisor:
         for rid in stopped:
             self.storage.submit(lambda db, r=rid: crud.add_events(
                 db, r, [{"kind": "estop", "detail": {"by": actor}}]))
-        self.hub.publish({"safety": "estop"})
-        return {"safety": "estop", "stopped_runs": stopped}
+        self.hub.publish({"safety": SafetyState.ESTOP.value})
+        return {"safety": SafetyState.ESTOP.value, "stopped_runs": stopped}
 
     def resume(self, *, actor: str) -> dict[str, Any]:
         """Leave e-stop / safe hold.
@@ -345,17 +346,17 @@ class Supervisor:
             Conflict: the safety state is already normal.
         """
         with self._cv:
-            if self._safety == "normal":
+            if self._safety == SafetyState.NORMAL:
                 raise Conflict("safety state is already 'normal'; nothing to resume "
                                "(resume is for after an e-stop or a safe hold)")
             rt = self._realtime_run
         if rt is not None:
             self.realtime.resume()
         with self._cv:
-            self._safety = "normal"
+            self._safety = SafetyState.NORMAL
             self._cv.notify_all()
-        self.hub.publish({"safety": "normal"})
-        return {"safety": "normal"}
+        self.hub.publish({"safety": SafetyState.NORMAL.value})
+        return {"safety": SafetyState.NORMAL.value}
 
     def set_target(self, yaw: float, pitch: float) -> bool:
         """Move the interactive operator's hand target of the active real-time trial.
@@ -364,7 +365,7 @@ class Supervisor:
         normal, or the backend has no interactive operator.
         """
         with self._cv:
-            if self._realtime_run is None or self._safety != "normal":
+            if self._realtime_run is None or self._safety != SafetyState.NORMAL:
                 return False
         setter = getattr(self.realtime, "set_target", None)
         if not callable(setter):
@@ -401,7 +402,7 @@ class Supervisor:
                                   "stopping": a.stop_reason is not None}
                                  for a in self._active.values()],
                 "active_realtime": self._realtime_run,
-                "safety": self._safety,
+                "safety": self._safety.value,
                 "workers": self.workers,
                 "executor": self.executor.describe(),
             }
@@ -420,7 +421,7 @@ class Supervisor:
             with self._cv:
                 while not self._shutting_down and (
                         not self._queue or len(self._active) >= self.executor.capacity()
-                        or self._safety != "normal"):
+                        or self._safety != SafetyState.NORMAL):
                     self._cv.wait(1.0)  # a cluster's capacity changes without a notify
                 if self._shutting_down:
                     return

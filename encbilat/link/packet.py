@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any, Literal
 from encbilat.control.interface import Role
 from encbilat.errors import CiphertextError, ConfigError, PacketError
 from encbilat.link.secret import SESSION_ID_BYTES
+from encbilat.safety_state import NodeStateCode
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from encbilat.crypto.group import Group
@@ -111,16 +112,6 @@ class PacketType(IntEnum):
     KEY_ACK = 4
     HEARTBEAT = 5
     STOP = 6
-
-
-class NodeStateCode(IntEnum):
-    """Node state carried in a heartbeat (one byte; other values are passed through)."""
-
-    UNKNOWN = 0
-    STARTING = 1
-    RUNNING = 2
-    SAFE_HOLD = 3
-    STOPPING = 4
 
 
 class StopReason(IntEnum):

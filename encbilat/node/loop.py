@@ -751,7 +751,7 @@ class RealtimeNode:
                     self.transport.send(self.tx.pack_data(k, values, epoch=epoch))
                 elif k % 5 == 0:
                     self.transport.send(self.tx.pack_heartbeat(
-                        k, state=_STATE_CODE[state], epoch=self._epoch()))
+                        k, state=state.wire, epoch=self._epoch()))
                 self.phase_ns["send"] += time.thread_time_ns() - c_written
                 if simulated:
                     self.arm.advance(T)
@@ -983,7 +983,3 @@ def _set_scheduler(priority: int | None, tid: int = 0) -> str | None:
     except (AttributeError, OSError) as exc:
         return str(exc) or type(exc).__name__
     return None
-
-
-_STATE_CODE = {SafetyState.RUNNING: 2, SafetyState.SAFE_HOLD: 3, SafetyState.ESTOP: 3,
-               SafetyState.STOPPED: 4}

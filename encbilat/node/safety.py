@@ -1,6 +1,6 @@
 """The node's safety state machine.
 
-States (:class:`SafetyState`):
+States (:class:`~encbilat.safety_state.SafetyState`, the one vocabulary):
 
 ``RUNNING``
     the bilateral controller drives the arm.
@@ -29,26 +29,13 @@ Example:
 
 from __future__ import annotations
 
-import enum
 import threading
 import time
 from dataclasses import asdict, dataclass, field
 
+from encbilat.safety_state import SafetyState
+
 __all__ = ["Event", "SafetyMonitor", "SafetyState"]
-
-
-class SafetyState(enum.StrEnum):
-    """Where a node's arm is; see the module docstring."""
-
-    RUNNING = "running"
-    SAFE_HOLD = "safe_hold"
-    ESTOP = "estop"
-    STOPPED = "stopped"
-
-    @property
-    def code(self) -> int:
-        """Small integer for telemetry columns and heartbeats."""
-        return list(SafetyState).index(self)
 
 
 @dataclass(frozen=True, slots=True)
