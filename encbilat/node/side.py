@@ -100,17 +100,17 @@ class Side:
         over the real elapsed time and the derivative filters restart there, instead of
         seeing the whole gap as one step.
         """
-        theta = tuple(float(v) for v in self.arm.read_angles())
+        theta = tuple([float(v) for v in self.arm.read_angles()])
         last = self._last_theta
         if gap_periods > 1 and last is not None:
-            omega = tuple((th - th0) / (gap_periods * self.T) for th, th0 in zip(theta, last))
+            omega = tuple([(th - th0) / (gap_periods * self.T) for th, th0 in zip(theta, last)])
             for pd, th, w in zip(self._pd, theta, omega):
                 pd.reset(th, w)
         else:
-            omega = tuple(pd.step(th) for pd, th in zip(self._pd, theta))
+            omega = tuple([pd.step(th) for pd, th in zip(self._pd, theta)])
         self._last_theta = theta
         self.theta, self.omega = theta, omega
-        self.f_hat = tuple(f(th, w) for f, th, w in zip(self._f, theta, omega))
+        self.f_hat = tuple([f(th, w) for f, th, w in zip(self._f, theta, omega)])
         return theta
 
     # ---------------------------------------------------------------- link side
