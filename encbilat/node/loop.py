@@ -14,6 +14,12 @@ and between periods it receives and checks packets, pre-decrypts peer inputs,
 refills randomizer pools, runs the key-rotation protocol, the watchdog and the
 supervisor channel. The step itself does no work that could have been done earlier.
 
+Steps 2–4 are the :class:`~encbilat.node.side.Side` the lock-step runner also steps
+(sense, controllers, limits, actuate, outgoing; one :class:`~encbilat.steprow.StepRow`
+per period); this module keeps the clock, the handshake, the watchdog and safety
+states, the commands, the key rotation (:class:`~encbilat.node.rotation.KeyRotation`),
+deadline misses (:class:`DeadlineMisses`) and the telemetry.
+
 Safety (see :mod:`encbilat.node.safety`): peer silent for more than
 ``watchdog_periods`` → SAFE_HOLD (the follower holds its last angle with a local
 plaintext position loop, the leader drops force feedback); a decoded value beyond
