@@ -397,7 +397,7 @@ class RealtimeNode:
                 old = self._keypair
                 self._keypair = rot.switched(k, old.epoch)
                 self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
-        if rot.retire_due(k, self._keypair.epoch):
+        if rot.retire_due(k, self._epoch()):  # (plain mode: no key, never retiring)
             retired: list[Any] = []
             for ctrl in self._ctrl.values():
                 retired += ctrl.retire_old_key() or []  # type: ignore[attr-defined]
