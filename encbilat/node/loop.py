@@ -14,6 +14,12 @@ and between periods it receives and checks packets, pre-decrypts peer inputs,
 refills randomizer pools, runs the key-rotation protocol, the watchdog and the
 supervisor channel. The step itself does no work that could have been done earlier.
 
+Steps 2–4 are the :class:`~encbilat.node.side.Side` the lock-step runner also steps
+(sense, controllers, limits, actuate, outgoing; one :class:`~encbilat.steprow.StepRow`
+per period); this module keeps the clock, the handshake, the watchdog and safety
+states, the commands, the key rotation (:class:`~encbilat.node.rotation.KeyRotation`),
+deadline misses (:class:`DeadlineMisses`) and the telemetry.
+
 Safety (see :mod:`encbilat.node.safety`): peer silent for more than
 ``watchdog_periods`` → SAFE_HOLD (the follower holds its last angle with a local
 plaintext position loop, the leader drops force feedback); a decoded value beyond
@@ -49,17 +55,18 @@ from encbilat.control.plain import PlainJointController
 from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
+from encbilat.node.rotation import KeyRotation, RotationState
 from encbilat.node.safety import SafetyMonitor, SafetyState
-from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder
+from encbilat.node.side import Side
+from encbilat.steprow import JOINTS
+from encbilat.trial.record import NodeRecordBuilder
 
-__all__ = ["JOINTS", "NodeResult", "RealtimeNode"]
+__all__ = ["JOINTS", "DeadlineMisses", "NodeResult", "RealtimeNode"]
 
-JOINTS = ("yaw", "pitch")
 _SPIN_S = 0.0004  # at most: sleep until this long before the deadline, then spin
 _SPIN_MIN_S = 0.00005  # never spin less than this (timer slack, the final perf_counter)
 _MAX_MISS_EVENTS = 50  # pool misses beyond this are counted, not logged one by one
 _SLACK_STARVED = 50  # periods without a slack slice before one is forced
-_MAX_GRACE_S = 3.0  # longest wait (beyond grace_steps) for the peer to use a new key
 
 
 @dataclass
@@ -113,6 +120,17 @@ class RealtimeNode:
         self.tx = LinkSender(link_secret, link_cfg, self.role)
         self.rx = LinkReceiver(link_secret, link_cfg, self.role)
         self.counters: Counter[str] = Counter()
+        #: the arm's joint names (record and packet order)
+        self.joints: tuple[str, ...] = tuple(getattr(setup, "joints", JOINTS))
+        lim = setup.limits
+        # The period's phases (sense, controllers, limits, actuate, outgoing): the same
+        # Side the lock-step runner steps; the controllers come with the handshake.
+        self.side = Side(
+            self.role, arm, {}, setup.f_models, config.period_s,
+            dict(zip(self.joints, setup.g_p)), joints=self.joints,
+            current_max=dict(zip(self.joints, lim.current_max.tolist())),
+            angle_min=dict(zip(self.joints, lim.angle_min.tolist())),
+            angle_max=dict(zip(self.joints, lim.angle_max.tolist())))
         self.record = NodeRecordBuilder(self.role)
         self.keys_log: list[dict] = []
         self._commands: list[dict] = []
@@ -134,11 +152,9 @@ class RealtimeNode:
         self._hold_ctrl: dict[str, PlainJointController] | None = None
         self._observers: dict[str, tuple[float, float, float]] = {}
         self._start_wall: float | None = None
-        self._rotation: dict[str, Any] | None = None
+        #: the own-key rotation's state (the crypto calls stay in this class)
+        self.rotation = KeyRotation(config.period_s, config.grace_steps)
         self._next_rotation_k: int | None = None
-        self._retire_at: int | None = None
-        self._retire_by = 0
-        self._peer_on_epoch = -1  # newest own-key epoch the peer's data came under
         self._peer_stopped = False
         self._prev_pending: dict[str, PeerMessage] | None = None
         self._bumpless = False
@@ -274,14 +290,14 @@ class RealtimeNode:
         self._ctrl = build_side_controllers(
             self.cfg.mode, self.role, self.setup.phis, keys=keys, gamma_c=self.cfg.gamma_c,
             gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True)
+        self.side.set_controllers(self._ctrl)
 
     # ------------------------------------------------------------------ rotation
     def _start_rotation(self) -> None:
-        if self.cfg.mode != "encrypted" or self._rotation is not None:
+        if self.cfg.mode != "encrypted" or self.rotation.state is not RotationState.IDLE:
             return
         epoch = self._keypair.epoch + 1
         kp = self._new_keypair(epoch)
-        state: dict[str, Any] = {"keypair": kp, "ready": threading.Event(), "error": None}
         ctrls = list(self._ctrl.values())
 
         def build() -> Any:
@@ -291,12 +307,8 @@ class RealtimeNode:
             for ctrl in ctrls:
                 yield from ctrl.prepare_rotation_steps(kp)  # type: ignore[attr-defined]
 
-        def done(exc: BaseException | None) -> None:
-            state["error"] = exc
-            state["ready"].set()
-
-        self._add_slack("key_rotation", build(), done)
-        self._rotation = state
+        self.rotation.start(kp)
+        self._add_slack("key_rotation", build(), self.rotation.built)
         self._event("key_rotation_started", f"epoch {epoch}")
 
     def _release(self, tables: list[Any]) -> None:
@@ -360,55 +372,42 @@ class RealtimeNode:
         return ran
 
     def _rotation_tick(self) -> None:
-        rot = self._rotation
+        rot = self.rotation
         k = self._k
-        if rot is not None:
-            if rot["ready"].is_set() and "switch_step" not in rot:
-                if rot["error"] is not None:
-                    self._event("key_rotation_failed", str(rot["error"]))
-                    self._rotation = None
-                    return
-                kp = rot["keypair"]
-                lead = max(3, math.ceil(0.03 / self.cfg.period_s))
-                rot["switch_step"] = k + lead
-                self.rx.set_valid_epochs({self._keypair.epoch, kp.epoch})
+        if rot.ready:
+            if rot.error is not None:
+                self._event("key_rotation_failed", str(rot.error))
+                rot.fail()
+                return
+            kp = rot.keypair
+            switch_step = rot.announce(k)
+            self.rx.set_valid_epochs({self._keypair.epoch, kp.epoch})
+            self.transport.send(self.tx.pack_key_announce(
+                k, public_key=kp.public, epoch=kp.epoch, switch_step=switch_step))
+            self._event("key_announced", f"epoch {kp.epoch}, switch at step {switch_step}")
+        elif rot.state is RotationState.ANNOUNCED:
+            if rot.reannounce_due(k):
+                # Re-announce until acked, as a fresh packet (same bytes would be a replay).
+                kp = rot.keypair
                 self.transport.send(self.tx.pack_key_announce(
-                    k, public_key=kp.public, epoch=kp.epoch, switch_step=rot["switch_step"]))
-                self._event("key_announced", f"epoch {kp.epoch}, switch at step "
-                            f"{rot['switch_step']}")
-            elif "switch_step" in rot:
-                if not rot.get("acked") and (k - rot["switch_step"]) % 5 == 0:
-                    # Re-announce until acked, as a fresh packet (same bytes would be a replay).
-                    kp = rot["keypair"]
-                    self.transport.send(self.tx.pack_key_announce(
-                        k, public_key=kp.public, epoch=kp.epoch, switch_step=rot["switch_step"]))
-                if k >= rot["switch_step"]:
-                    for ctrl in self._ctrl.values():
-                        ctrl.switch_own_key()  # type: ignore[attr-defined]
-                    old = self._keypair
-                    self._keypair = rot["keypair"]
-                    self._retire_at = k + self.cfg.grace_steps
-                    # The peer moves to our new key once ITS table of it is built (in
-                    # its slack): keep the old key until its data comes under the new
-                    # epoch, for at most _MAX_GRACE_S beyond the grace window.
-                    self._retire_by = self._retire_at + math.ceil(
-                        _MAX_GRACE_S / self.cfg.period_s)
-                    self._peer_on_epoch = -1
-                    self._retiring_epoch = old.epoch
-                    self._rotation = None
-                    self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
-        if self._retire_at is not None and k >= self._retire_at and (
-                self._peer_on_epoch >= self._keypair.epoch or k >= self._retire_by):
+                    k, public_key=kp.public, epoch=kp.epoch, switch_step=rot.switch_step))
+            if rot.switch_due(k):
+                for ctrl in self._ctrl.values():
+                    ctrl.switch_own_key()  # type: ignore[attr-defined]
+                old = self._keypair
+                self._keypair = rot.switched(k, old.epoch)
+                self._event("key_switched", f"epoch {old.epoch} -> {self._keypair.epoch}")
+        if rot.retire_due(k, self._epoch()):  # (plain mode: no key, never retiring)
             retired: list[Any] = []
             for ctrl in self._ctrl.values():
                 retired += ctrl.retire_old_key() or []  # type: ignore[attr-defined]
             self._release(retired)
             self.rx.set_valid_epochs({self._keypair.epoch})
+            epoch = rot.retired()
             for entry in self.keys_log:
-                if entry["epoch"] == self._retiring_epoch and entry["retired"] is None:
+                if entry["epoch"] == epoch and entry["retired"] is None:
                     entry["retired"] = time.time()
-            self._retire_at = None
-            self._event("key_retired", f"epoch {self._retiring_epoch} dropped")
+            self._event("key_retired", f"epoch {epoch} dropped")
         if (self.cfg.rotate_every_s and self._next_rotation_k is not None
                 and k >= self._next_rotation_k):
             self._next_rotation_k = k + max(1, round(self.cfg.rotate_every_s / self.cfg.period_s))
@@ -463,7 +462,7 @@ class RealtimeNode:
             self._silent_steps = 0
             t = pkt.type
             if t == PacketType.DATA:
-                self._peer_on_epoch = max(self._peer_on_epoch, int(pkt.epoch))
+                self.rotation.note_peer_epoch(int(pkt.epoch))
                 if pkt.step > self._last_peer_data_step and (
                         newest is None or pkt.step > newest.step):
                     newest = pkt
@@ -477,8 +476,7 @@ class RealtimeNode:
                     self._event("peer_key", f"peer epoch {pay.epoch}")
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=pay.epoch))
             elif t == PacketType.KEY_ACK:
-                if self._rotation is not None and pkt.epoch == self._rotation["keypair"].epoch:
-                    self._rotation["acked"] = True
+                self.rotation.ack(int(pkt.epoch))
             elif t == PacketType.STOP:
                 self._peer_stopped = True
                 self._event("peer_stop", f"reason {pkt.payload.reason}")
@@ -487,15 +485,14 @@ class RealtimeNode:
                 self.transport.send(self.tx.pack_key_ack(self._k, epoch=0))
         if newest is not None:
             values = newest.payload.values
+            enc = self.cfg.mode == "encrypted"
             # (the link parsed the ciphertexts with Ciphertext.from_bytes: validated)
-            msgs = {"yaw": PeerMessage(values[0], values[1], newest.epoch, newest.step,
-                                       self.cfg.mode == "encrypted"),
-                    "pitch": PeerMessage(values[2], values[3], newest.epoch, newest.step,
-                                         self.cfg.mode == "encrypted")}
+            msgs = {joint: PeerMessage(values[2 * n], values[2 * n + 1], newest.epoch,
+                                       newest.step, enc)
+                    for n, joint in enumerate(self.joints)}
             t_in = time.thread_time_ns()
             try:
-                for joint, msg in msgs.items():
-                    self._ctrl[joint].incoming(msg)
+                self.side.incoming(msgs)
                 self._last_peer_data_step = newest.step
                 self._peer_fresh = True
             except KeyEpochError as exc:
@@ -558,19 +555,6 @@ class RealtimeNode:
         # the current keys (a new Enc(Φ) is prepared, the keys do not change).
         self._build_controllers()
 
-    def _limits(self, theta: np.ndarray, currents: np.ndarray) -> tuple[np.ndarray, bool]:
-        lim = self.setup.limits
-        currents = np.where(np.isfinite(currents), currents, 0.0)
-        out = np.clip(currents, -lim.current_max, lim.current_max)
-        saturated = bool(np.any(out != currents))
-        # At a joint limit, refuse current that pushes further out.
-        beyond_low = (theta <= lim.angle_min) & (out < 0)
-        beyond_high = (theta >= lim.angle_max) & (out > 0)
-        if np.any(beyond_low | beyond_high):
-            out = np.where(beyond_low | beyond_high, 0.0, out)
-            self.counters["joint_limit_events"] += 1
-        return out, saturated
-
     def _hold_currents(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
                        ) -> np.ndarray:
         comp = f_hat / self.setup.torque_constant  # gravity + spring + friction compensation
@@ -584,7 +568,7 @@ class RealtimeNode:
             # from the encrypted controller's decrypted state; the error starts at 0.
             self._hold_angles = theta.copy()
             self._hold_ctrl = {}
-            for j, joint in enumerate(JOINTS):
+            for j, joint in enumerate(self.joints):
                 _, _, q, z, i = getattr(self._ctrl[joint], "state", (0.0,) * 5)
                 # Same estimates τ̂_d = q − J g_d ω, τ̂_e = z − J g_r ω under the hold's J.
                 dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
@@ -592,8 +576,8 @@ class RealtimeNode:
                 x0 = [0.0, 0.0, q + dj * prm.g_d * omega[j], z + dj * prm.g_r * omega[j], i]
                 self._hold_ctrl[joint] = PlainJointController(
                     self.setup.hold_phis[joint], "follower", x0=x0)
-        out = np.zeros(2)
-        for j, joint in enumerate(JOINTS):
+        out = np.zeros(len(self.joints))
+        for j, joint in enumerate(self.joints):
             hc = self._hold_ctrl[joint]
             # Peer = the held angle, and a peer reaction of −τ̂_e,own: the force channel
             # sums to zero, so the loop only holds position (stiff, with the DOB).
@@ -614,7 +598,7 @@ class RealtimeNode:
         ramp = self._resync
         assert ramp is not None
         cmd = self._hold_currents(theta, omega, f_hat)
-        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in JOINTS]
+        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in self.joints]
         if any(p is None for p in peer):
             return cmd  # no leader angle yet: hold where the arm is
         self._hold_angles = ramp.step(peer, theta)
@@ -629,8 +613,6 @@ class RealtimeNode:
     # ------------------------------------------------------------------ loop
     def run(self) -> NodeResult:
         """Enable the arm, run until the duration, a stop command or the peer's stop."""
-        from encbilat.control.observers import PseudoDerivative
-
         cfg = self.cfg
         T = cfg.period_s
         # Servo-on settling as in the lock-step runner: the arm on its holding brake
@@ -638,7 +620,6 @@ class RealtimeNode:
         pre = self.setup.preroll_steps
         brake = getattr(self.arm, "set_brake", None)
         n_steps = None if cfg.duration_s is None else pre + round(cfg.duration_s / T)
-        diff = [PseudoDerivative(self.setup.g_p[j], T) for j in range(2)]
         if cfg.rotate_every_s:
             self._next_rotation_k = max(1, round(cfg.rotate_every_s / T))
         if cfg.realtime_priority is not None:
@@ -682,11 +663,12 @@ class RealtimeNode:
             self._k = min(pre, math.ceil(late / T))
         last_tele = 0
         batch: list[list[float]] = []
-        columns = list(NODE_COLUMNS)
+        columns = list(self.record.columns)
+        side = self.side
+        n_joints = len(self.joints)
+        deadlines = DeadlineMisses(self.counters)
         supervisor_lost_at: int | None = None
-        after_skip = False
         gap_periods = 1  # periods since the previous executed step (1 without a skip)
-        last_theta: np.ndarray | None = None
         stop_reason = "duration reached"
         self.phase_ns.clear()
         executed = 0
@@ -703,9 +685,7 @@ class RealtimeNode:
                     skipped = int(late // T)
                     if not simulated:
                         gap_periods = skipped + 1
-                    self.counters["skipped_periods"] += skipped
-                    self.counters["deadline_misses"] += skipped
-                    after_skip = True  # this step is flagged: the periods before it were lost
+                    deadlines.skipped(skipped)
                     self._k += skipped
                     k = self._k
                     if n_steps is not None and k >= n_steps:
@@ -719,24 +699,14 @@ class RealtimeNode:
                 t_start = time.perf_counter()
                 c_start = time.thread_time_ns()
                 jitter = t_start - deadline
-                theta = np.asarray(self.arm.read_angles(), dtype=float)
-                if gap_periods > 1 and last_theta is not None:
-                    # After skipped periods the derivative would see the whole gap as
-                    # one step (a spike past ω's declared bound): use the mean speed
-                    # over the real elapsed time and restart the filter there.
-                    omega = (theta - last_theta) / (gap_periods * T)
-                    for j in range(2):
-                        diff[j].reset(float(theta[j]), float(omega[j]))
-                else:
-                    omega = np.array([diff[0].step(theta[0]), diff[1].step(theta[1])])
-                last_theta = theta
+                side.sense(gap_periods)
                 gap_periods = 1
-                f_hat = self.setup.f_hat(theta, omega)
+                theta = np.array(side.theta)
+                omega = np.array(side.omega)
+                f_hat = np.array(side.f_hat)
                 state = self.monitor.state
-                cmd = np.zeros(2)
-                delta = np.full(2, np.nan)
-                tau_e = np.full(2, np.nan)
-                tau_d = np.full(2, np.nan)
+                cmd: list[float] = [0.0] * n_joints
+                outs = None
                 stale = not self._peer_fresh
                 if stale:
                     self.counters["stale_inputs"] += 1
@@ -744,69 +714,65 @@ class RealtimeNode:
                 if state == SafetyState.RUNNING and self._last_peer_data_step < 0:
                     # No peer input yet: stepping Φ on a made-up θ_peer = 0 would kick the
                     # error states. Hold still (on the brake in the pre-roll) until it comes.
-                    cmd = self._hold_currents(theta, omega, f_hat) if k >= pre else cmd
+                    if k >= pre:
+                        cmd = self._hold_currents(theta, omega, f_hat).tolist()
                 elif state == SafetyState.RUNNING and self._resync is not None:
-                    cmd = self._resync_step(theta, omega, f_hat)
+                    cmd = self._resync_step(theta, omega, f_hat).tolist()
                 elif state == SafetyState.RUNNING:
                     if self._bumpless:
                         # First step after a resume: e = θ_peer − θ_own, ė = 0, and the
                         # observers where the hold left them (a jump would be a fault).
                         self._bumpless = False
-                        for j, joint in enumerate(JOINTS):
+                        for j, joint in enumerate(self.joints):
                             self._ctrl[joint].restart(  # type: ignore[attr-defined]
                                 float(theta[j]), self._observers.get(joint, (0.0, 0.0, 0.0)))
                     try:
-                        for j, joint in enumerate(JOINTS):
-                            out = self._ctrl[joint].step(float(theta[j]), float(omega[j]),
-                                                         float(f_hat[j]))
-                            cmd[j] = out.current
-                            delta[j], tau_e[j], tau_d[j] = out.delta, out.tau_e, out.tau_d
+                        outs = side.control()
+                        cmd = [o.current for o in outs]
                     except DecodeBoundError as exc:
+                        outs = None
                         self._fault(f"decoded value beyond its bound: {exc}")
                         state = self.monitor.state
                 if state == SafetyState.SAFE_HOLD:
-                    cmd = self._hold_currents(theta, omega, f_hat)
+                    cmd = self._hold_currents(theta, omega, f_hat).tolist()
                 elif state in (SafetyState.ESTOP, SafetyState.STOPPED):
-                    cmd = np.zeros(2)
-                applied, saturated = self._limits(theta, cmd)
-                self.arm.write_currents(float(applied[0]), float(applied[1]))
+                    cmd = [0.0] * n_joints
+                lim = side.limit(cmd)
+                if lim.nonfinite:
+                    self.counters["nonfinite_currents"] += 1
+                if lim.joint_limit:
+                    self.counters["joint_limit_events"] += 1
+                side.apply(lim.applied)
                 t_written = time.perf_counter()
                 c_written = time.thread_time_ns()
                 self.phase_ns["online"] += c_written - c_start
                 compute = t_written - t_start
-                # A miss: the current of step k was not applied within period k, or
-                # periods right before it were skipped.
-                late_step = (t_written - deadline) > T
-                miss = late_step or after_skip
-                after_skip = False
+                miss = deadlines.step((t_written - deadline) > T)
                 if state == SafetyState.RUNNING and self._ctrl and self._resync is None:
+                    msgs = side.outgoing(k)
                     values: list[Any] = []
-                    for j, joint in enumerate(JOINTS):
-                        msg = self._ctrl[joint].outgoing(float(theta[j]), k)
-                        values += [msg.theta, msg.tau_e]
+                    for joint in self.joints:
+                        values += [msgs[joint].theta, msgs[joint].tau_e]
                     # the epoch of the peer key the values are under (the controllers
                     # move to a rotated peer key once its table is ready)
-                    epoch = int(msg.epoch)
+                    epoch = int(msgs[self.joints[-1]].epoch)
                     self.transport.send(self.tx.pack_data(k, values, epoch=epoch))
                 elif k % 5 == 0:
                     self.transport.send(self.tx.pack_heartbeat(
-                        k, state=_STATE_CODE[state], epoch=self._epoch()))
+                        k, state=state.wire, epoch=self._epoch()))
                 self.phase_ns["send"] += time.thread_time_ns() - c_written
                 if simulated:
                     self.arm.advance(T)
-                if late_step:  # (skipped periods were counted when they were skipped)
-                    self.counters["deadline_misses"] += 1
-                if saturated:
+                if lim.saturated:
                     self.counters["saturation_steps"] += 1
-                sat = applied != cmd
-                row = (k - pre, (k - pre) * T, theta[0], theta[1], omega[0], omega[1], applied[0],
-                       applied[1], cmd[0], cmd[1], tau_e[0], tau_e[1], tau_d[0], tau_d[1],
-                       delta[0], delta[1], f_hat[0], f_hat[1], compute * 1e3, int(sat[0]),
-                       int(sat[1]), jitter * 1e3, int(miss), int(stale), state.code,
-                       self._epoch())
                 if k >= pre:
-                    self.record.append_row(row)
-                    batch.append(row)
+                    row = side.row(k - pre, cmd, lim, outs, compute_ms=compute * 1e3,
+                                   jitter_ms=jitter * 1e3, deadline_miss=int(miss),
+                                   stale_input=int(stale), safety_state=state.code,
+                                   key_epoch=self._epoch())
+                    values_row = row.values()
+                    self.record.append_row(values_row)
+                    batch.append(values_row)
                 # ---- between periods: everything that does not need the newest reading
                 self._silent_steps += 1
                 self._receive()
@@ -846,7 +812,7 @@ class RealtimeNode:
                 self._k += 1
         finally:
             cpu1, wall1 = time.process_time(), time.perf_counter()
-            self.arm.write_currents(0.0, 0.0)
+            self.side.apply([0.0] * len(self.joints))
             self.arm.disable()
             gc.unfreeze()
             if gc_was_enabled:
@@ -982,6 +948,35 @@ class RealtimeNode:
         return int(self._keypair.epoch) if self._keypair is not None else 0
 
 
+class DeadlineMisses:
+    """Deadline misses, counted one way (the ``deadline_misses`` counter and the record).
+
+    A miss is a period whose current was not applied within it: each skipped period
+    (a stall longer than a period; :meth:`skipped`) and each step whose current was
+    written more than T after its deadline (:meth:`step`). The record's
+    ``deadline_miss`` flag marks the steps that were late or came right after skipped
+    periods.
+    """
+
+    def __init__(self, counters: Counter[str]) -> None:
+        self._counters = counters
+        self._after_skip = False
+
+    def skipped(self, periods: int) -> None:
+        """``periods`` periods were dropped; the next step is flagged."""
+        self._counters["skipped_periods"] += periods
+        self._counters["deadline_misses"] += periods
+        self._after_skip = True
+
+    def step(self, late: bool) -> bool:
+        """One executed step (``late``: its current came after the period); its flag."""
+        if late:
+            self._counters["deadline_misses"] += 1
+        flag = late or self._after_skip
+        self._after_skip = False
+        return flag
+
+
 def _set_scheduler(priority: int | None, tid: int = 0) -> str | None:
     """SCHED_FIFO at ``priority`` for thread ``tid`` (0: the calling one; None: SCHED_OTHER).
 
@@ -996,7 +991,3 @@ def _set_scheduler(priority: int | None, tid: int = 0) -> str | None:
     except (AttributeError, OSError) as exc:
         return str(exc) or type(exc).__name__
     return None
-
-
-_STATE_CODE = {SafetyState.RUNNING: 2, SafetyState.SAFE_HOLD: 3, SafetyState.ESTOP: 3,
-               SafetyState.STOPPED: 4}
