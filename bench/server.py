@@ -35,7 +35,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -50,11 +49,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from encbilat.link.ports import free_port  # noqa: E402 - after the path fix-up
 
 
 def _trial_columns() -> list[str]:
@@ -106,7 +101,7 @@ class Server:
 
     def __init__(self, tmp: Path, db: Path, token: str | None = None) -> None:
         self.tmp, self.db = tmp, db
-        self.port = _free_port()
+        self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.lines: list[str] = []
         env = {**os.environ, "PYTHONPATH": str(ROOT), "ENCBILAT_WRITER_INTERVAL_S": "0.1",

@@ -31,13 +31,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from datetime import datetime
 from pathlib import Path
@@ -45,6 +41,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from encbilat.labproc import LabProcess  # noqa: E402 - after the path insert
 
 
 def calibration() -> dict[str, Any]:
@@ -77,55 +75,17 @@ def calibration() -> dict[str, Any]:
             "us_per_modmul_2048": best * 1e6}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class _Server:
+class _Server(LabProcess):
     """``encbilat serve`` in a subprocess with the given settings (env vars)."""
 
     def __init__(self, tmp: Path, env: dict[str, str]) -> None:
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.lines: list[str] = []
-        self.token = ""
-        full_env = {**os.environ,
-                    "ENCBILAT_VISER_ENABLED": "false", "ENCBILAT_REALTIME_ENABLED": "false",
-                    **env}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
-             "--db", str(tmp / "lab.db"), "--recovery-dir", str(tmp / "recovery"),
-             "--log-level", "warning"],
-            cwd=tmp, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, bufsize=1)
-        ready = threading.Event()
-
-        def pump() -> None:
-            assert self.proc.stdout is not None
-            for ln in self.proc.stdout:
-                self.lines.append(re.sub(r"ebt_\S+", "ebt_<redacted>", ln))
-                m = re.search(r"admin token: (ebt_\S+)", ln)
-                if m:
-                    self.token = m.group(1)
-                if "console at" in ln:
-                    ready.set()
-            ready.set()
-
-        threading.Thread(target=pump, daemon=True).start()
-        if not ready.wait(60) or self.proc.poll() is not None or not self.token:
+        super().__init__(tmp, recovery_dir=tmp / "recovery", args=["--log-level", "warning"],
+                         env={"ENCBILAT_VISER_ENABLED": "false",
+                              "ENCBILAT_REALTIME_ENABLED": "false", **env})
+        self.start()
+        if not self.token:
             self.stop()
-            raise RuntimeError("server did not start:\n" + "".join(self.lines[-30:]))
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+            raise RuntimeError("server printed no admin token:\n" + self.log_tail(30))
 
 
 def _ts(iso: str) -> float:

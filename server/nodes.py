@@ -38,7 +38,6 @@ import contextlib
 import json
 import logging
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -48,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.link.ports import free_udp_port
 from server.realtime import RealtimeSink, RealtimeUnavailable
 
 __all__ = ["NodeBackend", "merge_node_recovery"]
@@ -81,12 +81,6 @@ def scene_block(config: dict[str, Any]) -> tuple[Any, str, dict[str, Any] | None
                                        "theta_contact": block.theta_contact,
                                        "stiffness": block.stiffness,
                                        "direction": block.direction}
-
-
-def _free_udp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
 
 
 def _records_to_trial(leader: Any, follower: Any, block: Any = None,
@@ -231,7 +225,7 @@ class NodeBackend:
             group = {"json": generate_group(int(group.split("-", 1)[1])).to_json()}
         period = float(config.get("period_s") or 0.01)
         duration = config.get("duration_s")
-        ports = {r: _free_udp_port(self.host) for r in ROLES}
+        ports = {r: free_udp_port(self.host) for r in ROLES}
         self._sink = sink
         self._config = dict(config)
         self._stored = set()

@@ -14,19 +14,14 @@ Example::
 
 from __future__ import annotations
 
-import os
-import re
 import signal
-import socket
-import subprocess
-import sys
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+
+from encbilat.labproc import LabProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 WEB = ROOT / "web"
@@ -45,70 +40,21 @@ SIM_COLUMNS = ["t", "theta_l_yaw", "theta_f_yaw", "theta_l_pitch", "theta_f_pitc
 
 # -- the real-time test double -----------------------------------------------------------
 # -- the server subprocess ---------------------------------------------------------------
-def free_port() -> int:
-    """A TCP port that was free on 127.0.0.1 a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class LabServer:
+class LabServer(LabProcess):
     """The lab server in a subprocess; ``start()`` waits until it serves, reads the token."""
 
     def __init__(self, workdir: Path) -> None:
-        self.workdir = Path(workdir)
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.token = ""
-        self.proc: subprocess.Popen[str] | None = None
-        self.log: list[str] = []
+        super().__init__(workdir, recovery_dir=Path(workdir) / "recovery", cwd=ROOT)
 
     def start(self, timeout_s: float = 60.0) -> LabServer:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        cmd = [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
-               "--db", str(self.workdir / "lab.db"),
-               "--recovery-dir", str(self.workdir / "recovery")]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
-        ready = threading.Event()
-
-        def reader() -> None:
-            assert self.proc is not None and self.proc.stdout is not None
-            for line in self.proc.stdout:
-                # keep the log for error messages, without the token itself
-                self.log.append(re.sub(r"ebt_\S+", "ebt_<redacted>", line.rstrip()))
-                m = re.search(r"admin token: (ebt_\S+)", line)
-                if m:
-                    self.token = m.group(1)
-                if "console at" in line:
-                    ready.set()
-            ready.set()
-
-        threading.Thread(target=reader, daemon=True).start()
-        if not ready.wait(timeout_s) or self.proc.poll() is not None:
-            self.stop()
-            raise RuntimeError("lab server did not start:\n" + "\n".join(self.log[-40:]))
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                with socket.create_connection(("127.0.0.1", self.port), timeout=1.0):
-                    break
-            except OSError:
-                time.sleep(0.1)
+        super().start(timeout_s)
         if not self.token:
             self.stop()
-            raise RuntimeError("the server printed no admin token:\n" + "\n".join(self.log))
+            raise RuntimeError("the server printed no admin token:\n" + self.log_tail())
         return self
 
-    def stop(self) -> None:
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 20.0) -> int:
+        return super().stop(sig, timeout_s)
 
 
 # -- fixtures ---------------------------------------------------------------------------
@@ -149,9 +95,14 @@ def shot(page: Any, name: str) -> Path:
     return path
 
 
-def login(page: Any, lab: LabServer, token: str | None = None) -> None:
-    """Log in through the console's form and wait for the top bar's user name."""
-    page.goto(lab.url + "/#/live")
+def login(page: Any, lab: LabProcess, token: str | None = None, hash_: str = "#/live",
+          timeout_ms: float | None = 15_000) -> None:
+    """Open ``hash_``, log in through the console's form, wait for the top bar's user name.
+
+    ``timeout_ms=None`` keeps the page's default timeout.
+    """
+    page.goto(lab.url + "/" + hash_)
     page.fill("#login-token", token or lab.token)
     page.click("#login-form button[type=submit]")
-    page.wait_for_selector("#who:has-text('·')", timeout=15_000)
+    page.wait_for_selector("#who:has-text('·')",
+                           **({} if timeout_ms is None else {"timeout": timeout_ms}))

@@ -27,8 +27,6 @@ from encbilat.node.pair import (  # noqa: F401 - re-exported for the node tests
     RUN_CODE,
     NodePair,
     NodeProc,
-    free_tcp_port,
-    free_udp_port,
     fresh_group_json,
     pair_configs,
     realtime_mask,

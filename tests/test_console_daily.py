@@ -12,12 +12,13 @@ blocked-start and resume texts; node pills cleared at the end. Every page is sav
 from __future__ import annotations
 
 import re
-import time
 from typing import Any
 
 import browser_helpers as bh
 import httpx
 import pytest
+
+from encbilat.labproc import wait_until
 
 pytestmark = pytest.mark.browser
 browser, lab = bh.browser, bh.lab
@@ -35,16 +36,6 @@ def api(lab: Any, token: str | None = None) -> httpx.Client:
                         headers={"Authorization": f"Bearer {token or lab.token}"})
 
 
-def wait_until(cond: Any, timeout_s: float = 60.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-
 def new_page(browser: Any, lab: Any, token: str | None = None, hash_: str = "#/live") -> Any:
     ctx = browser.new_context(viewport={"width": 1280, "height": 900})
     ctx.add_init_script(SCENE_OFF)
@@ -53,10 +44,7 @@ def new_page(browser: Any, lab: Any, token: str | None = None, hash_: str = "#/l
     errors: list[str] = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
     pg.errors = errors
-    pg.goto(lab.url + "/" + hash_)
-    pg.fill("#login-token", token or lab.token)
-    pg.click("#login-form button[type=submit]")
-    pg.wait_for_selector("#who:has-text('·')")
+    bh.login(pg, lab, token, hash_, timeout_ms=None)
     return pg
 
 

@@ -13,7 +13,6 @@ import csv
 import io
 import json
 import math
-import time
 from typing import Any
 
 import browser_helpers as bh
@@ -22,6 +21,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
+from encbilat.labproc import wait_until
 from server.scene_wire import decode_server_frame
 
 pytestmark = pytest.mark.browser
@@ -60,16 +60,6 @@ def wait_plots(page: Any, sel: str) -> None:
     except Exception as exc:
         diag = page.evaluate(PLOTS_DIAG, sel)
         raise AssertionError(f"plots under {sel} did not all draw data: {diag}") from exc
-
-
-def wait_until(cond: Any, timeout_s: float = 30.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import pytest
 from encbilat.control.interface import PeerMessage
 from encbilat.crypto.ciphertext import Ciphertext
 from encbilat.crypto.encryptor import Encryptor
-from encbilat.crypto.group import generate_group, get_group
+from encbilat.crypto.group import get_group
 from encbilat.crypto.keys import KeyPair
 from encbilat.errors import ConfigError
 from encbilat.link import (
@@ -21,11 +21,6 @@ from encbilat.link import (
     new_link_secret,
     new_session_id,
 )
-
-
-@pytest.fixture(scope="module")
-def group():
-    return generate_group(128)
 
 
 def make_pair(mode="plain", group=None, keys=None, **cfg):

@@ -9,8 +9,6 @@ import pytest
 
 from encbilat.control.interface import PeerMessage
 from encbilat.crypto.encryptor import Encryptor
-from encbilat.crypto.group import generate_group
-from encbilat.crypto.keys import KeyPair
 from encbilat.errors import ConfigError
 from encbilat.link import (
     Impairment,
@@ -24,16 +22,6 @@ from encbilat.link import (
     new_link_secret,
     new_session_id,
 )
-
-
-@pytest.fixture(scope="module")
-def group():
-    return generate_group(128)
-
-
-@pytest.fixture(scope="module")
-def keys(group):
-    return {"leader": KeyPair.generate(group), "follower": KeyPair.generate(group)}
 
 
 def msgs_plain(k):

@@ -32,21 +32,6 @@ from encbilat.link import (
 )
 
 
-@pytest.fixture(scope="module")
-def group():
-    return generate_group(128)
-
-
-@pytest.fixture(scope="module")
-def follower_keys(group):
-    return KeyPair.generate(group, epoch=0)
-
-
-@pytest.fixture(scope="module")
-def leader_keys(group):
-    return KeyPair.generate(group, epoch=0)
-
-
 def enc_config(group, **kw):
     return LinkConfig(session_id=new_session_id(), mode="encrypted", group=group, **kw)
 

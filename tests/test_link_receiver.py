@@ -27,18 +27,8 @@ from encbilat.link.sender import compute_tag
 
 
 @pytest.fixture(scope="module")
-def group():
-    return generate_group(128)
-
-
-@pytest.fixture(scope="module")
-def follower_kp(group):
-    return KeyPair.generate(group, epoch=0)
-
-
-@pytest.fixture(scope="module")
-def encryptor(follower_kp):
-    return Encryptor(follower_kp.public, 1e6)
+def encryptor(follower_keys):
+    return Encryptor(follower_keys.public, 1e6)
 
 
 class Link:

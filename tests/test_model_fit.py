@@ -108,9 +108,7 @@ def test_models_page_fits_and_plots(browser: Any, lab: LabServer, runs: dict) ->
     pg.set_default_timeout(60_000)
     errors: list[str] = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.goto(lab.url + "/#/models")
-    pg.fill("#login-token", str(lab.admin_token))
-    pg.click("#login-form button[type=submit]")
+    bh.login(pg, lab, hash_="#/models", timeout_ms=None)
     pg.wait_for_selector("#fit-form")
     pg.fill("#fit-form input[name=name]", "from-the-console")
     pg.click("#fit-go")

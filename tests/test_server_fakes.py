@@ -10,10 +10,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -25,6 +21,8 @@ import numpy as np
 import pytest
 
 from encbilat.errors import ConfigError, OverflowRiskError
+from encbilat.labproc import LabProcess, wait_until
+from encbilat.link.ports import free_port  # noqa: F401 - the tests import it from here
 from server.trials import TrialOutput
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -89,74 +87,26 @@ def fake_row(k: int, period: float, amp: float, mode: str) -> list[float]:
             0.5 + 0.001 * k, float(k)]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class LabServer:
-    """``encbilat serve`` in a subprocess on a free loopback port."""
+class LabServer(LabProcess):
+    """``encbilat serve`` in a subprocess on a free loopback port (fake backend by default)."""
 
     def __init__(self, tmp: Path, *, backend: str = FAKE_BACKEND, env: dict[str, str] | None
                  = None, db: Path | None = None, recovery_flag: bool = True) -> None:
         self.tmp = tmp
-        self.db = db or tmp / "lab.db"
         # recovery_flag=False: no --recovery-dir, the default (recovery/ next to the db)
-        self.recovery = tmp / "recovery" if recovery_flag else self.db.parent / "recovery"
-        self.recovery_flag = recovery_flag
+        db = db or tmp / "lab.db"
+        self.recovery = tmp / "recovery" if recovery_flag else db.parent / "recovery"
         self.backend = backend
-        self.extra_env = env or {}
-        self.proc: subprocess.Popen[str] | None = None
-        self.lines: list[str] = []
-        self.admin_token: str | None = None
+        super().__init__(
+            tmp, db=db, recovery_dir=self.recovery if recovery_flag else None,
+            env={"PYTHONPATH": os.pathsep.join([str(TESTS), str(ROOT)]),
+                 "ENCBILAT_TRIAL_BACKEND": backend, "ENCBILAT_WRITER_INTERVAL_S": "0.05",
+                 "ENCBILAT_SHUTDOWN_TIMEOUT_S": "15", **(env or {})},
+            args=["--log-level", "warning"])
 
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self, timeout: float = 30.0) -> LabServer:
-        self.port = free_port()
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), str(ROOT)]),
-               "ENCBILAT_TRIAL_BACKEND": self.backend, "ENCBILAT_WRITER_INTERVAL_S": "0.05",
-               "ENCBILAT_SHUTDOWN_TIMEOUT_S": "15", **self.extra_env}
-        self.lines = []
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
-             "--db", str(self.db),
-             *(["--recovery-dir", str(self.recovery)] if self.recovery_flag else []),
-             "--log-level", "warning"],
-            cwd=self.tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, bufsize=1)
-        threading.Thread(target=self._pump, daemon=True).start()
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError("server exited:\n" + "".join(self.lines))
-            if any("console at" in ln for ln in self.lines):
-                try:
-                    if httpx.get(self.url + "/api/v1/health", timeout=2).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-            time.sleep(0.05)
-        else:
-            raise RuntimeError("server did not start:\n" + "".join(self.lines))
-        for ln in self.lines:
-            if "admin token:" in ln:
-                self.admin_token = ln.rsplit(":", 1)[1].strip()
+    def start(self, timeout: float = 30.0) -> LabServer:  # type: ignore[override]
+        super().start(timeout)
         return self
-
-    def _pump(self) -> None:
-        assert self.proc is not None and self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
-        assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        return self.proc.wait(timeout)
 
     def client(self, token: str | None, **kw: Any) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -192,10 +142,4 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
 
 def wait_for(pred: Callable[[], Any], timeout: float = 30.0) -> Any:
     """Poll ``pred`` every 50 ms until it returns something truthy; return that."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = pred()
-        if got:
-            return got
-        time.sleep(0.05)
-    raise TimeoutError("condition not met")
+    return wait_until(pred, timeout_s=timeout)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -31,11 +30,12 @@ from typing import Any
 import numpy as np
 
 from encbilat.link import new_link_secret, new_session_id
+from encbilat.link.ports import free_udp_port
 from encbilat.node.safety import SafetyState
 from encbilat.trial.record import NodeRecord
 
-__all__ = ["ESTOP_CODE", "HOLD_CODE", "RUN_CODE", "NodePair", "NodeProc", "free_tcp_port",
-           "free_udp_port", "fresh_group_json", "pair_configs", "realtime_mask",
+__all__ = ["ESTOP_CODE", "HOLD_CODE", "RUN_CODE", "NodePair", "NodeProc",
+           "fresh_group_json", "pair_configs", "realtime_mask",
            "tracking_error_deg", "wall_times"]
 
 PY = sys.executable
@@ -43,20 +43,6 @@ HOLD_CODE = SafetyState.SAFE_HOLD.code
 RUN_CODE = SafetyState.RUNNING.code
 ESTOP_CODE = SafetyState.ESTOP.code
 # Free-motion bounds of the seed (issue 4): ±1° yaw, ±2° pitch.
-
-
-def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
 
 
 def fresh_group_json(bits: int = 128) -> dict:
