@@ -166,3 +166,4 @@ def test_pair_with_step_delay_follows_send_steps():
     # duplicates delivered so far are replays (the last ones may still be in flight)
     assert 0 < follower.rejections["replay"] <= follower.transport.events["duplicated"]
     assert set(follower.rejections) == {"replay"}
+

@@ -8,13 +8,13 @@
 - :mod:`~encbilat.link.transport` — UDP and in-memory datagram transports.
 - :mod:`~encbilat.link.impairment` / :mod:`~encbilat.link.proxy` — seeded network
   impairment (wrapper and UDP proxy).
+- :mod:`~encbilat.link.peer` — the one step transport protocol, in-memory pair.
 - :mod:`~encbilat.link.channel` — per-step ``PeerMessage`` dicts over packets.
 
 See ``docs/link.md`` for the layout table, the receive path and threat notes.
 """
 
 from encbilat.link.channel import PeerChannel as PeerChannel
-from encbilat.link.channel import StepTransport as StepTransport
 from encbilat.link.impairment import Impairment as Impairment
 from encbilat.link.impairment import ImpairmentConfig as ImpairmentConfig
 from encbilat.link.impairment import ImpairmentPipeline as ImpairmentPipeline
@@ -36,6 +36,9 @@ from encbilat.link.packet import StopReason as StopReason
 from encbilat.link.packet import group_fingerprint as group_fingerprint
 from encbilat.link.packet import packet_length as packet_length
 from encbilat.link.packet import payload_length as payload_length
+from encbilat.link.peer import MemoryPeer as MemoryPeer
+from encbilat.link.peer import StepTransport as StepTransport
+from encbilat.link.peer import memory_pair as memory_pair
 from encbilat.link.proxy import ImpairmentProxy as ImpairmentProxy
 from encbilat.link.receiver import REJECTION_REASONS as REJECTION_REASONS
 from encbilat.link.receiver import LinkReceiver as LinkReceiver
@@ -73,6 +76,7 @@ __all__ = [
     "LinkConfig",
     "LinkReceiver",
     "LinkSender",
+    "MemoryPeer",
     "NodeStateCode",
     "Packet",
     "PacketType",
@@ -86,6 +90,7 @@ __all__ = [
     "group_fingerprint",
     "hkdf_sha256",
     "load_link_secret",
+    "memory_pair",
     "new_link_secret",
     "new_session_id",
     "packet_length",

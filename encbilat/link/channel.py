@@ -1,11 +1,19 @@
 """Per-step peer messages over authenticated packets: :class:`PeerChannel`.
 
-The lock-step runner and the real-time node both talk to their peer through the
-small step protocol :class:`StepTransport` (``send(step, msgs)`` /
-``recv() -> (step, msgs) | None``); :class:`PeerChannel` implements it over
-:class:`~encbilat.link.LinkSender`, :class:`~encbilat.link.LinkReceiver` and any
-:class:`~encbilat.link.DatagramTransport` (in-memory, UDP, impaired), so lock-step
-and real-time runs share the packet code.
+:class:`PeerChannel` implements the one step transport,
+:class:`~encbilat.link.peer.StepTransport` (``send(step, msgs)`` /
+``recv() -> (step, msgs) | None``), over :class:`~encbilat.link.LinkSender`,
+:class:`~encbilat.link.LinkReceiver` and any :class:`~encbilat.link.DatagramTransport`
+(in-memory, UDP, impaired), with the hello / key-announce / key-ack / heartbeat / stop
+bookkeeping of one side.
+
+Neither runner uses it today: the lock-step runner talks through
+:func:`~encbilat.link.peer.memory_pair` (its servo-on preroll numbers steps negatively,
+which the u64 packet step cannot carry), and the real-time node
+(:mod:`encbilat.node.loop`) drives :class:`~encbilat.link.LinkSender` and
+:class:`~encbilat.link.LinkReceiver` on its own clock. It is the step-level packet link
+for scripts and tests that exercise the link end to end (handshake, rotation epochs,
+impairment, rejection counts).
 
 Example:
     >>> from encbilat.control.interface import PeerMessage
@@ -25,7 +33,7 @@ from __future__ import annotations
 
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any
 
 from encbilat.control.interface import PeerMessage, Role
 from encbilat.errors import ConfigError
@@ -50,22 +58,9 @@ from encbilat.link.transport import DatagramTransport
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from encbilat.link.impairment import ImpairmentConfig
 
-__all__ = ["PeerChannel", "StepTransport"]
+__all__ = ["PeerChannel"]
 
 _MAX_PER_RECV = 1024  # bound on datagrams examined per recv() call
-
-
-@runtime_checkable
-class StepTransport(Protocol):
-    """The lock-step runner's per-step transport."""
-
-    def send(self, step: int, msgs: dict[str, PeerMessage]) -> None:
-        """Send this side's messages (one per joint) for step ``step``."""
-        ...
-
-    def recv(self) -> tuple[int, dict[str, PeerMessage]] | None:
-        """The peer's next (step, messages), or ``None`` if none arrived."""
-        ...
 
 
 class PeerChannel:

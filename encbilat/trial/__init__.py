@@ -7,6 +7,8 @@ Example:
     ['t', 'theta_l_yaw', 'theta_f_yaw']
 """
 
+from encbilat.link.peer import StepTransport as StepTransport
+from encbilat.link.peer import memory_pair as memory_pair
 from encbilat.trial.config import TrialConfig as TrialConfig
 from encbilat.trial.metrics import compute_metrics as compute_metrics
 from encbilat.trial.record import NODE_COLUMNS as NODE_COLUMNS
@@ -20,20 +22,16 @@ from encbilat.trial.runner import run_trial as run_trial
 from encbilat.trial.scenario import SCENARIOS as SCENARIOS
 from encbilat.trial.scenario import Scenario as Scenario
 from encbilat.trial.scenario import get_scenario as get_scenario
-from encbilat.trial.transport import Endpoint as Endpoint
-from encbilat.trial.transport import MemoryEndpoint as MemoryEndpoint
-from encbilat.trial.transport import memory_pair as memory_pair
 
 __all__ = [
     "NODE_COLUMNS",
     "SCENARIOS",
     "TRIAL_COLUMNS",
-    "Endpoint",
-    "MemoryEndpoint",
     "NodeRecord",
     "NodeRecordBuilder",
     "Scenario",
     "SideCore",
+    "StepTransport",
     "TrialConfig",
     "TrialRecord",
     "TrialResult",
