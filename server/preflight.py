@@ -35,6 +35,14 @@ import threading
 import time
 from typing import Any
 
+from encbilat.control.bilateral import controller_matrix
+from encbilat.control.factory import SideKeys, build_side_controllers
+from encbilat.control.params import CONTROLLER_PARAMS
+from encbilat.control.preflight import xi_bounds
+from encbilat.crypto import KeyPair, generate_group, get_group
+from encbilat.crypto.overflow import check_overflow
+from encbilat.plant.arm import DEFAULT_ARM
+
 __all__ = ["clear_cache", "estimate", "measure_ms"]
 
 JOINTS = ("yaw", "pitch")
@@ -51,8 +59,6 @@ def clear_cache() -> None:
 
 
 def _group_for(name: str) -> Any:
-    from encbilat.crypto import generate_group, get_group
-
     if name.startswith("safe-"):
         return generate_group(int(name.split("-", 1)[1]))
     return get_group(name)
@@ -66,21 +72,12 @@ def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS
     ``max_ms``, ``samples`` and ``setup_ms`` (key generation and Enc(Φ), paid once
     before the trial starts).
     """
-    from encbilat.control import controller_matrix
-    from encbilat.control.bilateral import signal_bounds
-    from encbilat.control.factory import SideKeys, build_side_controllers
-    from encbilat.plant.arm import DEFAULT_ARM
-    from encbilat.trial import runner
-
-    phis = {j: controller_matrix(runner.CONTROLLER_PARAMS[j], period_s) for j in joints}
+    phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in joints}
     t_setup = time.perf_counter()
     if mode == "encrypted":
-        from encbilat.crypto import KeyPair
-
         grp = _group_for(str(group))
         kl, kf = KeyPair.generate(grp, epoch=0), KeyPair.generate(grp, epoch=0)
-        bounds = {j: signal_bounds(runner.CONTROLLER_PARAMS[j], period_s,
-                                   **DEFAULT_ARM.limits[j].signal_bound_kwargs(f_max=2.0))
+        bounds = {j: xi_bounds(CONTROLLER_PARAMS[j], period_s, DEFAULT_ARM.limits[j])
                   for j in joints}
         kw: dict[str, Any] = {"xi_bounds": bounds}
         gam = _gammas(phis, bounds, grp)
@@ -117,8 +114,6 @@ def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS
 
 def _gammas(phis: dict[str, Any], bounds: dict[str, Any], grp: Any) -> float:
     """The trial's γ (1e16) unless the group is too small for it (safe-N): then lower."""
-    from encbilat.crypto.overflow import check_overflow
-
     gamma = 1e16
     while gamma > 1.0 and not all(check_overflow(phis[j], gamma, gamma, bounds[j], grp).fits
                                   for j in phis):

@@ -107,28 +107,10 @@ def _preflight_overflow(cfg: Any) -> None:
     """Refuse γ/group combinations that could overflow, before a run row exists.
 
     ``run_trial`` checks this itself before its first step; doing it here turns the
-    refusal into a 422 instead of a failed run. Mirrors the runner's bounds (the arm's
-    signal limits with f_max = 2 Nm). If encbilat.trial grows a public preflight
-    (``TrialConfig.check_overflow``), use that instead.
+    refusal into a 422 instead of a failed run (the library's one preflight,
+    :meth:`encbilat.trial.TrialConfig.check_overflow`).
     """
-    if getattr(cfg, "mode", "plain") != "encrypted":
-        return
-    hook = getattr(cfg, "check_overflow", None)
-    if callable(hook):
-        hook()
-        return
-    from encbilat.control.bilateral import controller_matrix, signal_bounds
-    from encbilat.crypto import get_group
-    from encbilat.crypto.overflow import check_overflow
-    from encbilat.plant.arm import DEFAULT_ARM
-    from encbilat.trial import runner
-
-    group = get_group(cfg.group)
-    for joint, params in runner.CONTROLLER_PARAMS.items():
-        phi = controller_matrix(params, cfg.period_s)
-        bounds = signal_bounds(params, cfg.period_s,
-                               **DEFAULT_ARM.limits[joint].signal_bound_kwargs(f_max=2.0))
-        check_overflow(phi, cfg.gamma_c, cfg.gamma_p, bounds, group).raise_if_unsafe()
+    cfg.check_overflow()
 
 
 class EncbilatTrialBackend:

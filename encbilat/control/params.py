@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, Protocol
 
 from encbilat.errors import ConfigError
 
-__all__ = ["SEED_PITCH", "SEED_YAW", "ControllerParams", "check_period"]
+__all__ = ["CONTROLLER_PARAMS", "F_MAX", "SEED_PITCH", "SEED_YAW", "ControllerParams",
+           "SignalLimits", "check_period", "signal_bound_kwargs"]
 
 
 def _positive(name: str, value: Any, owner: str = "ControllerParams") -> float:
@@ -106,3 +107,38 @@ class ControllerParams:
 SEED_YAW = ControllerParams(J_nom=1.37e-4, K_nom=0.5, K_p=300.0, K_d=300.0)
 #: Seed Table II, pitch axis (J̄ = 4.1e-5 kg m², K̄ = 0.5106 Nm/A, K_p = 120, K_d = 80).
 SEED_PITCH = ControllerParams(J_nom=4.1e-5, K_nom=0.5106, K_p=120.0, K_d=80.0)
+
+
+#: Controller parameters per joint of the seed's arm (seed Table II): the one preset both
+#: runners, the overflow preflight and the benchmarks use.
+CONTROLLER_PARAMS: dict[str, ControllerParams] = {"yaw": SEED_YAW, "pitch": SEED_PITCH}
+
+
+#: Largest |f̂(θ, ω)| in Nm the bounds assume (the fitted friction/gravity models stay
+#: well below it on the seed's arm; a model that can exceed it must raise it).
+F_MAX = 2.0
+
+
+class SignalLimits(Protocol):
+    """What the bounds need of one joint's limits (``plant.driver.JointLimits`` has it)."""
+
+    theta_min: float
+    theta_max: float
+    current_max: float
+    omega_max: float
+    tau_max: float
+
+
+def signal_bound_kwargs(limits: SignalLimits, f_max: float = F_MAX) -> dict[str, Any]:
+    """Keyword arguments of :func:`~encbilat.control.signal_bounds` for these limits.
+
+    The current state is the *commanded* (unsaturated) current, so it is bounded by four
+    times the drive's limit.
+    """
+    return {
+        "theta_range": (float(limits.theta_min), float(limits.theta_max)),
+        "current_max": 4.0 * float(limits.current_max),
+        "omega_max": float(limits.omega_max),
+        "tau_max": float(limits.tau_max),
+        "f_max": float(f_max),
+    }

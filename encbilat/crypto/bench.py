@@ -297,17 +297,17 @@ def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float 
     the thread CPU time of online (outgoing, step), unmask (incoming), refill is
     measured and given in ms and in modmul-times (``calib["modmul_2048_us"]``).
     """
-    from encbilat.control import controller_matrix, signal_bounds
+    from encbilat.control import controller_matrix
     from encbilat.control.factory import SideKeys, build_side_controllers
+    from encbilat.control.params import CONTROLLER_PARAMS
+    from encbilat.control.preflight import xi_bounds
     from encbilat.plant.arm import DEFAULT_ARM
-    from encbilat.trial.runner import CONTROLLER_PARAMS
 
     calib = calib or calibration(repeats=3)
     grp = get_group(group)
     lim = DEFAULT_ARM.limits
     phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in ("yaw", "pitch")}
-    bounds = {j: signal_bounds(CONTROLLER_PARAMS[j], period_s,
-                               **lim[j].signal_bound_kwargs(f_max=2.0)) for j in phis}
+    bounds = {j: xi_bounds(CONTROLLER_PARAMS[j], period_s, lim[j]) for j in phis}
     kl, kf = KeyPair.generate(grp), KeyPair.generate(grp)
     sides = {"leader": build_side_controllers("encrypted", "leader", phis,
                                               keys=SideKeys(kl, kf.public), xi_bounds=bounds,

@@ -13,7 +13,14 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.control.bilateral import controller_matrix
+from encbilat.control.params import CONTROLLER_PARAMS
+from encbilat.control.preflight import check_overflow_preflight, xi_bounds
+from encbilat.crypto.group import Group, get_group
 from encbilat.errors import ConfigError
+from encbilat.plant.arm import DEFAULT_ARM
+from encbilat.plant.driver import PREROLL_S
+from encbilat.trial.fhat import resolve_f_models
 
 __all__ = ["SideLimits", "SideSetup", "hold_params", "make_driver", "make_side_setup",
            "make_sim_arm"]
@@ -77,11 +84,6 @@ def _trial_config(config: Any) -> Any:
 
 def make_side_setup(config: Any) -> SideSetup:
     """Build the :class:`SideSetup` for a :class:`~encbilat.node.config.NodeConfig`."""
-    from encbilat.control.bilateral import controller_matrix, signal_bounds
-    from encbilat.plant.arm import DEFAULT_ARM
-    from encbilat.trial.fhat import resolve_f_models
-    from encbilat.trial.runner import CONTROLLER_PARAMS, PREROLL_S
-
     tc = _trial_config(config)
     T = config.period_s
     params = CONTROLLER_PARAMS
@@ -90,18 +92,15 @@ def make_side_setup(config: Any) -> SideSetup:
     arm = DEFAULT_ARM
     limits = arm.limits
     phis = {j: controller_matrix(params[j], T) for j in JOINTS}
-    bounds = {j: signal_bounds(params[j], T, **limits[j].signal_bound_kwargs(f_max=2.0))
-              for j in JOINTS}
     if config.mode == "encrypted":
-        from encbilat.crypto import Group, check_overflow, get_group
-
         # The overflow margin depends only on q: check it against the group named or
         # given, before anything is enabled.
         group = (get_group(config.group) if isinstance(config.group, str)
                  else Group.from_json(config.group["json"]))
-        for j in JOINTS:
-            check_overflow(phis[j], config.gamma_c, config.gamma_p, bounds[j],
-                           group).raise_if_unsafe()
+        bounds = check_overflow_preflight({j: params[j] for j in JOINTS}, T, config.gamma_c,
+                                          config.gamma_p, group, limits)
+    else:
+        bounds = {j: xi_bounds(params[j], T, limits[j]) for j in JOINTS}
     tc.resolved_scenario()  # validates the scenario and its overrides
     return SideSetup(
         params=dict(params), phis=phis,

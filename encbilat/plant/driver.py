@@ -50,13 +50,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
+from encbilat.control.params import F_MAX, signal_bound_kwargs
 from encbilat.errors import ConfigError
 
-__all__ = ["AXES", "ArmDriver", "ArmLimits", "JointLimits"]
+__all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "JointLimits"]
 
 AXES: tuple[str, str] = ("yaw", "pitch")
+
+
+#: Servo-on settling time on the brakes before t = 0 (s): both runners hold the arms on
+#: their brakes this long while the observers converge.
+PREROLL_S = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,15 +95,10 @@ class JointLimits:
             if getattr(self, name) <= 0:
                 raise ConfigError(f"JointLimits.{name}: must be > 0, got {getattr(self, name)}")
 
-    def signal_bound_kwargs(self, f_max: float) -> dict[str, object]:
-        """Keyword arguments for :func:`encbilat.control.signal_bounds` from these limits."""
-        return {
-            "theta_range": (self.theta_min, self.theta_max),
-            "current_max": 4.0 * self.current_max,  # commanded (unsaturated) current state
-            "omega_max": self.omega_max,
-            "tau_max": self.tau_max,
-            "f_max": f_max,
-        }
+    def signal_bound_kwargs(self, f_max: float = F_MAX) -> dict[str, Any]:
+        """Keyword arguments for :func:`encbilat.control.signal_bounds` from these limits
+        (:func:`encbilat.control.params.signal_bound_kwargs`)."""
+        return signal_bound_kwargs(self, f_max)
 
 
 @dataclass(frozen=True, slots=True)

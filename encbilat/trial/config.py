@@ -18,7 +18,11 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from encbilat.control.params import CONTROLLER_PARAMS
+from encbilat.control.preflight import check_overflow_preflight
+from encbilat.crypto.group import get_group
 from encbilat.errors import ConfigError
+from encbilat.plant.arm import DEFAULT_ARM
 from encbilat.trial.scenario import SCENARIOS, Scenario, get_scenario
 
 __all__ = ["CLI_MAX_DURATION_S", "F_MODEL_CHOICES", "MODES", "TIME_FIELDS", "TrialConfig",
@@ -242,22 +246,8 @@ class TrialConfig:
         """
         if self.mode != "encrypted":
             return
-        from encbilat.control.bilateral import controller_matrix, signal_bounds
-        from encbilat.plant.arm import DEFAULT_ARM
-        from encbilat.trial.runner import CONTROLLER_PARAMS
-
-        try:
-            from encbilat.crypto import get_group
-            from encbilat.crypto.overflow import check_overflow
-        except ImportError as exc:
-            raise ConfigError(f"mode 'encrypted' needs encbilat.crypto ({exc})") from exc
-        group = get_group(self.group)
-        for joint, params in CONTROLLER_PARAMS.items():
-            phi = controller_matrix(params, self.period_s)
-            bounds = signal_bounds(
-                params, self.period_s, **DEFAULT_ARM.limits[joint].signal_bound_kwargs(f_max=2.0)
-            )
-            check_overflow(phi, self.gamma_c, self.gamma_p, bounds, group).raise_if_unsafe()
+        check_overflow_preflight(CONTROLLER_PARAMS, self.period_s, self.gamma_c, self.gamma_p,
+                                 get_group(self.group), DEFAULT_ARM.limits)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (inverse of :meth:`from_dict`)."""
