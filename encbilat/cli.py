@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("encbilat.trial.plot", "draw the seed's figure set from a trial CSV"),
     "ident": ("encbilat.trial.ident_cli", "identify the arm's nonlinear terms f(θ, ω)"),
     "node": ("encbilat.node.cli", "run the leader or follower node in real time"),
-    "arm-sim": ("encbilat.plant.remote", "serve a simulated arm over the remote-driver protocol"),
+    "arm-sim": ("encbilat.node.armsim", "serve a simulated arm over the remote-driver protocol"),
     "group": ("encbilat.crypto.cli", "generate, inspect or validate ElGamal groups"),
     "sweep": ("encbilat.sweep_cli", "run a parameter sweep on a lab server (one batch trial "
               "per grid point)"),

@@ -25,6 +25,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from encbilat.client import Lab, LabError
+
 __all__ = ["build_parser", "main", "parse_assignments", "parse_value"]
 
 _MS_FIELDS = {"period_ms": "period_s", "duration_ms": "duration_s"}
@@ -159,7 +161,6 @@ def _table(sw: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``encbilat sweep``; returns the exit code (see the module docstring)."""
-    from encbilat.client import Lab, LabError
 
     p = build_parser()
     args = p.parse_args(argv)

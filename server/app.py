@@ -32,19 +32,22 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-import migrations
 from encbilat import __version__
 from server import auth, crud
-from server.deps import AppContext
+from server.deps import AppContext, get_principal, require_role
 from server.executors import make_executor
 from server.live import LiveHub
 from server.nodes import NodeBackend, merge_node_recovery
+from server.origin import WebSocketOriginGuard
 from server.realtime import RealtimeBackend, RealtimeUnavailable
 from server.recovery import import_recovery_files
+from server.routes import ROUTERS
+from server.scene_feed import SceneBridge
 from server.settings import Settings, get_settings
 from server.storage import Storage, StorageClosedError, StorageUnavailable
 from server.supervisor import Conflict, Supervisor
 from server.trials import load_backend
+from server.viser_proxy import mount_viser
 
 __all__ = ["API_PREFIX", "create_app", "mount_console"]
 
@@ -264,7 +267,6 @@ def mount_console(app: FastAPI, settings: Settings) -> Path | None:
 def create_app(settings: Settings | None = None, *,
                realtime: RealtimeBackend | None = None) -> FastAPI:
     """Build the lab server app (routers, middleware, lifespan) for ``settings``."""
-    from server.routes import ROUTERS
 
     s = settings or get_settings()
     storage = Storage(s.db_path, batch_interval_s=s.writer_interval_s,
@@ -286,7 +288,6 @@ def create_app(settings: Settings | None = None, *,
                          max_backoff_s=s.login_lockout_max_s))
     bridge = None
     if s.viser_enabled:
-        from server.scene_feed import SceneBridge
 
         bridge = SceneBridge(hub, supervisor, port=s.viser_port, rate_hz=s.scene_hz)
         ctx.extra["scene_bridge"] = bridge
@@ -317,7 +318,6 @@ def create_app(settings: Settings | None = None, *,
     app.state.ctx = ctx
     app.add_middleware(BodySizeLimit, max_bytes=s.max_body_bytes,
                        upload_bytes=s.max_upload_bytes)
-    from server.origin import WebSocketOriginGuard
 
     # Every WebSocket (/api/v1/live, /viser/ and any later one) gets the Origin check.
     app.add_middleware(WebSocketOriginGuard, allowed_origins=s.allowed_origins)
@@ -364,8 +364,6 @@ def create_app(settings: Settings | None = None, *,
 
 def _mount_scene(app: FastAPI, ctx: AppContext, bridge: Any) -> None:
     """The ``/viser/`` relay: any viewer watches; drags/clicks need ``viser_control_role``."""
-    from server.deps import get_principal, require_role
-    from server.viser_proxy import mount_viser
 
     control_role = ctx.settings.viser_control_role
 
@@ -379,9 +377,3 @@ def _mount_scene(app: FastAPI, ctx: AppContext, bridge: Any) -> None:
     mount_viser(app, lambda: bridge.port, require_role("viewer"), can_control=can_control,
                 allowed_origins=tuple(ctx.settings.allowed_origins),
                 upstream_headers=bridge.relay_headers)
-
-
-def schema_version(ctx: AppContext) -> str | None:
-    """The database's schema version (last applied migration)."""
-    with ctx.storage.reader() as db:
-        return migrations.schema_version(db)

@@ -19,6 +19,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from server.app import create_app
+from server.settings import load_settings
+
 __all__ = ["build_parser", "main"]
 
 
@@ -54,8 +57,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``encbilat serve`` until SIGINT/SIGTERM; returns the exit code."""
     import uvicorn
 
-    from server.app import create_app
-    from server.settings import load_settings
 
     args = build_parser().parse_args(argv)
     # Everything the server creates (database, WAL, node dirs, configs, logs, recovery

@@ -17,6 +17,10 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from server import auth, crud
+from server.settings import Settings
+from server.storage import Storage
+
 __all__ = ["build_parser", "main"]
 
 
@@ -46,9 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``encbilat token``; returns the exit code."""
-    from server import auth, crud
-    from server.settings import Settings
-    from server.storage import Storage
 
     args = build_parser().parse_args(argv)
     path = args.db if args.db is not None else Settings().db_path

@@ -23,6 +23,7 @@ from starlette.requests import HTTPConnection
 
 from server import auth
 from server.auth import CSRF_HEADER, SESSION_COOKIE, Principal
+from server.storage import utcnow
 
 if TYPE_CHECKING:
     from server.live import LiveHub
@@ -84,7 +85,6 @@ def _touch(ctx: AppContext, principal: Principal) -> Principal:
     last = seen.get(principal.token_id)
     if last is None or now - last >= _TOUCH_EVERY_S:
         seen[principal.token_id] = now
-        from server.storage import utcnow
 
         stamp, tid = utcnow(), principal.token_id
         with contextlib.suppress(Exception):  # shutting down: not worth failing the request

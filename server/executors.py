@@ -34,7 +34,9 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Protocol
 
+from encbilat import __version__
 from encbilat import __version__ as _VERSION
+from server.trials import load_backend
 from server.worker import worker_main
 
 __all__ = ["PROGRESS_TOPIC", "DaskExecutor", "Executor", "LocalPoolExecutor",
@@ -106,7 +108,6 @@ def run_trial_task(backend_spec: str, run_id: int, config: dict[str, Any]) -> di
     """
     from distributed import Event, get_worker
 
-    from server.trials import load_backend
 
     worker = get_worker()
     stop = threading.Event()
@@ -139,7 +140,6 @@ def run_trial_task(backend_spec: str, run_id: int, config: dict[str, Any]) -> di
         out = load_backend(backend_spec).run(config, progress=progress, stop=stop)
     finally:
         done.set()
-    from encbilat import __version__
 
     return {"run_id": run_id, "encbilat_version": __version__,
             "columns": list(out.columns), "data": out.data,

@@ -47,7 +47,14 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.crypto import generate_group
+from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
+from encbilat.node.safety import SafetyState
+from encbilat.trial import TrialConfig
+from encbilat.trial.metrics import compute_metrics
+from encbilat.trial.record import NodeRecord, TrialRecord
+from encbilat.trial.runner import build_scene
 from server.realtime import RealtimeSink, RealtimeUnavailable
 
 __all__ = ["NodeBackend", "merge_node_recovery"]
@@ -66,8 +73,6 @@ def scene_block(config: dict[str, Any]) -> tuple[Any, str, dict[str, Any] | None
     contact derived from the recorded angle is the contact the arm felt.
     """
     try:
-        from encbilat.trial import TrialConfig
-        from encbilat.trial.runner import build_scene
 
         sc = TrialConfig(scenario=config.get("scenario", "free-motion"), mode="plain",
                          overrides=dict(config.get("overrides") or {})).resolved_scenario()
@@ -85,14 +90,12 @@ def scene_block(config: dict[str, Any]) -> tuple[Any, str, dict[str, Any] | None
 
 def _records_to_trial(leader: Any, follower: Any, block: Any = None,
                       block_axis: str = "yaw", meta: dict[str, Any] | None = None) -> Any:
-    from encbilat.trial.record import TrialRecord
 
     return TrialRecord.from_nodes(leader, follower, meta=meta, block=block,
                                   block_axis=block_axis)
 
 
 def _node_record(role: str, columns: list[str], rows: list[list[float]]) -> Any:
-    from encbilat.trial.record import NodeRecord
 
     arr = np.array(rows, dtype=np.float64) if rows else np.zeros((0, len(columns)))
     return NodeRecord(role, {c: arr[:, i] for i, c in enumerate(columns)})
@@ -179,7 +182,6 @@ class NodeBackend:
     # ---------------------------------------------------------------- lifecycle
     def start(self, run_id: int, config: dict[str, Any], sink: RealtimeSink) -> None:
         """Spawn both nodes and hand them their configs and the link secret."""
-        from encbilat.link import new_link_secret, new_session_id
 
         with self._lock:
             if self._run_id is not None:
@@ -214,7 +216,6 @@ class NodeBackend:
 
     def _spawn(self, run_id: int, config: dict[str, Any], sink: RealtimeSink,
                session_id: bytes, secret: bytes) -> None:
-        from encbilat.crypto import generate_group
 
         run_dir = self.work_dir / f"run-{run_id}"
         run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -420,7 +421,6 @@ class NodeBackend:
         for ax in ("yaw", "pitch"):
             tl, tf = state[f"theta_l_{ax}"], state[f"theta_f_{ax}"]
             state[f"error_{ax}"] = None if tl is None or tf is None else tl - tf
-        from encbilat.node.safety import SafetyState
 
         states = list(SafetyState)
         for side, role in (("l", "leader"), ("f", "follower")):
@@ -477,7 +477,6 @@ class NodeBackend:
 
     def _dead_side(self, node: _Node, survivor: Any) -> Any:
         """A NaN record on the survivor's steps, with the dead node's unmerged rows."""
-        from encbilat.trial.record import NodeRecord
 
         steps = np.asarray(survivor["step"], dtype=np.int64)
         data = {"step": steps, "t": np.asarray(survivor["t"], dtype=np.float64)}
@@ -510,7 +509,6 @@ class NodeBackend:
         data: np.ndarray | None = None
         try:
             records = {}
-            from encbilat.trial.record import NodeRecord
 
             for role, node in nodes.items():
                 path = node.record_path
@@ -555,7 +553,6 @@ class NodeBackend:
 
     def _counter_metrics(self, records: dict[str, Any]) -> dict[str, Any]:
         """What the nodes' own counters say: misses, skipped periods, the missed share."""
-        from encbilat.node.safety import SafetyState
 
         out: dict[str, Any] = {"counters": {}, "link": {}}
         misses = skipped = 0
@@ -583,7 +580,6 @@ class NodeBackend:
         return out
 
     def _metrics(self, rec: Any, records: dict[str, Any]) -> dict[str, Any]:
-        from encbilat.trial.metrics import compute_metrics
 
         metrics = compute_metrics(rec, block_axis=self._block_axis)
         # The record's flags undercount: a skipped period has no row. The nodes count both.
@@ -682,7 +678,6 @@ def merge_node_recovery(recovery_dir: Path, configs: Any = None, *,
     """
     import re
 
-    from encbilat.trial.record import NodeRecord, TrialRecord
 
     recovery_dir = Path(recovery_dir)
     if not recovery_dir.is_dir():

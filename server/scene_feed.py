@@ -25,7 +25,9 @@ import threading
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from server.scene import TELEMETRY_KEYS
+from encbilat.trial import TrialConfig
+from server import crud
+from server.scene import TELEMETRY_KEYS, Scene
 
 if TYPE_CHECKING:
     from server.live import LiveHub
@@ -97,7 +99,6 @@ def environment_of(config: Mapping[str, Any]) -> dict[str, Any] | None:
         ('hard', 'yaw', 20)
     """
     try:
-        from encbilat.trial import TrialConfig
 
         kwargs = {k: config[k] for k in ("scenario", "overrides") if config.get(k) is not None}
         sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
@@ -153,7 +154,6 @@ class SceneBridge:
     def start(self) -> Scene:
         """Start the scene and its feed; returns it."""
         if self._factory is None:
-            from server.scene import Scene
 
             factory: Callable[..., Scene] = Scene
         else:
@@ -209,7 +209,6 @@ class SceneBridge:
         self._env_run, self._env = rid, None
         if rid is not None:
             try:
-                from server import crud
 
                 with self.supervisor.storage.reader() as db:
                     run = crud.get_run(db, int(rid))
@@ -231,7 +230,6 @@ class SceneBridge:
 
     def _on_estop(self) -> None:
         def run() -> None:
-            from server import crud
 
             try:
                 out = self.supervisor.estop(actor="scene")

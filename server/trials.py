@@ -26,6 +26,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from encbilat.errors import ConfigError
+from encbilat.plant.nonlinear import JOINT_FORMS
+
 __all__ = ["EncbilatTrialBackend", "TrialBackend", "TrialOutput", "load_backend",
            "record_to_array"]
 
@@ -143,7 +146,6 @@ class EncbilatTrialBackend:
                                    "csv_path": str(csv_file)}
         model = config.get("plant_model")
         if model and "f_model" not in config and model_file is not None:
-            from encbilat.plant.nonlinear import JOINT_FORMS
 
             # Stored coefficients are validated numbers per joint; the f̂ file also
             # names each joint's form.
@@ -156,7 +158,6 @@ class EncbilatTrialBackend:
     def validate(self, request: dict[str, Any]) -> dict[str, Any]:
         """Build a ``TrialConfig`` (which validates) and return the normalized values."""
         trial = self._trial()
-        from encbilat.errors import ConfigError
 
         name = request.get("scenario")
         if name not in trial.SCENARIOS:

@@ -16,14 +16,15 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from server.recovery import write_recovery_npz
+from server.trials import load_backend
+
 __all__ = ["worker_main"]
 
 
 def worker_main(conn: Connection, backend_spec: str, run_id: int, config: dict[str, Any],
                 recovery_dir: str) -> None:
     """Entry point of a spawned worker process (see module docstring)."""
-    from server.recovery import write_recovery_npz
-    from server.trials import load_backend
 
     stop = threading.Event()
     parent_gone = threading.Event()

@@ -60,7 +60,11 @@ from encbilat.control.interface import (
     PeerMessage,
     Role,
 )
-from encbilat.errors import ConfigError, KeyEpochError
+from encbilat.crypto import ControllerSide, EncryptedMatrix, Encryptor, PlantSide
+from encbilat.crypto.cross import CrossKey
+from encbilat.crypto.encoding import int_to_real
+from encbilat.crypto.fastexp import key_table_steps
+from encbilat.errors import ConfigError, DecodeBoundError, KeyEpochError
 
 __all__ = ["EncryptedJointController"]
 
@@ -98,7 +102,6 @@ def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
 def _build_sides_steps(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
                        xi_bound: np.ndarray, chunk: int = 128, pool_steps: int = 4
                        ) -> Generator[None, None, _KeyedSides]:
-    from encbilat.crypto import ControllerSide, EncryptedMatrix, PlantSide
 
     # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
     kw = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound, foreign_columns=_FOREIGN,
@@ -200,7 +203,6 @@ class EncryptedJointController:
         self._peer_values = np.zeros(2)
 
     def _peer_encryptor(self, peer_public_key: Any) -> Any:
-        from encbilat.crypto import Encryptor
 
         return Encryptor(peer_public_key, self._gamma_p, pool_capacity=0,
                          table_width=self._peer_width(peer_public_key))
@@ -218,7 +220,6 @@ class EncryptedJointController:
             del self._cross[key]
 
     def _cross_key(self, sides: _KeyedSides, peer_pk: Any) -> Any:
-        from encbilat.crypto.cross import CrossKey
 
         key = (sides.epoch, int(peer_pk.epoch))
         ck = self._cross.get(key)
@@ -323,7 +324,6 @@ class EncryptedJointController:
         for :meth:`set_peer_key` (which is then instantaneous). The peer key is
         accepted for *decryption* (its cross key) at once.
         """
-        from encbilat.crypto.fastexp import key_table_steps
 
         self._note_peer_key(peer_public_key)
         grp = peer_public_key.group
@@ -410,8 +410,6 @@ class EncryptedJointController:
             DecodeBoundError: a value beyond its bound (see above).
             ConfigError: the message has no step index.
         """
-        from encbilat.crypto.encoding import int_to_real
-        from encbilat.errors import DecodeBoundError
 
         epoch = int(msg.epoch)
         if msg.step is None:

@@ -25,7 +25,9 @@ objects under the *receiver's* public key; in plaintext mode they are floats.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
+
+from encbilat.types import Role
 
 __all__ = [
     "N_PSI",
@@ -45,7 +47,6 @@ __all__ = [
     "Role",
 ]
 
-Role = Literal["leader", "follower"]
 
 N_XI = 11
 N_PSI = 7

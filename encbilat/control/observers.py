@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from encbilat.control.params import ControllerParams, check_period
+from encbilat.errors import ConfigError
 
 __all__ = [
     "DiscreteSS",
@@ -129,7 +130,6 @@ def pseudo_derivative_coefficients(g_p: float, T: float) -> tuple[float, float]:
     T = check_period(T)
     gp = float(g_p)
     if not gp > 0.0:
-        from encbilat.errors import ConfigError
 
         raise ConfigError(f"g_p: expected a positive cut-off in rad/s, got {g_p!r}")
     return (2.0 - gp * T) / (2.0 + gp * T), 2.0 * gp / (2.0 + gp * T)

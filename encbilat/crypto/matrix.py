@@ -41,7 +41,7 @@ import numpy.typing as npt
 from encbilat.crypto.ciphertext import Ciphertext
 from encbilat.crypto.group import Group
 from encbilat.crypto.keys import PublicKey
-from encbilat.errors import CiphertextError
+from encbilat.errors import CiphertextError, ConfigError
 
 __all__ = ["ControllerSide", "EncryptedMatrix", "Products"]
 
@@ -109,7 +109,6 @@ class EncryptedMatrix:
     @classmethod
     def from_bytes(cls, data: bytes) -> EncryptedMatrix:
         """Parse and validate everything: group, public key, mask, every ciphertext."""
-        from encbilat.errors import ConfigError
 
         if len(data) < 9 or data[:4] != _MAGIC:
             raise CiphertextError("encrypted matrix: bad magic; expected an EBEM blob")

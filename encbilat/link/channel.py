@@ -35,8 +35,9 @@ from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from encbilat.control.interface import PeerMessage, Role
+from encbilat.control.interface import PeerMessage
 from encbilat.errors import ConfigError
+from encbilat.link.impairment import Impairment
 from encbilat.link.packet import (
     JOINTS,
     HeartbeatPayload,
@@ -51,9 +52,10 @@ from encbilat.link.packet import (
     StopReason,
 )
 from encbilat.link.receiver import LinkReceiver
-from encbilat.link.secret import DirectionKeys, derive_direction_keys
+from encbilat.link.secret import DirectionKeys, derive_direction_keys, new_link_secret
 from encbilat.link.sender import LinkSender
-from encbilat.link.transport import DatagramTransport
+from encbilat.link.transport import DatagramTransport, InMemoryTransport
+from encbilat.types import Role
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from encbilat.link.impairment import ImpairmentConfig
@@ -153,9 +155,6 @@ class PeerChannel:
             >>> leader.role, follower.role
             ('leader', 'follower')
         """
-        from encbilat.link.impairment import Impairment
-        from encbilat.link.secret import new_link_secret
-        from encbilat.link.transport import InMemoryTransport
 
         secret = new_link_secret() if secret is None else secret
         a, b = InMemoryTransport.pair()

@@ -35,9 +35,11 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any, Literal
 
-from encbilat.control.interface import Role
+from encbilat.crypto.ciphertext import Ciphertext
+from encbilat.crypto.keys import PublicKey
 from encbilat.errors import CiphertextError, ConfigError, PacketError
 from encbilat.link.secret import SESSION_ID_BYTES
+from encbilat.types import Role
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from encbilat.crypto.group import Group
@@ -471,7 +473,6 @@ def _decode_key_payload(t: PacketType, data: bytes, config: LinkConfig) -> Any:
     pk_bytes = bytes(data[start : start + int(config.public_key_length or 0)])
     public_key = None
     if config.mode == "encrypted":
-        from encbilat.crypto.keys import PublicKey
 
         try:
             public_key = PublicKey.from_bytes(config.group, pk_bytes)
@@ -500,7 +501,6 @@ def decode_payload(ptype: PacketType | int, data: bytes, config: LinkConfig) -> 
             if not all(math.isfinite(v) for v in floats):
                 raise PacketError("ciphertext", "plain data value is not finite")
             return DataPayload(tuple(floats))  # type: ignore[arg-type]
-        from encbilat.crypto.ciphertext import Ciphertext
 
         n = 2 * config.element_bytes
         values = []

@@ -38,7 +38,6 @@ import hmac
 from collections import Counter
 from collections.abc import Callable, Iterable
 
-from encbilat.control.interface import Role
 from encbilat.errors import ConfigError, PacketError
 from encbilat.link.packet import (
     HEADER,
@@ -58,6 +57,7 @@ from encbilat.link.packet import (
 from encbilat.link.replay import REPLAY_WINDOW, ReplayWindow
 from encbilat.link.secret import DirectionKeys, derive_direction_keys
 from encbilat.link.sender import compute_tag
+from encbilat.types import Role
 
 __all__ = ["REJECTION_REASONS", "LinkReceiver"]
 

@@ -30,8 +30,8 @@ import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from encbilat.control.interface import Role
 from encbilat.errors import ConfigError
+from encbilat.types import Role
 
 __all__ = [
     "LINK_SECRET_BYTES",

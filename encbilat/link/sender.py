@@ -18,7 +18,6 @@ import hmac
 from collections.abc import Sequence
 from typing import Any
 
-from encbilat.control.interface import Role
 from encbilat.errors import ConfigError
 from encbilat.link.packet import (
     HEADER,
@@ -38,6 +37,7 @@ from encbilat.link.packet import (
     payload_length,
 )
 from encbilat.link.secret import DirectionKeys, derive_direction_keys
+from encbilat.types import Role
 
 __all__ = ["LinkSender", "compute_tag"]
 

@@ -34,6 +34,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from encbilat.crypto.bench import calibration
+from encbilat.crypto.group import generate_group, get_group
+from encbilat.node.pair import NodePair, pair_configs
+
 __all__ = ["main", "run_case"]
 
 DEFAULT_CASES = ("safe-128:0.001,safe-128:0.002,safe-128:0.005,safe-128:0.01,"
@@ -67,11 +73,6 @@ def run_case(group_name: str, period_s: float, duration_s: float,
     once: the hardest case). ``modmul_us`` converts CPU time to modmul-times
     (default: a fresh :func:`~encbilat.crypto.bench.calibration`).
     """
-    import numpy as np
-
-    from encbilat.crypto.bench import calibration
-    from encbilat.crypto.group import generate_group, get_group
-    from encbilat.node.pair import NodePair, pair_configs
 
     if modmul_us is None:
         modmul_us = float(calibration(repeats=3)["modmul_2048_us"])
@@ -133,7 +134,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.rotate_every is not None and not args.rotate_every > 0:
         p.error("--rotate-every: expected a positive number of seconds")
-    from encbilat.crypto.bench import calibration
 
     calib = calibration()  # first: how fast the machine is right now
     cases = []

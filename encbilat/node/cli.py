@@ -21,13 +21,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from encbilat.crypto import Group, get_group
 from encbilat.errors import ConfigError, EncbilatError
+from encbilat.link import UdpTransport, load_link_secret
+from encbilat.node.channel import SupervisorChannel
+from encbilat.node.config import NodeConfig
+from encbilat.node.loop import RealtimeNode
+from encbilat.node.plant import make_driver, make_side_setup
 
 __all__ = ["main", "prepare_node"]
 
 
 def _resolve_group(spec: Any) -> Any:
-    from encbilat.crypto import Group, get_group
 
     if isinstance(spec, dict):
         return Group.from_json(spec["json"])
@@ -45,9 +50,6 @@ def prepare_node(config: Any, *, link_secret: bytes, channel: Any = None,
     group, so pass it as ``{"json": ...}``), opens the UDP transport and the arm
     driver. Raises ConfigError/DriverError before anything is enabled.
     """
-    from encbilat.link import UdpTransport
-    from encbilat.node.loop import RealtimeNode
-    from encbilat.node.plant import make_driver, make_side_setup
 
     group = None
     if config.mode == "encrypted":
@@ -68,9 +70,6 @@ def prepare_node(config: Any, *, link_secret: bytes, channel: Any = None,
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``encbilat node``; returns the exit code."""
-    from encbilat.link import load_link_secret
-    from encbilat.node.channel import SupervisorChannel
-    from encbilat.node.config import NodeConfig
 
     p = argparse.ArgumentParser(prog="encbilat node",
                                 description="Run the leader or follower node in real time.")

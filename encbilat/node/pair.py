@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.crypto.group import generate_group
 from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
 from encbilat.node.safety import SafetyState
@@ -47,7 +48,6 @@ ESTOP_CODE = SafetyState.ESTOP.code
 
 def fresh_group_json(bits: int = 128) -> dict:
     """A fresh safe-prime group (INSECURE, tests only) as the config's ``{"json": ...}``."""
-    from encbilat.crypto.group import generate_group
 
     return {"json": generate_group(bits).to_json()}
 

@@ -18,9 +18,14 @@ from encbilat.control.params import CONTROLLER_PARAMS
 from encbilat.control.preflight import check_overflow_preflight, xi_bounds
 from encbilat.crypto.group import Group, get_group
 from encbilat.errors import ConfigError
+from encbilat.node.config import parse_address
 from encbilat.plant.arm import DEFAULT_ARM
 from encbilat.plant.driver import PREROLL_S
+from encbilat.plant.operator import InteractiveTarget
+from encbilat.plant.remote import RemoteArmDriver
+from encbilat.trial import TrialConfig
 from encbilat.trial.fhat import resolve_f_models
+from encbilat.trial.runner import build_scene
 
 __all__ = ["SideLimits", "SideSetup", "hold_params", "make_driver", "make_side_setup",
            "make_sim_arm"]
@@ -74,7 +79,6 @@ def hold_params(params: Any, T: float, inertia: float) -> Any:
 
 
 def _trial_config(config: Any) -> Any:
-    from encbilat.trial import TrialConfig
 
     # The group is irrelevant here (the node resolves it itself); validate the rest.
     return TrialConfig(scenario=config.scenario, mode="plain", period_s=config.period_s,
@@ -139,7 +143,6 @@ class _SimArm:
 
     def set_operator_target(self, yaw: float, pitch: float) -> None:
         """Move the hand targets (rad) if the scenario's trajectory is interactive."""
-        from encbilat.plant.operator import InteractiveTarget
 
         for axis, value in (("yaw", yaw), ("pitch", pitch)):
             hand = self._hands.get(axis)
@@ -151,8 +154,6 @@ class _SimArm:
 
 def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
     """The simulated arm of one side of a scenario (hand on the leader, block on the follower)."""
-    from encbilat.trial import TrialConfig
-    from encbilat.trial.runner import build_scene
 
     sc = TrialConfig(scenario=scenario, mode="plain", overrides=dict(overrides)
                      ).resolved_scenario()
@@ -165,8 +166,6 @@ def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
 def make_driver(config: Any) -> Any:
     """The arm driver a node config asks for (in-process simulation or remote bridge)."""
     if config.driver.get("kind") == "remote":
-        from encbilat.node.config import parse_address
-        from encbilat.plant.remote import RemoteArmDriver
 
         host, port = parse_address(config.driver["address"], "driver.address")
         return RemoteArmDriver(host, port)

@@ -34,19 +34,17 @@ current when the connection drops.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import math
 import socket
 import struct
-import sys
 import threading
-from collections.abc import Sequence
 from typing import Any
 
 from encbilat.errors import DriverError
+from encbilat.plant.driver import ArmLimits, JointLimits
 
-__all__ = ["PROTOCOL_VERSION", "ArmServer", "RemoteArmDriver", "main"]
+__all__ = ["PROTOCOL_VERSION", "ArmServer", "RemoteArmDriver"]
 
 PROTOCOL_VERSION = 1
 _F2 = struct.Struct(">2d")
@@ -90,7 +88,6 @@ class RemoteArmDriver:
     simulated = True  # advance(dt) is forwarded; a hardware bridge ignores it
 
     def __init__(self, host: str, port: int, *, timeout: float = 2.0) -> None:
-        from encbilat.plant.driver import ArmLimits, JointLimits
 
         try:
             self._sock = socket.create_connection((host, port), timeout=timeout)
@@ -309,49 +306,3 @@ class ArmServer:
         """Stop serving and release the port."""
         self._stop.set()
         self._srv.close()
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``encbilat arm-sim``: serve a simulated arm over the bridge protocol."""
-    from encbilat.node.config import parse_address
-    from encbilat.node.plant import make_sim_arm
-
-    p = argparse.ArgumentParser(
-        prog="encbilat arm-sim",
-        description="Serve a simulated two-axis arm over the "
-        "remote-arm TCP protocol (see encbilat.plant.remote).",
-    )
-    p.add_argument(
-        "--listen",
-        required=True,
-        metavar="HOST:PORT",
-        help="address to listen on (loopback unless you mean it)",
-    )
-    p.add_argument(
-        "--role",
-        choices=("leader", "follower"),
-        required=True,
-        help="which arm: the leader gets the scenario's operator, the follower its environment",
-    )
-    p.add_argument("--scenario", default="free-motion", help="scenario preset")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    host, port = parse_address(args.listen, "--listen")
-    arm = make_sim_arm(args.role, args.scenario, {}, args.seed)
-    server = ArmServer(arm, host, port)
-    print(
-        f"arm-sim ({args.role}, {args.scenario}) listening on "
-        f"{server.address[0]}:{server.address[1]}",
-        flush=True,
-    )
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.close()
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -17,6 +17,9 @@ import sys
 import time
 from collections.abc import Sequence
 
+from encbilat.crypto.bench import calibration
+from encbilat.trial import TrialConfig, run_trial
+
 __all__ = ["CASES", "main", "run_case"]
 
 # (mode, group, period_ms, simulated seconds)
@@ -38,7 +41,6 @@ def run_case(mode: str, group: str | None, period_ms: float, duration_s: float,
     controller steps), unmask (the peer's values), refill and other, in ms and (with
     ``modmul_us``, the calibration's 2048-bit modmul) in modmul-times.
     """
-    from encbilat.trial import TrialConfig, run_trial
 
     config = TrialConfig(scenario="free-motion", mode=mode, group=group or "ffdhe2048",
                          period_s=period_ms / 1000.0, duration_s=duration_s, seed=0,
@@ -95,7 +97,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scale", type=float, default=1.0,
                    help="multiply every simulated duration (e.g. 0.25 for a quick look)")
     args = p.parse_args(argv)
-    from encbilat.crypto.bench import calibration
 
     calib = calibration()  # first: how fast the machine is right now
     results = [run_case(mode, group, period, dur * args.scale,

@@ -20,12 +20,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from encbilat.errors import ConfigError
+from encbilat.trial import SCENARIOS, TrialConfig, run_trial
+from encbilat.trial.config import CLI_MAX_DURATION_S
+
 __all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of ``encbilat trial``."""
-    from encbilat.trial import SCENARIOS
 
     p = argparse.ArgumentParser(
         prog="encbilat trial",
@@ -64,7 +67,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _parse_override(text: str) -> tuple[str, Any]:
-    from encbilat.errors import ConfigError
 
     if "=" not in text:
         raise ConfigError(f"--set expects KEY=VALUE; got {text!r}")
@@ -114,7 +116,6 @@ def _jsonable(obj: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``encbilat trial``; returns the exit code."""
-    from encbilat.trial import TrialConfig, run_trial
 
     args = build_parser().parse_args(argv)
     kwargs: dict[str, Any] = {
@@ -137,7 +138,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         kwargs["f_model"] = args.f_model
     config = TrialConfig(**kwargs)
     if not args.allow_long:
-        from encbilat.trial.config import CLI_MAX_DURATION_S
 
         config.check_limits(CLI_MAX_DURATION_S, "encbilat trial's cap; pass --allow-long "
                             "to run longer")

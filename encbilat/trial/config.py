@@ -23,6 +23,7 @@ from encbilat.control.preflight import check_overflow_preflight
 from encbilat.crypto.group import get_group
 from encbilat.errors import ConfigError
 from encbilat.plant.arm import DEFAULT_ARM
+from encbilat.trial.rotation import validate_rotation_steps
 from encbilat.trial.scenario import SCENARIOS, Scenario, get_scenario
 
 __all__ = ["CLI_MAX_DURATION_S", "F_MODEL_CHOICES", "MODES", "TIME_FIELDS", "TrialConfig",
@@ -198,7 +199,6 @@ class TrialConfig:
                 f"TrialConfig.overrides: expected a dict of scenario fields, got {self.overrides!r}"
             )
         if self.rotate_every_steps is not None:
-            from encbilat.trial.rotation import validate_rotation_steps
 
             validate_rotation_steps(self.rotate_every_steps)
             if self.mode != "encrypted":

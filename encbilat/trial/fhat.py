@@ -29,8 +29,16 @@ from encbilat.plant.nonlinear import (
     FModel,
     model_from_dict,
 )
+from encbilat.trial._f_hat_default import F_HAT
 
-__all__ = ["load_f_models", "resolve_f_models", "save_f_models"]
+__all__ = ["default_f_hat", "load_f_models", "resolve_f_models", "save_f_models"]
+
+
+def default_f_hat() -> dict[str, FModel]:
+    """f̂ identified on :data:`~encbilat.plant.DEFAULT_ARM`: the committed module
+    ``encbilat/trial/_f_hat_default.py`` (rewritten by
+    :func:`encbilat.trial.ident.regenerate_default_f_hat`)."""
+    return {ax: model_from_dict(dict(d)) for ax, d in F_HAT.items()}
 
 
 def save_f_models(models: dict[str, FModel], path: str | Path) -> None:
@@ -57,8 +65,6 @@ def load_f_models(path: str | Path) -> dict[str, FModel]:
 def resolve_f_models(choice: str) -> dict[str, FModel]:
     """f̂ per joint for a ``TrialConfig.f_model`` value."""
     if choice == "identified":
-        from encbilat.trial.ident import default_f_hat
-
         return default_f_hat()
     if choice == "seed":
         return {"yaw": SEED_F_YAW, "pitch": SEED_F_PITCH}

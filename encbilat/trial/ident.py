@@ -40,7 +40,14 @@ from encbilat.control.observers import PseudoDerivative, dob_discrete, tustin
 from encbilat.control.params import SEED_PITCH, SEED_YAW, ControllerParams
 from encbilat.errors import ConfigError
 from encbilat.plant.arm import DEFAULT_ARM, ArmParams, SimulatedArm
-from encbilat.plant.nonlinear import CableFrictionModel, FModel, GravityFrictionModel
+from encbilat.plant.nonlinear import (
+    CableFrictionModel,
+    FModel,
+    GravityFrictionModel,
+)
+from encbilat.trial.fhat import default_f_hat
+from encbilat.trial.record import NodeRecord, TrialRecord
+from encbilat.trial.runner import TrialResult
 
 if TYPE_CHECKING:
     from encbilat.trial.config import TrialConfig
@@ -493,26 +500,6 @@ def identify(
 
 
 _MODULE = Path(__file__).with_name("_f_hat_default.py")
-_cache: dict[str, FModel] | None = None
-_lock = threading.Lock()
-
-
-def default_f_hat() -> dict[str, FModel]:
-    """f̂ identified on :data:`~encbilat.plant.DEFAULT_ARM` (committed; cached)."""
-    global _cache
-    with _lock:
-        if _cache is None:
-            from encbilat.plant.nonlinear import model_from_dict
-
-            try:
-                from encbilat.trial._f_hat_default import F_HAT
-            except ImportError:  # not generated yet: identify once per process
-                _cache = identify().models
-            else:
-                _cache = {ax: model_from_dict(dict(d)) for ax, d in F_HAT.items()}
-        return dict(_cache)
-
-
 def regenerate_default_f_hat(path: str | Path | None = None) -> IdentResult:
     """Identify the default arm and write the committed module (default its own path)."""
     res = identify()
@@ -541,8 +528,6 @@ def run_ident_trial(
     samples become the follower side of the record (leader columns stay NaN), the fitted
     coefficients and residuals the metrics.
     """
-    from encbilat.trial.record import NodeRecord, TrialRecord
-    from encbilat.trial.runner import TrialResult
 
     sc = config.resolved_scenario()
     st = IdentSettings(period_s=config.period_s if config.period_s <= 0.01 else 0.005)

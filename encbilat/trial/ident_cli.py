@@ -21,6 +21,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from encbilat.trial.fhat import save_f_models
+from encbilat.trial.ident import identify
+
 __all__ = ["main", "plot_identification"]
 
 
@@ -30,7 +35,6 @@ def plot_identification(result: Any, out_dir: Path) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -72,8 +76,6 @@ def plot_identification(result: Any, out_dir: Path) -> list[Path]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``encbilat ident``; returns the exit code."""
-    from encbilat.trial.fhat import save_f_models
-    from encbilat.trial.ident import identify
 
     p = argparse.ArgumentParser(prog="encbilat ident", description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, help="write the fitted model (JSON) here")

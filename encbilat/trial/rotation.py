@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from encbilat.crypto import KeyPair
 from encbilat.errors import ConfigError
 
 __all__ = ["DEFAULT_GRACE_STEPS", "LockStepRotation", "validate_rotation_steps"]
@@ -122,7 +123,6 @@ class LockStepRotation:
 
     def before_step(self, step: int) -> list[dict[str, Any]]:
         """Apply whatever the schedule says for ``step``; returns the events (may be empty)."""
-        from encbilat.crypto import KeyPair
 
         events: list[dict[str, Any]] = []
         if self._retire_step is not None and step >= self._retire_step:

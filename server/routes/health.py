@@ -7,8 +7,9 @@ from typing import Any
 
 from fastapi import APIRouter
 
+import migrations
 from encbilat import __version__
-from server.deps import CtxDep, ViewerDep
+from server.deps import AppContext, CtxDep, ViewerDep
 
 router = APIRouter(tags=["health"])
 
@@ -28,7 +29,6 @@ def health(ctx: CtxDep) -> dict[str, Any]:
 @router.get("/status")
 def server_status(ctx: CtxDep, _: ViewerDep) -> dict[str, Any]:
     """Version, uptime, active trials, queue, safety state, database path and size."""
-    from server.app import schema_version
 
     st = ctx.supervisor.status()
     return {"version": __version__,
@@ -43,3 +43,9 @@ def server_status(ctx: CtxDep, _: ViewerDep) -> dict[str, Any]:
 def scenarios(ctx: CtxDep, _: ViewerDep) -> list[dict[str, Any]]:
     """The trial scenarios this server can run."""
     return ctx.backend.scenarios()
+
+
+def schema_version(ctx: AppContext) -> str | None:
+    """The database's schema version (last applied migration)."""
+    with ctx.storage.reader() as db:
+        return migrations.schema_version(db)

@@ -8,6 +8,8 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, status
 from pydantic import BaseModel, ConfigDict, Field
 
+from encbilat.errors import ConfigError
+from encbilat.trial.ident import fit_from_records
 from server import crud
 from server.deps import CtxDep, OperatorDep
 from server.schemas import DbId
@@ -49,8 +51,6 @@ def fit_model(body: ModelFit, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     The response has the coefficients, the fit residuals (Nm) and the measured points
     (static means; velocity samples minus the static part) to plot the fit over.
     """
-    from encbilat.errors import ConfigError
-    from encbilat.trial.ident import fit_from_records
 
     with ctx.storage.reader() as db:
         static = _columns(db, body.static_run_id, "static_run_id", "ident-static")

@@ -9,10 +9,16 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, status
 
+from encbilat.errors import ConfigError
+from encbilat.trial import TrialConfig
+from encbilat.trial.config import check_time_limits
 from server import crud
 from server.deps import AdminDep, CtxDep, DbDep, OperatorDep, ViewerDep
+from server.preflight import estimate
 from server.realtime import RealtimeUnavailable
+from server.routes.trajectories import load_for_run
 from server.schemas import MAX_DB_ID, DbId, RunCreate, RunPatch
+from server.trajectories import TrajectoryError, parse_trajectory_csv, read_data_dir_file
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -51,7 +57,6 @@ def _check_realtime_request(request: dict[str, Any], s: Any) -> None:
 def _scenario_duration(config: dict[str, Any]) -> float | None:
     """The scenario's own duration (the real-time default when none is given)."""
     try:
-        from encbilat.trial import TrialConfig
 
         kwargs = {k: config[k] for k in ("scenario", "overrides") if k in config}
         if config.get("trajectory_csv"):  # the file is written only by the backend
@@ -85,7 +90,6 @@ def _complete_realtime_config(config: dict[str, Any], s: Any) -> None:
 
 def _preflight(config: dict[str, Any], s: Any, *, force: bool) -> dict[str, Any]:
     """Refuse (422) a real-time config whose per-period crypto cannot keep the period."""
-    from server.preflight import estimate
 
     mode = str(config.get("mode", "encrypted"))
     group = config.get("group") if mode == "encrypted" else None
@@ -118,8 +122,6 @@ def _duration_limit(kind: str, s: Any) -> tuple[float, str]:
 def _check_times(duration: Any, overrides: Any, scenario: Any, kind: str, s: Any) -> float | None:
     """The one duration check (top-level and overrides alike, via the library's
     :func:`encbilat.trial.config.check_time_limits`); 422 naming the field."""
-    from encbilat.errors import ConfigError
-    from encbilat.trial.config import check_time_limits
 
     limit, name = _duration_limit(kind, s)
     try:
@@ -135,8 +137,6 @@ def _attach_trajectory(request: dict[str, Any], body: RunCreate, ctx: Any) -> No
     The config carries the normalized text itself (``trajectory_csv``); the backend and
     the nodes write a private copy and point the scenario's ``csv_path`` at it.
     """
-    from server.routes.trajectories import load_for_run
-    from server.trajectories import TrajectoryError, parse_trajectory_csv, read_data_dir_file
 
     overrides = dict(request.get("overrides") or {})
     if body.trajectory_id is None and body.trajectory_file is None:
