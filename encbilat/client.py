@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import io
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -228,7 +228,7 @@ class Lab:
         return pl.from_arrow(table)
 
     # -- sweeps ------------------------------------------------------------------------
-    def sweep(self, base: dict[str, Any], grid: dict[str, Iterable[Any]], *,
+    def sweep(self, base: dict[str, Any], grid: Mapping[str, Iterable[Any]], *,
               combine: str = "product", name: str = "", tags: Iterable[str] = (),
               notes: str = "") -> dict[str, Any]:
         """Start a sweep: one batch run per grid point (``combine``: product or zip).

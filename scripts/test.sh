@@ -14,6 +14,7 @@ if [ -f web/package-lock.json ] && [ ! -d web/node_modules ]; then
   (cd web && npm ci --no-audit --no-fund --silent)
 fi
 .venv/bin/ruff check .
+.venv/bin/mypy  # the library, configured in pyproject.toml [tool.mypy]
 set +e
 .venv/bin/python -m pytest "$@"
 rc=$?

@@ -104,7 +104,8 @@ def _build_sides_steps(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: f
                        ) -> Generator[None, None, _KeyedSides]:
 
     # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
-    kw = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound, foreign_columns=_FOREIGN,
+    kw: dict[str, Any] = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound,
+              foreign_columns=_FOREIGN,
               pool_steps=pool_steps)
     if chunk:
         plant = yield from PlantSide.build_steps(keypair, phi, chunk=chunk, **kw)

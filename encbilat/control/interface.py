@@ -44,6 +44,7 @@ __all__ = [
     "JointController",
     "JointOutput",
     "PeerMessage",
+    "PooledController",
     "Role",
 ]
 
@@ -120,4 +121,19 @@ class JointController(Protocol):
 
     def step(self, theta_own: float, omega: float, f_hat: float) -> JointOutput:
         """Evaluate ψ_k = Φ ξ_k, keep x_{k+1}, return the joint's outputs."""
+        ...
+
+
+@runtime_checkable
+class PooledController(JointController, Protocol):
+    """A controller with precomputed randomizers, refilled off the critical path
+    (:class:`~encbilat.control.encrypted.EncryptedJointController`)."""
+
+    @property
+    def pool_misses(self) -> int:
+        """Periods that had to compute a randomizer online (the pool ran dry)."""
+        ...
+
+    def refill(self, next_step: int | None = None) -> None:
+        """Precompute the randomizers of the coming period(s)."""
         ...

@@ -84,7 +84,9 @@ def tustin(A: Array, B: Array, C: Array, D: Array, T: float) -> DiscreteSS:
     Bd = np.linalg.solve(ima, T * B)
     Cd = np.linalg.solve(ima.T, C.T).T
     Dd = D + 0.5 * (C @ Bd)
-    return DiscreteSS(Ad, Bd, Cd, Dd)
+    f64 = np.float64  # solve() is typed floating[Any]; the arrays are float64
+    return DiscreteSS(Ad.astype(f64, copy=False), Bd.astype(f64, copy=False),
+                      Cd.astype(f64, copy=False), Dd.astype(f64, copy=False))
 
 
 def dob_continuous(params: ControllerParams) -> DiscreteSS:

@@ -122,11 +122,30 @@ F_MAX = 2.0
 class SignalLimits(Protocol):
     """What the bounds need of one joint's limits (``plant.driver.JointLimits`` has it)."""
 
-    theta_min: float
-    theta_max: float
-    current_max: float
-    omega_max: float
-    tau_max: float
+    @property
+    def theta_min(self) -> float:
+        """Lower joint limit (rad)."""
+        ...
+
+    @property
+    def theta_max(self) -> float:
+        """Upper joint limit (rad)."""
+        ...
+
+    @property
+    def current_max(self) -> float:
+        """Drive current limit (A)."""
+        ...
+
+    @property
+    def omega_max(self) -> float:
+        """Largest joint speed (rad/s)."""
+        ...
+
+    @property
+    def tau_max(self) -> float:
+        """Largest external torque estimate (Nm)."""
+        ...
 
 
 def signal_bound_kwargs(limits: SignalLimits, f_max: float = F_MAX) -> dict[str, Any]:

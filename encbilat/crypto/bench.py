@@ -309,6 +309,7 @@ def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float 
     phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in ("yaw", "pitch")}
     bounds = {j: xi_bounds(CONTROLLER_PARAMS[j], period_s, lim[j]) for j in phis}
     kl, kf = KeyPair.generate(grp), KeyPair.generate(grp)
+    sides: dict[str, dict[str, Any]]  # encrypted controllers: refill(), pool_misses
     sides = {"leader": build_side_controllers("encrypted", "leader", phis,
                                               keys=SideKeys(kl, kf.public), xi_bounds=bounds,
                                               shadow=False),

@@ -200,9 +200,8 @@ class PeerChannel:
         values = [v for j in JOINTS for v in (msgs[j].theta, msgs[j].tau_e)]
         datagram = self.sender.pack_data(step, values, epoch=epochs.pop())
         self.receiver.current_step = max(step, self.receiver.current_step or 0)
-        advance = getattr(self.transport, "advance_to", None)
-        if advance is not None:  # an Impairment with step delays follows the step
-            advance(step)
+        if isinstance(self.transport, Impairment):  # step delays follow the step
+            self.transport.advance_to(step)
         self.transport.send(datagram)
 
     def send_hello(self, step: int = 0) -> None:

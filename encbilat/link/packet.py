@@ -296,7 +296,7 @@ Payload = (
     | StopPayload
 )
 
-_PAYLOAD_CLASS: dict[PacketType, type] = {
+_PAYLOAD_CLASS: dict[PacketType, type[Any]] = {
     PacketType.HELLO: HelloPayload,
     PacketType.DATA: DataPayload,
     PacketType.KEY_ANNOUNCE: KeyAnnouncePayload,

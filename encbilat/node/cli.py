@@ -100,8 +100,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(secret) != 32:
             raise ConfigError("the first stdin line must be {\"cmd\": \"link_secret\", "
                               "\"hex\": <64 hex digits>}")
-    else:
+    elif config.link_secret_file is not None:
         secret = load_link_secret(config.link_secret_file)
+    else:
+        raise ConfigError("link_secret_file: the config names no link secret file "
+                          "(or run --supervised and pass it on stdin)")
 
     node_ref: list[Any] = []
     early: list[dict] = []

@@ -161,7 +161,8 @@ class ArmParams:
 
     def replace_joint(self, axis: str, **changes: Any) -> ArmParams:
         """A copy with one joint's fields changed."""
-        return replace(self, **{axis: replace(self.joint(axis), **changes)})
+        joint: dict[str, Any] = {axis: replace(self.joint(axis), **changes)}
+        return replace(self, **joint)
 
     @property
     def limits(self) -> ArmLimits:

@@ -55,7 +55,7 @@ from typing import Any, Protocol, runtime_checkable
 from encbilat.control.params import F_MAX, signal_bound_kwargs
 from encbilat.errors import ConfigError
 
-__all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "JointLimits"]
+__all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "BrakedArm", "JointLimits"]
 
 AXES: tuple[str, str] = ("yaw", "pitch")
 
@@ -114,6 +114,15 @@ class ArmLimits:
         if axis == "pitch":
             return self.pitch
         raise KeyError(f"axis: expected 'yaw' or 'pitch', got {axis!r}")
+
+
+@runtime_checkable
+class BrakedArm(Protocol):
+    """A driver with a holding brake (the simulated arm; a real arm's brake relay)."""
+
+    def set_brake(self, engaged: bool) -> None:
+        """Engage (True) or release (False) the holding brake."""
+        ...
 
 
 @runtime_checkable

@@ -42,7 +42,7 @@ import threading
 from typing import Any
 
 from encbilat.errors import DriverError
-from encbilat.plant.driver import ArmLimits, JointLimits
+from encbilat.plant.driver import ArmLimits, BrakedArm, JointLimits
 
 __all__ = ["PROTOCOL_VERSION", "ArmServer", "RemoteArmDriver"]
 
@@ -291,9 +291,8 @@ class ArmServer:
         return b""
 
     def _brake(self, payload: bytes) -> bytes:
-        setter = getattr(self.arm, "set_brake", None)
-        if setter is not None:
-            setter(bool(payload[0]))
+        if isinstance(self.arm, BrakedArm):  # an arm without a brake ignores it
+            self.arm.set_brake(bool(payload[0]))
         return b""
 
     def _step(self, payload: bytes) -> bytes:

@@ -168,7 +168,7 @@ def _run_plan(
     out: dict[str, dict[str, list[float]]] = {
         ax: {"theta": [], "omega": [], "tau_d": [], "i": [], "label": [], "t": []} for ax in plans
     }
-    loops = {}
+    loops: dict[str, dict[str, Any]] = {}
     for ax, _p in plans.items():
         par: ControllerParams = _NOMINAL[ax].replace(
             g_d=settings.g_d, J_nom=_NOMINAL[ax].J_nom * settings.inertia_scale
@@ -538,7 +538,8 @@ def run_ident_trial(
     my, ry = fit_yaw(static["yaw"], velocity["yaw"])
     mp, rp = fit_pitch(static["pitch"], velocity["pitch"])
     src = static if sc.kind == "ident-static" else velocity
-    ry_raw, rp_raw = src["yaw"]["raw"], src["pitch"]["raw"]
+    ry_raw: Any = src["yaw"]["raw"]
+    rp_raw: Any = src["pitch"]["raw"]
     n = min(len(ry_raw["t"]), len(rp_raw["t"]))
     data = {
         "step": np.arange(n), "t": ry_raw["t"][:n],
