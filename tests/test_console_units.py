@@ -90,13 +90,13 @@ def test_live_snapshot_parsing(page: Any) -> None:
       return [
         extractSamples({ run_id: 1, t: 0.5, theta_l_yaw: 0.1, epoch_l: 2 }).length,
         extractSamples({ run_id: 2, status: 'running', progress: 0.3 }).length,
-        extractSamples({ samples: { columns: ['t', 'theta_l_yaw'], data: [[0, 1], [0.1, 2]] } }),
-        extractSamples({ latest: { t: 1, theta_f_yaw: 3 } }),
+        extractSamples({ run_id: 3, kind: 'realtime', t: 1, theta_f_yaw: 3 }),
+        extractSamples(null).length,
       ];
     }""")
-    assert out[0] == 1 and out[1] == 0
-    assert out[2] == [{"t": 0, "theta_l_yaw": 1}, {"t": 0.1, "theta_l_yaw": 2}]
-    assert out[3] == [{"t": 1, "theta_f_yaw": 3}]
+    # the documented shape only (server/live.py LiveMessage): an active run is one sample
+    assert out[0] == 1 and out[1] == 0 and out[3] == 0
+    assert out[2] == [{"run_id": 3, "kind": "realtime", "t": 1, "theta_f_yaw": 3}]
     bh.shot(page, "console-units-02-live-parse")
 
 

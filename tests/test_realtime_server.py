@@ -25,6 +25,7 @@ from test_server_fakes import LabServer, wait_for, wait_run
 from encbilat.node.safety import SafetyState
 from encbilat.plant.kinematics import forward
 from encbilat.trial.record import NodeRecord, TrialRecord
+from server.live import LiveMessage
 from server.scene import default_T_world_base
 from server.scene_wire import ViserWireClient
 
@@ -140,6 +141,11 @@ def test_realtime_trial_on_websocket_then_stop(lab: LabServer, op: httpx.Client)
         run = wait_run(op, rid, timeout=60)
     finally:
         feed.close()
+    # Every message the WebSocket sent is a LiveMessage exactly as the schema says (the
+    # server built them through it; this checks what really went over the wire).
+    for st in feed.states:
+        assert LiveMessage.model_validate(st).model_dump(mode="json") == st
+    assert any((st.get("active") or {}).get("run_id") == rid for st in feed.states)
     assert run["status"] == "stopped", run
     assert "stopped by" in run["incomplete_reason"]
     recs = node_records(lab, rid)

@@ -341,3 +341,27 @@ def test_auth_matrix_and_no_secrets_in_responses(lab: LabServer, op: httpx.Clien
     assert r.status_code == 401 and "Bearer" in r.json()["detail"]
     r = httpx.get(lab.url + "/api/v1/runs", headers={"Authorization": "Bearer ebt_nope"})
     assert r.status_code == 401 and "encbilat token create" in r.json()["detail"]
+
+
+def test_live_message_schema_refuses_undocumented_fields():
+    """The live feed's schema: documented fields pass, anything else is refused."""
+    import pydantic
+
+    from server.live import LiveHub, live_message
+
+    hub = LiveHub()
+    hub.publish_batch(7, {"status": "running", "progress": 0.25})
+    msg = live_message(hub.snapshot()[1])
+    assert msg["batch"] == {"7": {"status": "running", "progress": 0.25}}
+    assert msg["active"] is None and msg["safety"] == "normal"
+    ok = {"run_id": 1, "kind": "realtime", "t": 0.5, "theta_l_yaw": 0.1, "error_elbow": None,
+          "link_l": {"accepted": 5}, "safety": "safe_hold"}
+    assert live_message({"active": ok})["active"]["theta_l_yaw"] == 0.1
+    for bad in ({"active": {**ok, "theta_yaw": 1.0}},  # not <quantity>_<side>_<joint>
+                {"active": {**ok, "theta_l_yaw": "x"}},
+                {"active": {**ok, "kind": "batch"}},
+                {"safety": "maybe"},
+                {"batch": {"1": {"status": "running", "progress": 2.0}}},
+                {"extra": 1}):
+        with pytest.raises(pydantic.ValidationError):
+            live_message(bad)

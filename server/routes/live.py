@@ -1,9 +1,9 @@
 """WebSocket ``/api/v1/live``: the active trial's state at ~30 Hz.
 
-Authenticate with the console's session cookie or ``Authorization: Bearer``. Messages
-are JSON snapshots of :class:`server.live.LiveHub` (sent only when they changed):
-``{"active": {...} | null, "safety": ..., "batch": {run_id: {status, progress}},
-"server_time": ...}``.
+Authenticate with the console's session cookie or ``Authorization: Bearer``. Each
+message is a :class:`server.live.LiveMessage` (documented in docs/server.md, "Live
+feed"), built from the :class:`server.live.LiveHub` snapshot and sent only when it
+changed.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, st
 
 from server import crud
 from server.deps import get_ctx, get_principal
+from server.live import live_message
 from server.origin import normalize_origins, origin_allowed
 
 router = APIRouter(tags=["live"])
@@ -43,7 +44,7 @@ async def live(websocket: WebSocket) -> None:
             version, snap = ctx.hub.snapshot()
             if version != last:
                 last = version
-                await websocket.send_text(json.dumps(crud.clean_json(snap)))
+                await websocket.send_text(json.dumps(live_message(crud.clean_json(snap))))
             await asyncio.sleep(period)
     except (WebSocketDisconnect, RuntimeError):
         return

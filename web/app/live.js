@@ -26,18 +26,11 @@ export const RESYNC_MAX_SPEED_DEG_S = 45;
 const RING = 900; // samples kept per channel (~30 s at 30 Hz)
 const FRAME_MS = 33; // redraw at most ~30 Hz
 
-/** Pull zero or more sample dicts out of a live snapshot entry (several shapes). */
+/** The samples of a live entry (server/live.py LiveMessage, docs/server.md "Live feed"):
+ * an active real-time run is one sample (its `t` and the per-joint channels such as
+ * `theta_l_yaw`); a batch entry (status, progress) has none. */
 export function extractSamples(entry) {
-  if (!entry || typeof entry !== "object") return [];
-  const src = entry.samples ?? entry.latest_samples ?? entry.latest ?? entry.sample ?? entry.telemetry;
-  if (Array.isArray(src)) return src.filter((s) => s && typeof s === "object");
-  if (src && Array.isArray(src.columns) && Array.isArray(src.data)) {
-    return src.data.map((row) => Object.fromEntries(src.columns.map((c, j) => [c, row[j]])));
-  }
-  if (src && typeof src === "object") return [src];
-  // a flat entry with a time stamp is one sample (its keys are record columns)
-  if (typeof entry.t === "number") return [entry];
-  return [];
+  return entry && typeof entry === "object" && typeof entry.t === "number" ? [entry] : [];
 }
 
 function pickRun(msg, runId) {
@@ -289,8 +282,8 @@ export async function render(main, ctx = {}) {
       seenActive = true;
       for (const s of extractSamples(entry)) ingest(s, msg.server_time);
       renderRun(entry);
-      renderCounters(entry.counters ?? entry);
-      if (entry.epoch_l != null || entry.epoch_f != null || entry.keys) renderLiveKeys(entry);
+      renderCounters(entry);
+      if (entry.epoch_l != null || entry.epoch_f != null) renderLiveKeys(entry);
     } else if (currentRun != null && seenActive) {
       // the followed run left the live state: show its stored final status
       seenActive = false;
