@@ -150,4 +150,6 @@ def live_message(snapshot: dict[str, Any]) -> dict[str, Any]:
     Raises:
         pydantic.ValidationError: the snapshot has a field the schema does not document.
     """
-    return LiveMessage.model_validate(snapshot).model_dump(mode="json", exclude_none=False)
+    # exclude_unset: a field the producer did not publish is absent, not null (the
+    # console tells "no value yet" from "null = not finite" this way)
+    return LiveMessage.model_validate(snapshot).model_dump(mode="json", exclude_unset=True)

@@ -144,7 +144,7 @@ def test_realtime_trial_on_websocket_then_stop(lab: LabServer, op: httpx.Client)
     # Every message the WebSocket sent is a LiveMessage exactly as the schema says (the
     # server built them through it; this checks what really went over the wire).
     for st in feed.states:
-        assert LiveMessage.model_validate(st).model_dump(mode="json") == st
+        assert LiveMessage.model_validate(st).model_dump(mode="json", exclude_unset=True) == st
     assert any((st.get("active") or {}).get("run_id") == rid for st in feed.states)
     assert run["status"] == "stopped", run
     assert "stopped by" in run["incomplete_reason"]

@@ -353,7 +353,7 @@ def test_live_message_schema_refuses_undocumented_fields():
     hub.publish_batch(7, {"status": "running", "progress": 0.25})
     msg = live_message(hub.snapshot()[1])
     assert msg["batch"] == {"7": {"status": "running", "progress": 0.25}}
-    assert msg["active"] is None and msg["safety"] == "normal"
+    assert msg["active"] is None and msg["safety"] == "normal" and "storage_error" not in msg
     ok = {"run_id": 1, "kind": "realtime", "t": 0.5, "theta_l_yaw": 0.1, "error_elbow": None,
           "link_l": {"accepted": 5}, "safety": "safe_hold"}
     assert live_message({"active": ok})["active"]["theta_l_yaw"] == 0.1

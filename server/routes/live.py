@@ -15,7 +15,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, st
 
 from server import crud
 from server.deps import get_ctx, get_principal
-from server.live import live_message
+from server.live import LiveMessage
 from server.origin import normalize_origins, origin_allowed
 
 router = APIRouter(tags=["live"])
@@ -44,7 +44,9 @@ async def live(websocket: WebSocket) -> None:
             version, snap = ctx.hub.snapshot()
             if version != last:
                 last = version
-                await websocket.send_text(json.dumps(live_message(crud.clean_json(snap))))
+                msg = crud.clean_json(snap)
+                LiveMessage.model_validate(msg)  # refuse an undocumented field loudly
+                await websocket.send_text(json.dumps(msg))
             await asyncio.sleep(period)
     except (WebSocketDisconnect, RuntimeError):
         return
