@@ -25,7 +25,9 @@ import threading
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from server.scene import TELEMETRY_KEYS
+from encbilat.trial import TrialConfig
+from server import crud
+from server.scene import TELEMETRY_KEYS, Scene
 from server.scene_rate import SceneRate
 
 if TYPE_CHECKING:
@@ -98,7 +100,6 @@ def environment_of(config: Mapping[str, Any]) -> dict[str, Any] | None:
         ('hard', 'yaw', 20)
     """
     try:
-        from encbilat.trial import TrialConfig
 
         kwargs = {k: config[k] for k in ("scenario", "overrides") if config.get(k) is not None}
         sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
@@ -158,7 +159,6 @@ class SceneBridge:
     def start(self) -> Scene:
         """Start the scene and its feed; returns it."""
         if self._factory is None:
-            from server.scene import Scene
 
             factory: Callable[..., Scene] = Scene
         else:
@@ -220,7 +220,6 @@ class SceneBridge:
         self._env_run, self._env = rid, None
         if rid is not None:
             try:
-                from server import crud
 
                 with self.supervisor.storage.reader() as db:
                     run = crud.get_run(db, int(rid))
@@ -242,7 +241,6 @@ class SceneBridge:
 
     def _on_estop(self) -> None:
         def run() -> None:
-            from server import crud
 
             try:
                 out = self.supervisor.estop(actor="scene")

@@ -25,7 +25,9 @@ objects under the *receiver's* public key; in plaintext mode they are floats.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
+
+from encbilat.types import Role
 
 __all__ = [
     "N_PSI",
@@ -42,10 +44,10 @@ __all__ = [
     "JointController",
     "JointOutput",
     "PeerMessage",
+    "PooledController",
     "Role",
 ]
 
-Role = Literal["leader", "follower"]
 
 N_XI = 11
 N_PSI = 7
@@ -119,4 +121,19 @@ class JointController(Protocol):
 
     def step(self, theta_own: float, omega: float, f_hat: float) -> JointOutput:
         """Evaluate ψ_k = Φ ξ_k, keep x_{k+1}, return the joint's outputs."""
+        ...
+
+
+@runtime_checkable
+class PooledController(JointController, Protocol):
+    """A controller with precomputed randomizers, refilled off the critical path
+    (:class:`~encbilat.control.encrypted.EncryptedJointController`)."""
+
+    @property
+    def pool_misses(self) -> int:
+        """Periods that had to compute a randomizer online (the pool ran dry)."""
+        ...
+
+    def refill(self, next_step: int | None = None) -> None:
+        """Precompute the randomizers of the coming period(s)."""
         ...

@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from encbilat.control.params import ControllerParams, check_period
+from encbilat.errors import ConfigError
 
 __all__ = [
     "DiscreteSS",
@@ -83,7 +84,9 @@ def tustin(A: Array, B: Array, C: Array, D: Array, T: float) -> DiscreteSS:
     Bd = np.linalg.solve(ima, T * B)
     Cd = np.linalg.solve(ima.T, C.T).T
     Dd = D + 0.5 * (C @ Bd)
-    return DiscreteSS(Ad, Bd, Cd, Dd)
+    f64 = np.float64  # solve() is typed floating[Any]; the arrays are float64
+    return DiscreteSS(Ad.astype(f64, copy=False), Bd.astype(f64, copy=False),
+                      Cd.astype(f64, copy=False), Dd.astype(f64, copy=False))
 
 
 def dob_continuous(params: ControllerParams) -> DiscreteSS:
@@ -129,7 +132,6 @@ def pseudo_derivative_coefficients(g_p: float, T: float) -> tuple[float, float]:
     T = check_period(T)
     gp = float(g_p)
     if not gp > 0.0:
-        from encbilat.errors import ConfigError
 
         raise ConfigError(f"g_p: expected a positive cut-off in rad/s, got {g_p!r}")
     return (2.0 - gp * T) / (2.0 + gp * T), 2.0 * gp / (2.0 + gp * T)

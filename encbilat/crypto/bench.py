@@ -316,10 +316,11 @@ def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float 
 
 def _node_period(group: str, periods: int, period_s: float, calib: dict[str, Any] | None,
                  exponent_bits: int | None, share_cross: bool) -> dict[str, Any]:
-    from encbilat.control import controller_matrix, signal_bounds
+    from encbilat.control import controller_matrix
     from encbilat.control.factory import SideKeys, build_side_controllers
+    from encbilat.control.params import CONTROLLER_PARAMS
+    from encbilat.control.preflight import xi_bounds
     from encbilat.plant.arm import DEFAULT_ARM
-    from encbilat.trial.runner import CONTROLLER_PARAMS
 
     calib = calib or calibration(repeats=3)
     grp = get_group(group)
@@ -327,9 +328,9 @@ def _node_period(group: str, periods: int, period_s: float, calib: dict[str, Any
         grp = dataclasses.replace(grp, _exp_bits=int(exponent_bits))
     lim = DEFAULT_ARM.limits
     phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in ("yaw", "pitch")}
-    bounds = {j: signal_bounds(CONTROLLER_PARAMS[j], period_s,
-                               **lim[j].signal_bound_kwargs(f_max=2.0)) for j in phis}
+    bounds = {j: xi_bounds(CONTROLLER_PARAMS[j], period_s, lim[j]) for j in phis}
     kl, kf = KeyPair.generate(grp), KeyPair.generate(grp)
+    sides: dict[str, dict[str, Any]]  # encrypted controllers: refill(), pool_misses
     sides = {"leader": build_side_controllers("encrypted", "leader", phis,
                                               keys=SideKeys(kl, kf.public), xi_bounds=bounds,
                                               shadow=False),

@@ -13,7 +13,19 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.control.bilateral import controller_matrix
+from encbilat.control.params import CONTROLLER_PARAMS
+from encbilat.control.preflight import check_overflow_preflight, xi_bounds
+from encbilat.crypto.group import Group, get_group
 from encbilat.errors import ConfigError
+from encbilat.node.config import parse_address
+from encbilat.plant.arm import DEFAULT_ARM
+from encbilat.plant.driver import PREROLL_S
+from encbilat.plant.operator import InteractiveTarget
+from encbilat.plant.remote import RemoteArmDriver
+from encbilat.trial import TrialConfig
+from encbilat.trial.fhat import resolve_f_models
+from encbilat.trial.runner import build_scene
 
 __all__ = ["SideLimits", "SideSetup", "hold_params", "make_driver", "make_side_setup",
            "make_sim_arm"]
@@ -67,7 +79,6 @@ def hold_params(params: Any, T: float, inertia: float) -> Any:
 
 
 def _trial_config(config: Any) -> Any:
-    from encbilat.trial import TrialConfig
 
     # The group is irrelevant here (the node resolves it itself); validate the rest.
     return TrialConfig(scenario=config.scenario, mode="plain", period_s=config.period_s,
@@ -77,11 +88,6 @@ def _trial_config(config: Any) -> Any:
 
 def make_side_setup(config: Any) -> SideSetup:
     """Build the :class:`SideSetup` for a :class:`~encbilat.node.config.NodeConfig`."""
-    from encbilat.control.bilateral import controller_matrix, signal_bounds
-    from encbilat.plant.arm import DEFAULT_ARM
-    from encbilat.trial.fhat import resolve_f_models
-    from encbilat.trial.runner import CONTROLLER_PARAMS, PREROLL_S
-
     tc = _trial_config(config)
     T = config.period_s
     params = CONTROLLER_PARAMS
@@ -90,18 +96,15 @@ def make_side_setup(config: Any) -> SideSetup:
     arm = DEFAULT_ARM
     limits = arm.limits
     phis = {j: controller_matrix(params[j], T) for j in JOINTS}
-    bounds = {j: signal_bounds(params[j], T, **limits[j].signal_bound_kwargs(f_max=2.0))
-              for j in JOINTS}
     if config.mode == "encrypted":
-        from encbilat.crypto import Group, check_overflow, get_group
-
         # The overflow margin depends only on q: check it against the group named or
         # given, before anything is enabled.
         group = (get_group(config.group) if isinstance(config.group, str)
                  else Group.from_json(config.group["json"]))
-        for j in JOINTS:
-            check_overflow(phis[j], config.gamma_c, config.gamma_p, bounds[j],
-                           group).raise_if_unsafe()
+        bounds = check_overflow_preflight({j: params[j] for j in JOINTS}, T, config.gamma_c,
+                                          config.gamma_p, group, limits)
+    else:
+        bounds = {j: xi_bounds(params[j], T, limits[j]) for j in JOINTS}
     tc.resolved_scenario()  # validates the scenario and its overrides
     return SideSetup(
         params=dict(params), phis=phis,
@@ -140,7 +143,6 @@ class _SimArm:
 
     def set_operator_target(self, yaw: float, pitch: float) -> None:
         """Move the hand targets (rad) if the scenario's trajectory is interactive."""
-        from encbilat.plant.operator import InteractiveTarget
 
         for axis, value in (("yaw", yaw), ("pitch", pitch)):
             hand = self._hands.get(axis)
@@ -152,8 +154,6 @@ class _SimArm:
 
 def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
     """The simulated arm of one side of a scenario (hand on the leader, block on the follower)."""
-    from encbilat.trial import TrialConfig
-    from encbilat.trial.runner import build_scene
 
     sc = TrialConfig(scenario=scenario, mode="plain", overrides=dict(overrides)
                      ).resolved_scenario()
@@ -166,8 +166,6 @@ def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
 def make_driver(config: Any) -> Any:
     """The arm driver a node config asks for (in-process simulation or remote bridge)."""
     if config.driver.get("kind") == "remote":
-        from encbilat.node.config import parse_address
-        from encbilat.plant.remote import RemoteArmDriver
 
         host, port = parse_address(config.driver["address"], "driver.address")
         return RemoteArmDriver(host, port)
