@@ -51,6 +51,7 @@ from typing import Any, Literal
 import numpy as np
 
 from encbilat.trial.record import column_meta
+from server import crud
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +194,6 @@ def plan_export(db: Any, db_path: str | Path, run_id: int, *, format: str = "jso
         ExportError: unknown run (404), unknown columns or a bad window (422), an
             in-memory format over ``max_bytes`` (413).
     """
-    from server import crud  # the server's data layer; not needed in the workers
 
     if format not in EXPORT_FORMATS:
         raise ExportError(422, f"format={format!r}; expected one of {list(EXPORT_FORMATS)}")

@@ -40,6 +40,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from server import crud
+from server.scene import Scene
+from server.scene_feed import contact_of, environment_of
+
 if TYPE_CHECKING:
     import sqlite_utils
 
@@ -91,7 +95,6 @@ class ReplayTrack:
         Raises:
             ReplayLimit: the run has more than ``max_rows`` samples.
         """
-        from server import crud
 
         ts: list[np.ndarray] = []
         parts: dict[str, list[np.ndarray]] = {c: [] for c in REPLAY_COLUMNS}
@@ -147,8 +150,6 @@ class ReplaySession:
 
     def __init__(self, run: Mapping[str, Any], owner: str, track: ReplayTrack, *,
                  scene_factory: Callable[..., Scene] | None = None) -> None:
-        from server.scene_feed import contact_of, environment_of
-
         if len(track) == 0:
             raise ValueError(f"run {run.get('id')} has no stored samples to replay")
         self.id = secrets.token_urlsafe(16)
@@ -162,8 +163,6 @@ class ReplaySession:
         self._env = environment_of(run.get("config") or {})
         self._contact_of = contact_of
         if scene_factory is None:
-            from server.scene import Scene
-
             scene_factory = Scene
         self.scene = scene_factory(host="127.0.0.1", port=0,
                                    label=f"encbilat replay · run {self.run_id}",

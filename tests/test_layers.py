@@ -32,25 +32,25 @@ OPTIONAL_HEAVY = {
     "msgspec.msgpack",  # viser_proxy.py: only when decoding relayed frames
 }
 
-# Files another change owns, left as they are until the coordinator merges it; empty this
-# set then. ("side": the one-Side change of issue 12; "rt": issue 9's crypto bench.)
-PENDING = {
-    # side: StepRow/record columns move out of trial/ (node/loop.py, node/pair.py read
-    # them from trial.record); loop.py keeps 7 function-level imports, one in _receive.
-    "encbilat/node/loop.py",
-    "encbilat/node/pair.py",
-    # side: build_scene and the scenario presets live in trial/runner.py; node/plant.py
-    # builds the node's simulated arm and f̂ from them.
-    "encbilat/node/plant.py",
-    "encbilat/trial/runner.py",
-    "encbilat/trial/record.py",
-    # rt: the crypto benchmark builds controllers (control/, plant/) inside its functions;
-    # it belongs above control (e.g. encbilat/trial/bench or bench/).
-    "encbilat/crypto/bench.py",
-    # export (issue 15): column_meta is probed with an ImportError fallback until the
-    # shared column table lands; crud is imported lazily to keep the export workers light.
-    "server/export.py",
+# Upward imports not yet moved down (issue 12, left for its next round), pinned exactly:
+# the test fails when one is added, and when one is fixed (delete its entry then).
+# - crypto/bench.py: ``node_period`` builds both sides' controllers (control/, plant/);
+#   it belongs above node (e.g. in encbilat/node/bench.py).
+# - node/loop.py, node/pair.py: the node's record builder lives in trial/record.py.
+# - node/plant.py: the node's simulated arm and f̂ come from trial's scene builder.
+KNOWN_UPWARD: dict[str, set[str]] = {
+    "encbilat/crypto/bench.py": {"encbilat.control", "encbilat.control.factory",
+                                 "encbilat.control.params", "encbilat.control.preflight",
+                                 "encbilat.plant.arm"},
+    "encbilat/node/loop.py": {"encbilat.trial.record"},
+    "encbilat/node/pair.py": {"encbilat.trial.record"},
+    "encbilat/node/plant.py": {"encbilat.trial", "encbilat.trial.fhat",
+                               "encbilat.trial.runner"},
 }
+
+# Bottom-layer value types next to errors/types: the record row and the safety states,
+# which the node, the trial record and the server all share.
+BOTTOM = {"steprow", "safety_state"}
 
 
 def _layer(module: str) -> str | None:
@@ -61,6 +61,8 @@ def _layer(module: str) -> str | None:
         return None
     if len(parts) == 1:
         return "errors"  # encbilat/__init__: the version and nothing else
+    if parts[1] in BOTTOM:
+        return "types"
     return parts[1] if parts[1] in ORDER else "app"
 
 
@@ -103,22 +105,22 @@ def test_the_check_sees_every_layer():
 
 @pytest.mark.parametrize("path,module,tree", MODULES, ids=[m[0] for m in MODULES])
 def test_no_module_imports_a_higher_layer(path: str, module: str, tree: ast.Module):
-    if path in PENDING:
-        pytest.skip("PENDING: owned by a change not merged yet")
     own = ORDER.index(_layer(module) or "server")
     bad = [f"line {st.lineno}: {name} ({_layer(name)})"
            for st, names, _ in _imports(tree) for name in names
            if _layer(name) is not None and ORDER.index(_layer(name) or "") > own]
-    assert not bad, f"{path} ({_layer(module)}) imports up: {bad}"
+    known = KNOWN_UPWARD.get(path, set())
+    up = {name for st, names, _ in _imports(tree) for name in names
+          if _layer(name) is not None and ORDER.index(_layer(name) or "") > own}
+    assert up == known, f"{path} ({_layer(module)}) imports up: {bad} (known: {known})"
 
 
 @pytest.mark.parametrize("path,module,tree", MODULES, ids=[m[0] for m in MODULES])
 def test_no_function_level_import_of_a_project_module(path: str, module: str,
                                                       tree: ast.Module):
-    if path in PENDING:
-        pytest.skip("PENDING: owned by a change not merged yet")
     bad = [f"line {st.lineno}: {name}" for st, names, inside in _imports(tree) if inside
-           for name in names if _layer(name) is not None]
+           for name in names if _layer(name) is not None
+           and name not in KNOWN_UPWARD.get(path, set())]
     assert not bad, f"{path}: imports inside functions (hoist them; no circle needs it): {bad}"
 
 
@@ -128,8 +130,6 @@ def test_function_level_third_party_imports_are_the_listed_optional_heavy_ones()
 
     bad = []
     for path, _, tree in MODULES:
-        if path in PENDING:
-            continue
         for st, names, inside in _imports(tree):
             for name in names:
                 if not inside or _layer(name) is not None:

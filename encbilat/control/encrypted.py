@@ -72,7 +72,7 @@ _FOREIGN = (XI_THETA_PEER, XI_TAU_PEER)
 #: Own ξ columns that are also sent to the peer (θ_own, τ̂_e,own): they reuse the cross
 #: values' randomizers r, whose g^r is computed anyway (multi-recipient ElGamal; see
 #: :mod:`encbilat.crypto.plant`), in the order of the cross columns (0 = θ, 1 = τ̂_e).
-_SHARED = (XI_THETA_OWN, XI_TAU_OWN)
+_SHARED: tuple[int, ...] = (XI_THETA_OWN, XI_TAU_OWN)
 
 
 @dataclass(slots=True)

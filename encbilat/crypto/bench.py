@@ -33,7 +33,7 @@ import numpy as np
 from encbilat.crypto import reference
 from encbilat.crypto.encoding import signed_decode
 from encbilat.crypto.encryptor import Encryptor
-from encbilat.crypto.fastexp import FixedBaseTable
+from encbilat.crypto.fastexp import FixedBaseTable, table_for
 from encbilat.crypto.group import get_group
 from encbilat.crypto.keys import KeyPair, random_exponents
 from encbilat.crypto.matrix import ControllerSide, EncryptedMatrix
@@ -70,7 +70,6 @@ def calibration(*, repeats: int = 5) -> dict[str, Any]:
     import os
     from datetime import UTC, datetime
 
-    from encbilat.crypto.fastexp import table_for
 
     grp = get_group("ffdhe2048")
     p = grp.p

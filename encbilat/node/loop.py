@@ -45,14 +45,18 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from encbilat.control.factory import SideKeys, build_side_controllers
 from encbilat.control.interface import JointController, PeerMessage
 from encbilat.control.plain import PlainJointController
+from encbilat.crypto import KeyPair
 from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
+from encbilat.link import LinkConfig, LinkReceiver, LinkSender, PacketType
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
 from encbilat.node.rotation import KeyRotation, RotationState
@@ -104,8 +108,6 @@ class RealtimeNode:
 
     def __init__(self, config: NodeConfig, *, link_secret: bytes, transport: Any, arm: Any,
                  setup: Any, channel: Any = None, group: Any = None) -> None:
-        from encbilat.link import LinkConfig, LinkReceiver, LinkSender
-
         self.cfg = config
         self.role = config.role
         self.arm = arm
@@ -191,8 +193,6 @@ class RealtimeNode:
 
     # ------------------------------------------------------------------ keys
     def _new_keypair(self, epoch: int) -> Any:
-        from encbilat.crypto import KeyPair
-
         kp = KeyPair.generate(self.group, epoch=epoch)
         self.keys_log.append({"node": self.role, "epoch": epoch, "fingerprint": kp.fingerprint,
                               "group": self.group.name, "created": time.time(),
@@ -222,7 +222,6 @@ class RealtimeNode:
            their steps line up in time (on two hosts as well as their clocks agree:
            run NTP/PTP).
         """
-        from encbilat.link import PacketType
 
         if self.cfg.mode == "encrypted":
             self._keypair = self._new_keypair(0)
@@ -280,12 +279,8 @@ class RealtimeNode:
         return 1 if self._start_wall is not None else 0
 
     def _build_controllers(self) -> None:
-        from encbilat.control.factory import build_side_controllers
-
         keys = None
         if self.cfg.mode == "encrypted":
-            from encbilat.control.factory import SideKeys
-
             keys = SideKeys(own=self._keypair, peer_public=self._peer_pk)
         self._ctrl = build_side_controllers(
             self.cfg.mode, self.role, self.setup.phis, keys=keys, gamma_c=self.cfg.gamma_c,
@@ -389,6 +384,7 @@ class RealtimeNode:
             if rot.reannounce_due(k):
                 # Re-announce until acked, as a fresh packet (same bytes would be a replay).
                 kp = rot.keypair
+                assert rot.switch_step is not None  # ANNOUNCED always carries its step
                 self.transport.send(self.tx.pack_key_announce(
                     k, public_key=kp.public, epoch=kp.epoch, switch_step=rot.switch_step))
             if rot.switch_due(k):
@@ -446,8 +442,6 @@ class RealtimeNode:
 
     # ------------------------------------------------------------------ receive
     def _receive(self) -> None:
-        from encbilat.link import PacketType
-
         newest: Any = None
         while True:
             data = self.transport.recv()
@@ -576,12 +570,15 @@ class RealtimeNode:
                 x0 = [0.0, 0.0, q + dj * prm.g_d * omega[j], z + dj * prm.g_r * omega[j], i]
                 self._hold_ctrl[joint] = PlainJointController(
                     self.setup.hold_phis[joint], "follower", x0=x0)
+        held = self._hold_angles
+        if held is None:  # a resync ended: hold where the arm is now
+            held = self._hold_angles = theta.copy()
         out = np.zeros(len(self.joints))
         for j, joint in enumerate(self.joints):
             hc = self._hold_ctrl[joint]
             # Peer = the held angle, and a peer reaction of −τ̂_e,own: the force channel
             # sums to zero, so the loop only holds position (stiff, with the DOB).
-            hc.incoming(PeerMessage(float(self._hold_angles[j]), -hc.tau_e_own))
+            hc.incoming(PeerMessage(float(held[j]), -hc.tau_e_own))
             out[j] = hc.step(float(theta[j]), float(omega[j]), float(f_hat[j])).current
             _, _, q, z, i = hc.state
             dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
@@ -601,7 +598,8 @@ class RealtimeNode:
         peer = [getattr(self._ctrl[j], "peer_theta", None) for j in self.joints]
         if any(p is None for p in peer):
             return cmd  # no leader angle yet: hold where the arm is
-        self._hold_angles = ramp.step(peer, theta)
+        self._hold_angles = ramp.step([float(p) for p in peer if p is not None],
+                                      [float(t) for t in theta])
         if ramp.done:
             self._resync = None
             self._hold_ctrl = None
@@ -662,7 +660,7 @@ class RealtimeNode:
             # steps so this node's step k still begins at t0 + k·T, like the peer's.
             self._k = min(pre, math.ceil(late / T))
         last_tele = 0
-        batch: list[list[float]] = []
+        batch: list[Sequence[float]] = []
         columns = list(self.record.columns)
         side = self.side
         n_joints = len(self.joints)

@@ -47,11 +47,10 @@ from encbilat.plant.nonlinear import (
 )
 from encbilat.trial.fhat import default_f_hat
 from encbilat.trial.record import NodeRecord, TrialRecord
-from encbilat.trial.runner import TrialResult
+from encbilat.trial.result import TrialResult
 
 if TYPE_CHECKING:
     from encbilat.trial.config import TrialConfig
-    from encbilat.trial.runner import TrialResult
 
 __all__ = [
     "IdentResult",

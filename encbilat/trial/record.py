@@ -125,7 +125,7 @@ def _columnar(columns: Sequence[str], data: Mapping[str, npt.ArrayLike]) -> dict
     for c in columns:
         if c not in data:
             continue
-        arr = np.asarray(data[c], dtype=_dtype(c))
+        arr: np.ndarray = np.asarray(data[c], dtype=_dtype(c))
         if arr.ndim != 1:
             raise ConfigError(f"record column {c!r}: expected 1-D data, got shape {arr.shape}")
         if n is None:
@@ -220,8 +220,10 @@ class _Columnar:
 
     def to_npz(self, path: str | Path) -> None:
         """Write a compressed .npz (one array per column, plus ``__meta__`` JSON)."""
+        arrays: dict[str, Any] = {"__meta__": np.array(json.dumps(_json_safe(self.meta))),
+                                  **self._data}
         np.savez_compressed(
-            path, __meta__=np.array(json.dumps(_json_safe(self.meta))), **self._data
+            path, **arrays
         )
 
     @staticmethod
@@ -324,7 +326,7 @@ class NodeRecordBuilder:
         """The :class:`NodeRecord` of every step appended so far."""
         if self._rows:
             cols = list(zip(*self._rows))
-            data = {c: cols[i] for i, c in enumerate(self.columns)}
+            data: dict[str, Sequence[Any]] = {c: cols[i] for i, c in enumerate(self.columns)}
         else:
             data = {c: [] for c in self.columns}
         return NodeRecord(self.role, data, self.meta)

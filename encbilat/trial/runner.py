@@ -5,7 +5,7 @@ Per step k, each side (:class:`SideCore`), exactly the seed's equations with zer
 
 1. read θ_k from its arm, ω_k by the pseudo-derivative, f̂_k = f̂(θ_k, ω_k);
 2. ``msg = ctrl.outgoing(θ_k)`` per joint, sent through the side's
-   :class:`~encbilat.trial.transport.Endpoint`;
+   :class:`~encbilat.link.peer.StepTransport`;
 3. receive the peer's messages, ``ctrl.incoming(peer_msg)``;
 4. ``out = ctrl.step(θ_k, ω_k, f̂_k)``; plant-side saturation of ``out.current``;
    ``arm.write_currents``; then both arms ``advance(T)``.
@@ -26,18 +26,19 @@ import math
 import random
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from encbilat.control.bilateral import controller_matrix, signal_bounds
 from encbilat.control.factory import JOINTS, SideKeys, build_side_controllers
 from encbilat.control.interface import JointController, PeerMessage, Role
-from encbilat.control.params import SEED_PITCH, SEED_YAW, ControllerParams
+from encbilat.control.params import CONTROLLER_PARAMS
 from encbilat.errors import ConfigError
+from encbilat.link.peer import StepTransport, StepTransportPairFactory, memory_pair
 from encbilat.node.side import Side, StepRow
 from encbilat.plant.arm import DEFAULT_ARM, ArmParams, SimulatedArm
-from encbilat.plant.driver import ArmDriver
+from encbilat.plant.driver import PREROLL_S, ArmDriver
 from encbilat.plant.environment import Block
 from encbilat.plant.nonlinear import FModel
 from encbilat.plant.operator import (
@@ -50,11 +51,15 @@ from encbilat.plant.operator import (
     Sine,
     Trajectory,
 )
+from encbilat.plant.terms import SpringTerm
 from encbilat.trial.config import TrialConfig
 from encbilat.trial.fhat import resolve_f_models
+from encbilat.trial.ident import run_ident_trial
+from encbilat.trial.metrics import compute_metrics
 from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder, TrialRecord
+from encbilat.trial.result import TrialResult
+from encbilat.trial.rotation import LockStepRotation
 from encbilat.trial.scenario import Scenario
-from encbilat.trial.transport import Endpoint, EndpointPairFactory, memory_pair
 
 __all__ = [
     "CONTROLLER_PARAMS",
@@ -63,30 +68,6 @@ __all__ = [
     "build_scene",
     "run_trial",
 ]
-
-#: Servo-on settling time on the brakes before t = 0 (s).
-PREROLL_S = 0.5
-#: Controller parameters per joint (seed Table II).
-CONTROLLER_PARAMS: dict[str, ControllerParams] = {"yaw": SEED_YAW, "pitch": SEED_PITCH}
-
-
-@dataclass
-class TrialResult:
-    """What :func:`run_trial` returns.
-
-    Attributes:
-        record: the merged :class:`~encbilat.trial.record.TrialRecord`.
-        metrics: JSON-able metrics (:func:`~encbilat.trial.metrics.compute_metrics`).
-        events: JSON-able event list (start, contact, saturation, stop, end...).
-        config: the configuration that ran.
-        nodes: the per-node records {"leader": ..., "follower": ...}.
-    """
-
-    record: TrialRecord
-    metrics: dict[str, Any]
-    events: list[dict[str, Any]]
-    config: TrialConfig
-    nodes: dict[str, Any] = field(default_factory=dict)
 
 
 class SideCore:
@@ -261,15 +242,13 @@ class _Tremor:
         self._value = 0.0
 
     def terms(self, t: float) -> Any:
-        from encbilat.plant.terms import SpringTerm
-
         self._value = 0.98 * self._value + 0.2 * self._rng.gauss(0.0, self.amplitude)
         return SpringTerm(0.0, 0.0, 0.0, 0.0, self._value)
 
 
 def _resolve_endpoints(
-    endpoints: EndpointPairFactory | tuple[Endpoint, Endpoint] | None,
-) -> tuple[Endpoint, Endpoint]:
+    endpoints: StepTransportPairFactory | tuple[StepTransport, StepTransport] | None,
+) -> tuple[StepTransport, StepTransport]:
     if endpoints is None:
         return memory_pair()
     if callable(endpoints):
@@ -285,7 +264,7 @@ def _cpu_ns() -> int:
     return time.thread_time_ns()
 
 
-def _recv_step(ep: Endpoint, step: int) -> dict[str, PeerMessage] | None:
+def _recv_step(ep: StepTransport, step: int) -> dict[str, PeerMessage] | None:
     """The peer's messages for ``step``: older ones are skipped; None if absent."""
     while True:
         got = ep.recv()
@@ -322,7 +301,7 @@ def run_trial(
     *,
     progress: Callable[[float], None] | None = None,
     stop: threading.Event | None = None,
-    endpoints: EndpointPairFactory | tuple[Endpoint, Endpoint] | None = None,
+    endpoints: StepTransportPairFactory | tuple[StepTransport, StepTransport] | None = None,
     arm: ArmParams = DEFAULT_ARM,
     group: Any = None,
 ) -> TrialResult:
@@ -350,8 +329,6 @@ def run_trial(
         raise ConfigError(f"run_trial: expected a TrialConfig, got {type(config).__name__}")
     sc = config.resolved_scenario()
     if sc.is_ident:
-        from encbilat.trial.ident import run_ident_trial
-
         return run_ident_trial(config, progress=progress, stop=stop, arm=arm)
     T = config.period_s
     n = config.n_steps()
@@ -372,8 +349,6 @@ def run_trial(
         ctrl_l = build_side_controllers("encrypted", "leader", phis, keys=keys_l, **kw)
         ctrl_f = build_side_controllers("encrypted", "follower", phis, keys=keys_f, **kw)
         if config.rotate_every_steps is not None:
-            from encbilat.trial.rotation import LockStepRotation
-
             rotation = LockStepRotation(keys_l.own.group, config.rotate_every_steps,
                                         {"leader": ctrl_l, "follower": ctrl_f})  # fmt: skip
         del keys_l, keys_f  # the plant sides hold the secrets from here on
@@ -474,7 +449,7 @@ def run_trial(
     wall = time.perf_counter() - wall0
     node_l, node_f = rec_l.build(), rec_f.build()
     if extras_rows:
-        cols = list(zip(*extras_rows))
+        cols: list[Sequence[Any]] = list(zip(*extras_rows))
     else:
         cols = [[], [], [], [], []]
     extras = {
@@ -501,7 +476,6 @@ def run_trial(
     events.append({"step": len(node_l), "t": len(node_l) * T, "event": "end", "wall_s": wall})
     if progress is not None:
         progress(1.0)
-    from encbilat.trial.metrics import compute_metrics
 
     metrics = compute_metrics(record)
     metrics["realtime_factor"] = trial_meta["realtime_factor"]

@@ -16,15 +16,17 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI, HTTPException, Path, Response, WebSocket, status
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Response, WebSocket, status
+from fastapi.responses import RedirectResponse
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import HTTPConnection, Request
 
 from server import crud
-from server.deps import AppContext, CtxDep, ViewerDep
+from server.deps import AppContext, CtxDep, ViewerDep, get_principal, require_role
 from server.scene_replay import ReplayLimit, ReplayManager, ReplaySession
 from server.schemas import DbId
+from server.viser_proxy import relay_http, relay_ws
 
 __all__ = ["mount_replay_relay", "replays", "router"]
 
@@ -150,11 +152,7 @@ def mount_replay_relay(app: FastAPI, ctx: AppContext) -> None:
     own access key upstream, checks the WebSocket's Origin, and forwards only camera
     messages from the browser (a replay commands nothing).
     """
-    from fastapi import Depends
-    from fastapi.responses import RedirectResponse
 
-    from server.deps import get_principal, require_role
-    from server.viser_proxy import relay_http, relay_ws
 
     viewer = require_role("viewer")
     sub = APIRouter(dependencies=[Depends(viewer)], include_in_schema=False)
