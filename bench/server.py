@@ -221,7 +221,7 @@ def fault_case(tmp: Path, *, repeats: int = 3, duration: float = 10.0, period: f
     nodes' recovery files, restart on the same database, and compare the run's stored
     samples with the steps of the nodes' own records merged (what they recorded).
     """
-    from encbilat.trial.record import NodeRecord, TrialRecord
+    from encbilat.record import NodeRecord, TrialRecord
 
     db = tmp / "fault.db"
     rec_dir = tmp / "recovery"

@@ -2,7 +2,7 @@
 
 :class:`StepRow` holds one period's values; :meth:`StepRow.columns` derives the column
 names from its fields × the arm's joints (per-joint fields become ``<field>_<joint>``):
-that is :data:`encbilat.trial.record.NODE_COLUMNS`. It sits at the bottom layer (next
+that is :data:`encbilat.record.NODE_COLUMNS`. It sits at the bottom layer (next
 to :mod:`encbilat.errors`) so that the node, which writes rows, and the trial record,
 which stores them, both point down to it.
 

@@ -50,7 +50,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from encbilat.trial.record import column_meta
+from encbilat.record import column_meta
 from server import crud
 
 log = logging.getLogger(__name__)

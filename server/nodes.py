@@ -51,9 +51,9 @@ from encbilat.crypto import generate_group
 from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
 from encbilat.node.safety import SafetyState
+from encbilat.record import NodeRecord, TrialRecord
 from encbilat.trial import TrialConfig
 from encbilat.trial.metrics import compute_metrics
-from encbilat.trial.record import NodeRecord, TrialRecord
 from encbilat.trial.runner import build_scene
 from server.realtime import RealtimeSink, RealtimeUnavailable
 

@@ -6,7 +6,7 @@ File names: ``run-<id>[-<suffix>].csv`` or ``.npz`` in the ``recovery_dir`` sett
   ``t``), then one row of numbers per step (``nan`` allowed, blank = nan).
 - NPZ: either arrays ``columns`` (strings) and ``data`` (``(n, len(columns))``
   float64), optionally ``metrics`` and ``events`` (JSON strings) — what batch workers
-  write — or the :mod:`encbilat.trial.record` format (one 1-D array per column plus
+  write — or the :mod:`encbilat.record` format (one 1-D array per column plus
   ``__meta__``), what ``NodeRecord.to_npz`` / ``TrialRecord.to_npz`` write.
 
 :func:`import_recovery_files` merges every row whose step is not stored yet into the
@@ -77,7 +77,7 @@ def read_recovery_file(path: Path) -> tuple[list[str], np.ndarray, list[dict[str
                 columns = [str(c) for c in z["columns"]]
                 data = np.asarray(z["data"], dtype=np.float64)
                 events = json.loads(str(z["events"])) if "events" in z.files else []
-            else:  # encbilat.trial.record format: one 1-D array per column + __meta__
+            else:  # encbilat.record format: one 1-D array per column + __meta__
                 columns = [k for k in z.files if k != "__meta__"]
                 arrays = [np.asarray(z[c], dtype=np.float64).reshape(-1) for c in columns]
                 if len({a.shape[0] for a in arrays}) > 1:

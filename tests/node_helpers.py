@@ -33,7 +33,7 @@ from encbilat.node.pair import (  # noqa: F401 - re-exported for the node tests
     tracking_error_deg,
     wall_times,
 )
-from encbilat.trial.record import NodeRecord
+from encbilat.record import NodeRecord
 
 BOUND_DEG = {"yaw": 1.0, "pitch": 2.0}
 REPO = Path(__file__).resolve().parent.parent

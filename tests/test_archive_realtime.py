@@ -25,7 +25,7 @@ import uvicorn
 from test_server_fakes import LabServer, free_port, wait_for, wait_run
 
 from encbilat.node.safety import SafetyState
-from encbilat.trial.record import NodeRecord, TrialRecord
+from encbilat.record import NodeRecord, TrialRecord
 from server import auth
 from server.app import create_app
 from server.settings import Settings

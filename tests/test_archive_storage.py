@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from encbilat.trial.record import SCENE_COLUMNS, NodeRecord, TrialRecord
+from encbilat.record import SCENE_COLUMNS, NodeRecord, TrialRecord
 from server import crud
 from server.settings import Settings
 from server.storage import Storage, StorageUnavailable

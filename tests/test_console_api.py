@@ -11,7 +11,7 @@ import httpx
 import pytest
 from test_server_fakes import COLUMNS, LabServer, lab, wait_run
 
-from encbilat.trial.record import TRIAL_COLUMNS, column_meta
+from encbilat.record import TRIAL_COLUMNS, column_meta
 
 __all__ = ["lab"]
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from encbilat.plant.nonlinear import CableFrictionModel, GravityFrictionModel
-from encbilat.trial.record import column_meta
+from encbilat.record import column_meta
 
 pytestmark = pytest.mark.browser
 browser = bh.browser  # one browser per session

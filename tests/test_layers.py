@@ -36,21 +36,18 @@ OPTIONAL_HEAVY = {
 # the test fails when one is added, and when one is fixed (delete its entry then).
 # - crypto/bench.py: ``node_period`` builds both sides' controllers (control/, plant/);
 #   it belongs above node (e.g. in encbilat/node/bench.py).
-# - node/loop.py, node/pair.py: the node's record builder lives in trial/record.py.
 # - node/plant.py: the node's simulated arm and f̂ come from trial's scene builder.
 KNOWN_UPWARD: dict[str, set[str]] = {
     "encbilat/crypto/bench.py": {"encbilat.control", "encbilat.control.factory",
                                  "encbilat.control.params", "encbilat.control.preflight",
                                  "encbilat.plant.arm"},
-    "encbilat/node/loop.py": {"encbilat.trial.record"},
-    "encbilat/node/pair.py": {"encbilat.trial.record"},
     "encbilat/node/plant.py": {"encbilat.trial", "encbilat.trial.fhat",
                                "encbilat.trial.runner"},
 }
 
-# Bottom-layer value types next to errors/types: the record row and the safety states,
-# which the node, the trial record and the server all share.
-BOTTOM = {"steprow", "safety_state"}
+# Bottom-layer value types next to errors/types: the record row, the records and the
+# safety states, which the node, the trial and the server all share.
+BOTTOM = {"steprow", "safety_state", "record"}
 
 
 def _layer(module: str) -> str | None:

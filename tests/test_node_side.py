@@ -9,8 +9,8 @@ from encbilat.control.interface import PeerMessage
 from encbilat.control.params import SEED_YAW
 from encbilat.control.plain import PlainJointController
 from encbilat.node.side import Side
+from encbilat.record import NODE_COLUMNS
 from encbilat.steprow import StepRow
-from encbilat.trial.record import NODE_COLUMNS
 
 #: The record's columns as main wrote them literally before StepRow (format unchanged).
 _SEED_COLUMNS = (

@@ -12,7 +12,7 @@ import numpy as np
 from test_server_fakes import LabServer, wait_for, wait_run
 
 from encbilat.node.safety import SafetyState
-from encbilat.trial.record import NodeRecord, TrialRecord
+from encbilat.record import NodeRecord, TrialRecord
 
 REAL_BACKEND = "server.trials:EncbilatTrialBackend"
 RT = {"scenario": "free-motion", "kind": "realtime", "mode": "encrypted",

@@ -24,7 +24,7 @@ from test_server_fakes import LabServer, wait_for, wait_run
 
 from encbilat.node.safety import SafetyState
 from encbilat.plant.kinematics import forward
-from encbilat.trial.record import NodeRecord, TrialRecord
+from encbilat.record import NodeRecord, TrialRecord
 from server.live import LiveMessage
 from server.scene import default_T_world_base
 from server.scene_wire import ViserWireClient

@@ -26,7 +26,7 @@ import pytest
 from test_server_fakes import LabServer
 
 from encbilat.client import Lab
-from encbilat.trial.record import column_meta
+from encbilat.record import column_meta
 from server import crud
 from server.export import column_units, csv_header, unit_of
 from server.storage import Storage

@@ -142,7 +142,7 @@ def test_recovery_import_csv_and_npz(st: Storage, tmp_path: Path) -> None:
     (rec / f"run-{r_csv}-leader.csv").write_text("\n".join(lines) + "\n")
     write_recovery_npz(rec / f"run-{r_npz}-batch.npz", COLS, data, events=[
         {"step": 3, "kind": "fault", "detail": {"x": 1}}])
-    # the encbilat.trial.record NPZ layout: one array per column + __meta__
+    # the encbilat.record NPZ layout: one array per column + __meta__
     np.savez(rec / f"run-{r_rec}.npz", __meta__=np.array("{}"),
              **{c: data[:, i] for i, c in enumerate(COLS)})
     (rec / "unrelated.txt").write_text("x")

@@ -62,8 +62,8 @@ from encbilat.node.resync import ResyncRamp
 from encbilat.node.rotation import KeyRotation, RotationState
 from encbilat.node.safety import SafetyMonitor, SafetyState
 from encbilat.node.side import Side
+from encbilat.record import NodeRecordBuilder
 from encbilat.steprow import JOINTS
-from encbilat.trial.record import NodeRecordBuilder
 
 __all__ = ["JOINTS", "DeadlineMisses", "NodeResult", "RealtimeNode"]
 
@@ -78,7 +78,7 @@ class NodeResult:
     """What a node hands its supervisor at the end of a trial."""
 
     role: str
-    record: Any  # encbilat.trial.record.NodeRecord
+    record: Any  # encbilat.record.NodeRecord
     events: list[dict]
     link: dict[str, int]
     counters: dict[str, int]

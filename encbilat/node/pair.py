@@ -33,7 +33,7 @@ from encbilat.crypto.group import generate_group
 from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
 from encbilat.node.safety import SafetyState
-from encbilat.trial.record import NodeRecord
+from encbilat.record import NodeRecord
 
 __all__ = ["ESTOP_CODE", "HOLD_CODE", "RUN_CODE", "NodePair", "NodeProc",
            "fresh_group_json", "pair_configs", "realtime_mask",

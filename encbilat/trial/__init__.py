@@ -9,13 +9,13 @@ Example:
 
 from encbilat.link.peer import StepTransport as StepTransport
 from encbilat.link.peer import memory_pair as memory_pair
+from encbilat.record import NODE_COLUMNS as NODE_COLUMNS
+from encbilat.record import TRIAL_COLUMNS as TRIAL_COLUMNS
+from encbilat.record import NodeRecord as NodeRecord
+from encbilat.record import NodeRecordBuilder as NodeRecordBuilder
+from encbilat.record import TrialRecord as TrialRecord
 from encbilat.trial.config import TrialConfig as TrialConfig
 from encbilat.trial.metrics import compute_metrics as compute_metrics
-from encbilat.trial.record import NODE_COLUMNS as NODE_COLUMNS
-from encbilat.trial.record import TRIAL_COLUMNS as TRIAL_COLUMNS
-from encbilat.trial.record import NodeRecord as NodeRecord
-from encbilat.trial.record import NodeRecordBuilder as NodeRecordBuilder
-from encbilat.trial.record import TrialRecord as TrialRecord
 from encbilat.trial.runner import SideCore as SideCore
 from encbilat.trial.runner import TrialResult as TrialResult
 from encbilat.trial.runner import run_trial as run_trial

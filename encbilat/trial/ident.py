@@ -45,8 +45,8 @@ from encbilat.plant.nonlinear import (
     FModel,
     GravityFrictionModel,
 )
+from encbilat.record import NodeRecord, TrialRecord
 from encbilat.trial.fhat import default_f_hat
-from encbilat.trial.record import NodeRecord, TrialRecord
 from encbilat.trial.result import TrialResult
 
 if TYPE_CHECKING:

@@ -1,4 +1,4 @@
-"""Metrics of a run, computed from its :class:`~encbilat.trial.record.TrialRecord` only.
+"""Metrics of a run, computed from its :class:`~encbilat.record.TrialRecord` only.
 
 Keys (JSON-able; ``None`` where a metric does not apply, e.g. δ in plaintext mode):
 
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from encbilat.trial.record import TrialRecord
+from encbilat.record import TrialRecord
 
 __all__ = ["compute_metrics"]
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from encbilat.record import TrialRecord
     from encbilat.trial.config import TrialConfig
-    from encbilat.trial.record import TrialRecord
 
 __all__ = ["TrialResult"]
 
@@ -23,7 +23,7 @@ class TrialResult:
     """What :func:`run_trial` returns.
 
     Attributes:
-        record: the merged :class:`~encbilat.trial.record.TrialRecord`.
+        record: the merged :class:`~encbilat.record.TrialRecord`.
         metrics: JSON-able metrics (:func:`~encbilat.trial.metrics.compute_metrics`).
         events: JSON-able event list (start, contact, saturation, stop, end...).
         config: the configuration that ran.

@@ -52,11 +52,11 @@ from encbilat.plant.operator import (
     Trajectory,
 )
 from encbilat.plant.terms import SpringTerm
+from encbilat.record import NODE_COLUMNS, NodeRecordBuilder, TrialRecord
 from encbilat.trial.config import TrialConfig
 from encbilat.trial.fhat import resolve_f_models
 from encbilat.trial.ident import run_ident_trial
 from encbilat.trial.metrics import compute_metrics
-from encbilat.trial.record import NODE_COLUMNS, NodeRecordBuilder, TrialRecord
 from encbilat.trial.result import TrialResult
 from encbilat.trial.rotation import LockStepRotation
 from encbilat.trial.scenario import Scenario

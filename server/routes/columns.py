@@ -6,7 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
 
-from encbilat.trial.record import NODE_COLUMNS, TRIAL_COLUMNS, column_meta
+from encbilat.record import NODE_COLUMNS, TRIAL_COLUMNS, column_meta
 from server import crud
 from server.deps import DbDep, ViewerDep
 from server.schemas import DbId
