@@ -74,8 +74,10 @@ class LabProcess:
         self.args = list(args)
         self.cwd = Path(cwd) if cwd is not None else self.workdir
         self.port = 0
-        self.token = ""
-        self.lines: list[str] = []  # the server's output, the admin token redacted
+        self.token: str | None = None
+        # The server's output as printed (tests check that the admin token appears exactly
+        # once); :meth:`log_tail`, which goes into error messages, redacts it.
+        self.lines: list[str] = []
         self.proc: subprocess.Popen[str] | None = None
 
     @property
@@ -84,8 +86,8 @@ class LabProcess:
         return f"http://127.0.0.1:{self.port}"
 
     @property
-    def admin_token(self) -> str:
-        """The admin token the server printed at its first start (``""`` if none)."""
+    def admin_token(self) -> str | None:
+        """The admin token the server printed at its first start (``None`` if none)."""
         return self.token
 
     def start(self, timeout_s: float = 60.0) -> LabProcess:
@@ -117,7 +119,7 @@ class LabProcess:
             m = _TOKEN.search(line)
             if m:
                 self.token = m.group(1)
-            self.lines.append(_TOKEN.sub("admin token: ebt_<redacted>", line))
+            self.lines.append(line)
 
     def _healthy(self) -> bool:
         # "console at" is printed after the token: once it is there, the token is read.
@@ -132,7 +134,7 @@ class LabProcess:
 
     def log_tail(self, n: int = 40) -> str:
         """The last ``n`` lines of the server's output (token redacted)."""
-        return "".join(self.lines[-n:])
+        return _TOKEN.sub("admin token: ebt_<redacted>", "".join(self.lines[-n:]))
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> int:
         """Signal the server, wait for it (kill after ``timeout_s``); its exit code."""

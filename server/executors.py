@@ -34,7 +34,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Protocol
 
-from encbilat import __version__
+import encbilat
 from encbilat import __version__ as _VERSION
 from server.trials import load_backend
 from server.worker import worker_main
@@ -141,7 +141,8 @@ def run_trial_task(backend_spec: str, run_id: int, config: dict[str, Any]) -> di
     finally:
         done.set()
 
-    return {"run_id": run_id, "encbilat_version": __version__,
+    # read at call time, in the worker: the version that worker's install actually runs
+    return {"run_id": run_id, "encbilat_version": encbilat.__version__,
             "columns": list(out.columns), "data": out.data,
             "metrics": out.metrics, "events": out.events, "stopped": bool(out.stopped),
             "keys": out.keys, "worker": worker.address}
