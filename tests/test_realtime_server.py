@@ -156,7 +156,17 @@ def test_realtime_trial_on_websocket_then_stop(lab: LabServer, op: httpx.Client)
     rows = np.array(js["rows"], dtype=float)
     assert rows.shape[0] == len(merged)
     step = rows[:, cols.index("step")]
-    np.testing.assert_array_equal(step, np.arange(len(merged)))
+    # The archive holds exactly the steps both nodes recorded. A node that stalls longer
+    # than a period skips those periods (not recorded, counted in skipped_periods); only
+    # then may the step column have gaps, and never more than the periods skipped.
+    np.testing.assert_array_equal(step, np.asarray(merged["step"], float))
+    assert np.all(np.diff(step) >= 1)
+    skipped = sum(run["metrics"]["skipped_periods_by_node"].values())
+    assert run["metrics"]["skipped_periods"] == skipped
+    gaps = int(step[-1] - step[0] + 1 - len(step))
+    assert step[0] <= skipped and gaps <= skipped, (step[0], gaps, skipped)
+    if skipped == 0:
+        np.testing.assert_array_equal(step, np.arange(len(merged)))
     np.testing.assert_allclose(rows[:, cols.index("theta_f_yaw")],
                                np.asarray(merged["theta_f_yaw"], float), rtol=0, atol=1e-12)
     assert "deadline_misses" in run["metrics"]
