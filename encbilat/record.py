@@ -45,56 +45,99 @@ __all__ = [
     "TrialRecord",
     "column_meta",
     "contact_columns",
+    "is_int_column",
+    "joints_of",
+    "node_columns",
+    "scene_columns",
+    "trial_columns",
 ]
 
 Array = npt.NDArray[Any]
 
-#: Per-node columns, in order: :class:`~encbilat.steprow.StepRow`'s fields × the joints.
-NODE_COLUMNS: tuple[str, ...] = StepRow.columns(JOINTS)
-#: Columns stored as integers (default 0); all others are float (default NaN).
+_SIDE_KEYS = ("l", "f")
+# per-joint quantities of the trial CSV's leading block: trial name -> node name
+_TRIAL_LEAD: tuple[tuple[str, str], ...] = (("theta", "theta"), ("tau", "tau_e"), ("i", "i"),
+                                            ("delta", "delta"))  # fmt: skip
+# per-joint node quantities carried into the trial record after the leading block
+_TRIAL_EXTRA_PER_JOINT = ("omega", "i_cmd", "tau_d", "f_hat", "sat")
+_TRIAL_EXTRA_PER_SIDE = ("deadline_miss", "stale_input", "jitter_ms", "key_epoch")
+_INT_FIXED = frozenset({"step", "deadline_miss", "stale_input", "safety_state", "key_epoch",
+                        "contact", "deadline_miss_l", "deadline_miss_f", "stale_input_l",
+                        "stale_input_f", "key_epoch_l", "key_epoch_f"})  # fmt: skip
+
+
+def node_columns(joints: Sequence[str] = JOINTS) -> tuple[str, ...]:
+    """Per-node columns for an arm's joints: :class:`~encbilat.steprow.StepRow` × joints."""
+    return StepRow.columns(joints)
+
+
+def trial_columns(joints: Sequence[str] = JOINTS) -> tuple[str, ...]:
+    """The trial CSV's leading columns for these joints, in order: ``t``, then θ, τ̂_e, i,
+    δ per joint and side, then the compute times."""
+    out = ["t"]
+    for q, _ in _TRIAL_LEAD:
+        out += [f"{q}_{s}_{j}" for j in joints for s in _SIDE_KEYS]
+    return (*out, "compute_ms_l", "compute_ms_f")
+
+
+def scene_columns(joints: Sequence[str] = JOINTS) -> tuple[str, ...]:
+    """The scene columns of a trial record for these joints (see :data:`SCENE_COLUMNS`)."""
+    return (*(f"target_l_{j}" for j in joints), "push_nm", "contact", "sink_deg")
+
+
+def is_int_column(col: str) -> bool:
+    """Whether a record column is stored as an integer (flags, counters, steps)."""
+    return col in _INT_FIXED or col.startswith("sat_")
+
+
+def joints_of(columns: Iterable[str]) -> tuple[str, ...]:
+    """The joint names of a trial record's columns (from its ``theta_l_<joint>`` columns),
+    in column order; a node record's from its ``theta_<joint>`` columns."""
+    cols = list(columns)
+    out = tuple(c[len("theta_l_"):] for c in cols if c.startswith("theta_l_"))
+    if not out:
+        out = tuple(c[len("theta_"):] for c in cols
+                    if c.startswith("theta_") and c[6:8] not in ("l_", "f_"))  # fmt: skip
+    return out
+
+
+def _trial_from_node(joints: Sequence[str]) -> dict[str, tuple[str, str]]:
+    """trial column -> (side, node column) for the merged leading part."""
+    m: dict[str, tuple[str, str]] = {"t": ("l", "t")}
+    for q, nq in _TRIAL_LEAD:
+        for j in joints:
+            for s in _SIDE_KEYS:
+                m[f"{q}_{s}_{j}"] = (s, f"{nq}_{j}")
+    m["compute_ms_l"] = ("l", "compute_ms")
+    m["compute_ms_f"] = ("f", "compute_ms")
+    return m
+
+
+def _trial_extra_from_node(joints: Sequence[str]) -> tuple[tuple[str, str, str], ...]:
+    return tuple(
+        (f"{name}_{s}_{j}", s, f"{name}_{j}")
+        for name in _TRIAL_EXTRA_PER_JOINT for s in _SIDE_KEYS for j in joints
+    ) + tuple((f"{name}_{s}", s, name) for name in _TRIAL_EXTRA_PER_SIDE for s in _SIDE_KEYS)
+
+
+#: Per-node columns of the seed arm, in order: :class:`~encbilat.steprow.StepRow`'s
+#: fields × the joints (:func:`node_columns` for any arm).
+NODE_COLUMNS: tuple[str, ...] = node_columns(JOINTS)
+#: The seed arm's integer columns (default 0); all others are float (default NaN).
+#: Any arm: :func:`is_int_column`.
 INT_COLUMNS: frozenset[str] = frozenset(
-    {"step", "sat_yaw", "sat_pitch", "deadline_miss", "stale_input", "safety_state",
-     "key_epoch", "contact", "sat_l_yaw", "sat_l_pitch", "sat_f_yaw", "sat_f_pitch",
-     "deadline_miss_l", "deadline_miss_f", "stale_input_l", "stale_input_f",
-     "key_epoch_l", "key_epoch_f"}
+    c for c in (*NODE_COLUMNS, *_INT_FIXED,
+                *(f"sat_{s}_{j}" for s in _SIDE_KEYS for j in JOINTS)) if is_int_column(c)
 )  # fmt: skip
-#: The trial CSV's leading columns, exactly in this order.
-TRIAL_COLUMNS: tuple[str, ...] = (
-    "t",
-    "theta_l_yaw", "theta_f_yaw", "theta_l_pitch", "theta_f_pitch",
-    "tau_l_yaw", "tau_f_yaw", "tau_l_pitch", "tau_f_pitch",
-    "i_l_yaw", "i_f_yaw", "i_l_pitch", "i_f_pitch",
-    "delta_l_yaw", "delta_f_yaw", "delta_l_pitch", "delta_f_pitch",
-    "compute_ms_l", "compute_ms_f",
-)  # fmt: skip
-# trial column -> (side, node column) for the merged part
-_TRIAL_FROM_NODE: dict[str, tuple[str, str]] = {"t": ("l", "t")}
-for _ax in ("yaw", "pitch"):
-    for _s in ("l", "f"):
-        _TRIAL_FROM_NODE[f"theta_{_s}_{_ax}"] = (_s, f"theta_{_ax}")
-        _TRIAL_FROM_NODE[f"tau_{_s}_{_ax}"] = (_s, f"tau_e_{_ax}")
-        _TRIAL_FROM_NODE[f"i_{_s}_{_ax}"] = (_s, f"i_{_ax}")
-        _TRIAL_FROM_NODE[f"delta_{_s}_{_ax}"] = (_s, f"delta_{_ax}")
-_TRIAL_FROM_NODE["compute_ms_l"] = ("l", "compute_ms")
-_TRIAL_FROM_NODE["compute_ms_f"] = ("f", "compute_ms")
+#: The seed arm's trial CSV leading columns, exactly in this order (:func:`trial_columns`).
+TRIAL_COLUMNS: tuple[str, ...] = trial_columns(JOINTS)
 #: Scene columns of every trial record, right after the node extras: the leader's hand
-#: target (rad), the operator's push (Nm), the contact flag and the follower's sink into
-#: the block (deg). ONE definition for the lock-step runner and the real-time nodes:
-#: contact and sink are functions of the follower's recorded angle and the block only
-#: (:func:`contact_columns`), so both paths compute them the same way.
-SCENE_COLUMNS: tuple[str, ...] = ("target_l_yaw", "target_l_pitch", "push_nm", "contact",
-                                  "sink_deg")
-# extra node columns carried into the trial record (after TRIAL_COLUMNS)
-_TRIAL_EXTRA_FROM_NODE: tuple[tuple[str, str, str], ...] = tuple(
-    (f"{name}_{s}_{ax}", s, f"{name}_{ax}")
-    for name in ("omega", "i_cmd", "tau_d", "f_hat", "sat")
-    for s in ("l", "f")
-    for ax in ("yaw", "pitch")
-) + tuple(
-    (f"{name}_{s}", s, name)
-    for name in ("deadline_miss", "stale_input", "jitter_ms", "key_epoch")
-    for s in ("l", "f")
-)
+#: target per joint (rad), the operator's push (Nm), the contact flag and the follower's
+#: sink into the block (deg); the seed arm's here, :func:`scene_columns` for any arm. ONE
+#: definition for the lock-step runner and the real-time nodes: contact and sink are
+#: functions of the follower's recorded angle and the block only (:func:`contact_columns`),
+#: so both paths compute them the same way.
+SCENE_COLUMNS: tuple[str, ...] = scene_columns(JOINTS)
 
 
 def contact_columns(theta_f: npt.ArrayLike, block: Any) -> dict[str, Array]:
@@ -112,11 +155,11 @@ def contact_columns(theta_f: npt.ArrayLike, block: Any) -> dict[str, Array]:
 
 
 def _dtype(col: str) -> type:
-    return np.int64 if col in INT_COLUMNS else np.float64
+    return np.int64 if is_int_column(col) else np.float64
 
 
 def _default(col: str) -> float:
-    return 0 if col in INT_COLUMNS else math.nan
+    return 0 if is_int_column(col) else math.nan
 
 
 def _columnar(columns: Sequence[str], data: Mapping[str, npt.ArrayLike]) -> dict[str, Array]:
@@ -166,7 +209,7 @@ def _read_csv(path: str | Path) -> tuple[list[str], dict[str, Array]]:
     data: dict[str, Array] = {}
     for j, c in enumerate(columns):
         vals = [r[j] for r in rows]
-        if c in INT_COLUMNS:
+        if is_int_column(c):
             data[c] = np.array([int(float(v)) for v in vals], dtype=np.int64)
         else:
             data[c] = np.array([float(v) for v in vals], dtype=np.float64)
@@ -239,18 +282,25 @@ class NodeRecord(_Columnar):
 
     Args:
         role: "leader" or "follower".
-        data: column → values; missing :data:`NODE_COLUMNS` get defaults; extra
+        data: column → values; missing :func:`node_columns` get defaults; extra
             columns are kept after them.
-        meta: JSON-able metadata (period, mode, ...).
+        meta: JSON-able metadata (period, mode, ``joints``...).
+        joints: the arm's joint names; default ``meta["joints"]``, else the joints of
+            ``data``'s ``theta_<joint>`` columns, else the seed's.
     """
 
     def __init__(
-        self, role: str, data: Mapping[str, npt.ArrayLike], meta: dict[str, Any] | None = None
+        self, role: str, data: Mapping[str, npt.ArrayLike], meta: dict[str, Any] | None = None,
+        *, joints: Sequence[str] | None = None,
     ) -> None:
         self.role = role
-        extra = [c for c in data if c not in NODE_COLUMNS]
-        self._data = _columnar(list(NODE_COLUMNS) + extra, data)
         self.meta = dict(meta or {})
+        if joints is None:
+            joints = self.meta.get("joints") or joints_of(data) or JOINTS
+        self.joints = tuple(joints)
+        cols = node_columns(self.joints)
+        extra = [c for c in data if c not in cols]
+        self._data = _columnar(list(cols) + extra, data)
         self.meta.setdefault("role", role)
 
     @classmethod
@@ -277,7 +327,7 @@ class NodeRecord(_Columnar):
                 "t_end": float(self["t"][-1]) if n else 0.0,
                 "compute_ms_mean": float(finite.mean()) if finite.size else None,
                 "compute_ms_p99": float(np.percentile(finite, 99)) if finite.size else None,
-                "saturated_steps": int(self["sat_yaw"].sum() + self["sat_pitch"].sum()),
+                "saturated_steps": int(sum(self[f"sat_{j}"].sum() for j in self.joints)),
                 "deadline_misses": int(self["deadline_miss"].sum()),
                 "stale_inputs": int(self["stale_input"].sum()),
             }
@@ -329,26 +379,33 @@ class NodeRecordBuilder:
             data: dict[str, Sequence[Any]] = {c: cols[i] for i, c in enumerate(self.columns)}
         else:
             data = {c: [] for c in self.columns}
-        return NodeRecord(self.role, data, self.meta)
+        return NodeRecord(self.role, data, self.meta, joints=joints_of(self.columns) or None)
 
 
 class TrialRecord(_Columnar):
     """Both sides merged by step: :data:`TRIAL_COLUMNS` first, then extra columns.
 
     Args:
-        data: column → values; all of :data:`TRIAL_COLUMNS` are required.
-        meta: JSON-able metadata (scenario, period, mode, ...).
+        data: column → values; all of :func:`trial_columns` (of the joints) are required.
+        meta: JSON-able metadata (scenario, period, mode, ``joints``...).
+        joints: the arm's joint names; default ``meta["joints"]``, else the joints of
+            ``data``'s ``theta_l_<joint>`` columns, else the seed's.
     """
 
     def __init__(
-        self, data: Mapping[str, npt.ArrayLike], meta: dict[str, Any] | None = None
+        self, data: Mapping[str, npt.ArrayLike], meta: dict[str, Any] | None = None,
+        *, joints: Sequence[str] | None = None,
     ) -> None:
-        missing = [c for c in TRIAL_COLUMNS if c not in data]
+        self.meta = dict(meta or {})
+        if joints is None:
+            joints = self.meta.get("joints") or joints_of(data) or JOINTS
+        self.joints = tuple(joints)
+        lead = trial_columns(self.joints)
+        missing = [c for c in lead if c not in data]
         if missing:
             raise ConfigError(f"TrialRecord: missing column(s) {missing}")
-        extra = [c for c in data if c not in TRIAL_COLUMNS]
-        self._data = _columnar(list(TRIAL_COLUMNS) + extra, data)
-        self.meta = dict(meta or {})
+        extra = [c for c in data if c not in lead]
+        self._data = _columnar(list(lead) + extra, data)
 
     @classmethod
     def from_nodes(
@@ -360,6 +417,7 @@ class TrialRecord(_Columnar):
         *,
         block: Any = None,
         block_axis: str = "yaw",
+        joints: Sequence[str] | None = None,
     ) -> TrialRecord:
         """Merge by step (steps present in both); ``extras`` are indexed like ``leader``.
 
@@ -367,15 +425,18 @@ class TrialRecord(_Columnar):
         lock-step runner), else ``contact``/``sink_deg`` from ``block`` on
         ``block_axis`` via :func:`contact_columns` (the real-time nodes) and NaN targets.
         """
+        if joints is None:
+            joints = leader.joints if isinstance(leader, NodeRecord) else JOINTS
+        joints = tuple(joints)
         sl, sf = leader["step"], follower["step"]
         common, il, jf = np.intersect1d(sl, sf, assume_unique=False, return_indices=True)
         side = {"l": (leader, il), "f": (follower, jf)}
         data: dict[str, Array] = {}
-        for col, (s, ncol) in _TRIAL_FROM_NODE.items():
+        for col, (s, ncol) in _trial_from_node(joints).items():
             rec, idx = side[s]
             data[col] = rec[ncol][idx]
         data["step"] = common
-        for col, s, ncol in _TRIAL_EXTRA_FROM_NODE:
+        for col, s, ncol in _trial_extra_from_node(joints):
             rec, idx = side[s]
             data[col] = rec[ncol][idx]
         for col, vals in (extras or {}).items():
@@ -388,11 +449,11 @@ class TrialRecord(_Columnar):
             data[col] = arr[il]
         derived = {} if "contact" in data else \
             contact_columns(data[f"theta_f_{block_axis}"], block)
-        for col in SCENE_COLUMNS:  # always all of them, in this order
+        for col in scene_columns(joints):  # always all of them, in this order
             if col not in data:
                 data[col] = derived.get(col, np.full(common.shape[0], _default(col),
                                                      dtype=_dtype(col)))
-        return cls(data, meta)
+        return cls(data, meta, joints=joints)
 
     @classmethod
     def from_csv(cls, path: str | Path) -> TrialRecord:
@@ -449,26 +510,43 @@ _SIDES = {"l": "leader", "f": "follower"}
 _PRIMARY = frozenset({"theta", "tau", "tau_e", "i", "delta", "compute_ms", "sink_deg"})
 
 
+# per-joint quantities: their columns end in _<joint> (or _<side>_<joint>)
+_PER_JOINT_Q = ("theta", "omega", "i", "i_cmd", "tau", "tau_e", "tau_d", "delta", "f_hat",
+                "sat", "target")  # fmt: skip
+# longest first, so "tau_e_yaw" is τ̂e of yaw, not "tau" with a joint "e_yaw"
+_BY_LENGTH = sorted(_QUANTITIES, key=len, reverse=True)
+
+
 def _parse_column(name: str) -> tuple[str | None, str | None, str | None]:
-    """``name`` → (quantity, side, joint); quantity None when the name is not known."""
-    base, joint = name, None
-    for ax in ("yaw", "pitch"):
-        if base.endswith(f"_{ax}"):
-            base, joint = base[: -len(ax) - 1], ax
-            break
-    side = None
-    if base[-2:] in ("_l", "_f") and base[:-2] in _QUANTITIES:
-        base, side = base[:-2], _SIDES[base[-1]]
-    if base in _QUANTITIES:
-        return base, side, joint
-    return None, side, joint
+    """``name`` → (quantity, side, joint); quantity None when the name is not known.
+
+    Joint names are whatever follows a per-joint quantity (and its side), so the columns
+    of any arm parse: ``theta_l_elbow`` is θ of the elbow, leader.
+    """
+    if name in _QUANTITIES:
+        return name, None, None
+    for q in _BY_LENGTH:
+        if not name.startswith(q + "_"):
+            continue
+        rest = name[len(q) + 1:]
+        if rest in _SIDES:
+            return q, _SIDES[rest], None
+        if q not in _PER_JOINT_Q:
+            continue
+        side = None
+        if rest[:2] in ("l_", "f_"):
+            side, rest = _SIDES[rest[0]], rest[2:]
+        if rest.isidentifier():
+            return q, side, rest
+    return None, None, None
 
 
 def column_meta(columns: Iterable[str]) -> list[dict[str, Any]]:
     """Metadata of record columns: the one table the API, console and CSV header use.
 
     Each entry has ``name``, ``unit`` (as stored, SI or ms), ``label`` (symbol, joint,
-    side), ``joint`` ("yaw"/"pitch"/None), ``side`` ("leader"/"follower"/None), plus
+    side), ``joint`` (the joint's name, e.g. "yaw", or None), ``side``
+    ("leader"/"follower"/None), plus
     ``symbol``, ``quantity``, ``description``, ``kind`` (signal, timing, flag, counter, time) and
     ``display_unit``/``display_scale`` (angles are stored in rad, shown in °) and
     ``primary`` (plotted by default; the rest are offered by the signal chooser). Unknown

@@ -73,14 +73,10 @@ class StepRow:
 
     def values(self) -> tuple[Any, ...]:
         """The row's values in :meth:`columns` order (per-joint fields flattened)."""
-        out: list[Any] = []
-        for name in _FIELD_NAMES:
-            v = getattr(self, name)
-            if name in _PER_JOINT:
-                out += v
-            else:
-                out.append(v)
-        return tuple(out)
+        return (self.step, self.t, *self.theta, *self.omega, *self.i, *self.i_cmd,
+                *self.tau_e, *self.tau_d, *self.delta, *self.f_hat, self.compute_ms,
+                *self.sat, self.jitter_ms, self.deadline_miss, self.stale_input,
+                self.safety_state, self.key_epoch)  # fmt: skip
 
     def get(self, column: str, joints: Sequence[str] = JOINTS) -> Any:
         """One value by its column name (``row.get("theta_pitch")``); KeyError if none."""
@@ -98,5 +94,9 @@ _FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(StepRow))
 _PER_JOINT: frozenset[str] = frozenset(
     f.name for f in fields(StepRow) if f.metadata.get("per_joint")
 )
+# values() spells the field order out for speed; it must be the dataclass's order
+assert _FIELD_NAMES == ("step", "t", "theta", "omega", "i", "i_cmd", "tau_e", "tau_d",
+                        "delta", "f_hat", "compute_ms", "sat", "jitter_ms", "deadline_miss",
+                        "stale_input", "safety_state", "key_epoch"), _FIELD_NAMES
 
 

@@ -9,6 +9,7 @@ from encbilat.control.interface import PeerMessage
 from encbilat.control.params import SEED_YAW
 from encbilat.control.plain import PlainJointController
 from encbilat.node.side import Side
+from encbilat.plant.driver import current_vector
 from encbilat.record import NODE_COLUMNS
 from encbilat.steprow import StepRow
 
@@ -34,8 +35,9 @@ class _Arm:
     def read_angles(self) -> tuple[float, ...]:
         return tuple(self.angles)
 
-    def write_currents(self, *currents: float) -> None:
-        self.written.append(currents)
+    def write_currents(self, i: object, *more: float) -> None:
+        # the driver protocol: one array over the joints (or one float per joint)
+        self.written.append(tuple(current_vector(len(self.angles), i, more)))
 
 
 def test_columns_are_the_seed_format() -> None:

@@ -16,7 +16,7 @@ Example:
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -26,12 +26,12 @@ import numpy.typing as npt
 from encbilat.control.interface import JointController, Role
 from encbilat.control.plain import PlainJointController, check_role
 from encbilat.errors import ConfigError
+from encbilat.steprow import JOINTS
 
 __all__ = ["JOINTS", "MODES", "Mode", "SideKeys", "build_side_controllers"]
 
 Mode = Literal["plain", "encrypted"]
 MODES: tuple[str, ...] = ("plain", "encrypted")
-JOINTS: tuple[str, ...] = ("yaw", "pitch")
 
 
 @dataclass(frozen=True)
@@ -60,18 +60,20 @@ def build_side_controllers(
     gamma_p: float = 1e16,
     xi_bounds: Mapping[str, npt.NDArray[np.float64]] | None = None,
     shadow: bool = True,
+    joints: Sequence[str] = JOINTS,
 ) -> dict[str, JointController]:
-    """One controller per joint ("yaw", "pitch") for one side.
+    """One controller per joint (default the seed's "yaw", "pitch") for one side.
 
     Args:
         mode: "plain" (numpy/float) or "encrypted" (ElGamal, seed §IV).
         role: "leader" or "follower".
-        phis: Φ per joint, keys "yaw" and "pitch".
+        phis: Φ per joint, keyed by joint name (every name of ``joints``).
         keys: required for "encrypted": this side's key pair and the peer's public key.
         gamma_c, gamma_p: encoding scales of parameters and signals (encrypted only).
         xi_bounds: per joint |ξ| bounds for the overflow check (encrypted only); see
             :func:`~encbilat.control.signal_bounds`.
         shadow: encrypted only: run a plaintext shadow to report δ_k.
+        joints: the arm's joint names, in order.
 
     Raises:
         ConfigError: unknown mode, missing joint, missing keys.
@@ -80,11 +82,12 @@ def build_side_controllers(
     if mode not in MODES:
         raise ConfigError(f"mode: expected one of {list(MODES)}, got {mode!r}")
     check_role(role)
-    missing = [j for j in JOINTS if j not in phis]
+    joints = tuple(joints)
+    missing = [j for j in joints if j not in phis]
     if missing:
-        raise ConfigError(f"phis: missing joint(s) {missing}; expected keys {list(JOINTS)}")
+        raise ConfigError(f"phis: missing joint(s) {missing}; expected keys {list(joints)}")
     if mode == "plain":
-        return {j: PlainJointController(phis[j], role) for j in JOINTS}
+        return {j: PlainJointController(phis[j], role) for j in joints}
     if keys is None:
         raise ConfigError(
             "keys: mode 'encrypted' needs SideKeys(own=KeyPair, peer_public=PublicKey); "
@@ -97,7 +100,7 @@ def build_side_controllers(
             f"mode 'encrypted' is not available: cannot import encbilat.control.encrypted ({exc})"
         ) from exc
     ctrls: dict[str, JointController] = {}
-    for j in JOINTS:
+    for j in joints:
         ctrls[j] = enc.EncryptedJointController(
             np.asarray(phis[j], dtype=float),
             role,

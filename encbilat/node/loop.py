@@ -62,7 +62,7 @@ from encbilat.node.resync import ResyncRamp
 from encbilat.node.rotation import KeyRotation, RotationState
 from encbilat.node.safety import SafetyMonitor, SafetyState
 from encbilat.node.side import Side
-from encbilat.record import NodeRecordBuilder
+from encbilat.record import NodeRecordBuilder, node_columns
 from encbilat.steprow import JOINTS
 
 __all__ = ["JOINTS", "DeadlineMisses", "NodeResult", "RealtimeNode"]
@@ -133,7 +133,7 @@ class RealtimeNode:
             current_max=dict(zip(self.joints, lim.current_max.tolist())),
             angle_min=dict(zip(self.joints, lim.angle_min.tolist())),
             angle_max=dict(zip(self.joints, lim.angle_max.tolist())))
-        self.record = NodeRecordBuilder(self.role)
+        self.record = NodeRecordBuilder(self.role, node_columns(self.joints))
         self.keys_log: list[dict] = []
         self._commands: list[dict] = []
         self._cmd_lock = threading.Lock()

@@ -7,6 +7,8 @@ implements as well.
 from encbilat.plant.arm import DEFAULT_ARM as DEFAULT_ARM
 from encbilat.plant.arm import ENCODER_COUNTS as ENCODER_COUNTS
 from encbilat.plant.arm import ArmParams as ArmParams
+from encbilat.plant.arm import Joint as Joint
+from encbilat.plant.arm import JointMotion as JointMotion
 from encbilat.plant.arm import JointPhysics as JointPhysics
 from encbilat.plant.arm import SimulatedArm as SimulatedArm
 from encbilat.plant.driver import AXES as AXES
@@ -36,16 +38,21 @@ from encbilat.plant.operator import HoldAndPush as HoldAndPush
 from encbilat.plant.operator import InteractiveTarget as InteractiveTarget
 from encbilat.plant.operator import Sine as Sine
 from encbilat.plant.operator import Trajectory as Trajectory
+from encbilat.plant.presets import ARMS as ARMS
+from encbilat.plant.presets import THREE_JOINT_ARM as THREE_JOINT_ARM
+from encbilat.plant.presets import get_arm as get_arm
 from encbilat.plant.terms import ExternalTorque as ExternalTorque
 from encbilat.plant.terms import SpringTerm as SpringTerm
 from encbilat.plant.terms import WallTerm as WallTerm
 
 __all__ = [
+    "ARMS",
     "AXES",
     "DEFAULT_ARM",
     "ENCODER_COUNTS",
     "SEED_F_PITCH",
     "SEED_F_YAW",
+    "THREE_JOINT_ARM",
     "TRUE_F_PITCH",
     "TRUE_F_YAW",
     "ZERO_F",
@@ -64,7 +71,9 @@ __all__ = [
     "Hand",
     "HoldAndPush",
     "InteractiveTarget",
+    "Joint",
     "JointLimits",
+    "JointMotion",
     "JointPhysics",
     "SimulatedArm",
     "Sine",
@@ -72,6 +81,7 @@ __all__ = [
     "Trajectory",
     "WallTerm",
     "ZeroModel",
+    "get_arm",
     "hard_block",
     "model_from_dict",
     "model_from_json",

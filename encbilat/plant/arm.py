@@ -1,4 +1,6 @@
-"""A simulated two-axis arm (yaw, pitch) implementing :class:`~encbilat.plant.ArmDriver`.
+"""A simulated N-joint arm implementing :class:`~encbilat.plant.ArmDriver`; the seed's
+two-joint arm (yaw, pitch) is :data:`DEFAULT_ARM`, an :class:`ArmParams` of two
+:class:`Joint` (joints are data: name, physics and limits, controller preset).
 
 Per joint (DESIGN §3), integrated with semi-implicit Euler on fixed sub-steps (at least
 ``substeps_min`` = 20 per :meth:`SimulatedArm.advance` call and at most
@@ -43,8 +45,12 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
+from encbilat.control.params import SEED_PITCH, SEED_YAW, ControllerParams
 from encbilat.errors import ConfigError, DriverError
-from encbilat.plant.driver import AXES, ArmLimits, JointLimits
+from encbilat.plant.driver import ArmLimits, JointLimits, current_vector
 from encbilat.plant.nonlinear import (
     TRUE_F_PITCH,
     TRUE_F_YAW,
@@ -58,7 +64,11 @@ from encbilat.plant.terms import ExternalTorque, SpringTerm, WallTerm
 __all__ = [
     "DEFAULT_ARM",
     "ENCODER_COUNTS",
+    "SEED_PITCH_JOINT",
+    "SEED_YAW_JOINT",
     "ArmParams",
+    "Joint",
+    "JointMotion",
     "JointPhysics",
     "SimulatedArm",
 ]
@@ -130,16 +140,83 @@ class JointPhysics:
 
 
 @dataclass(frozen=True, slots=True)
-class ArmParams:
-    """Both joints plus integration settings."""
+class JointMotion:
+    """How a scenario's operator moves one joint by default (a scenario may override it).
 
-    yaw: JointPhysics
-    pitch: JointPhysics
+    Attributes:
+        center_deg, amplitude_deg, freq_hz: the hand target's sine (degrees, Hz).
+        hand_stiffness, hand_damping: the operator's grip (Nm/rad, Nm s/rad).
+    """
+
+    center_deg: float = 0.0
+    amplitude_deg: float = 10.0
+    freq_hz: float = 0.2
+    hand_stiffness: float = 0.05
+    hand_damping: float = 0.005
+
+
+@dataclass(frozen=True, slots=True)
+class Joint:
+    """One joint of an arm, as data: its name, true physics (which include its limits),
+    controller preset, default f̂ and default operator motion.
+
+    Attributes:
+        name: the joint's name (record columns are ``<field>_<name>``); a Python
+            identifier, unique within an arm.
+        physics: the simulated joint's true physics and limits (:class:`JointPhysics`).
+        controller: the four-channel controller's nominal model and gains
+            (:class:`~encbilat.control.params.ControllerParams`).
+        f_hat: the f̂(θ, ω) the controller compensates when no identified model names
+            this joint (None: no compensation).
+        motion: the operator's default motion of this joint (:class:`JointMotion`).
+    """
+
+    name: str
+    physics: JointPhysics
+    controller: ControllerParams
+    f_hat: FModel | None = None
+    motion: JointMotion = field(default_factory=JointMotion)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.name, str) and self.name.isidentifier()
+                and self.name.islower()):  # fmt: skip
+            raise ConfigError(
+                f"Joint.name: expected a lower-case identifier such as 'elbow', got {self.name!r}"
+            )
+        if not isinstance(self.physics, JointPhysics):
+            raise ConfigError(f"Joint {self.name}.physics: expected JointPhysics, "
+                              f"got {type(self.physics).__name__}")  # fmt: skip
+        if not isinstance(self.controller, ControllerParams):
+            raise ConfigError(f"Joint {self.name}.controller: expected ControllerParams, "
+                              f"got {type(self.controller).__name__}")  # fmt: skip
+
+    @property
+    def limits(self) -> JointLimits:
+        """This joint's :class:`~encbilat.plant.JointLimits`."""
+        return self.physics.limits
+
+
+@dataclass(frozen=True, slots=True)
+class ArmParams:
+    """An arm: its joints (in order) plus integration settings.
+
+    ``arm.joint("pitch")`` (or ``arm.pitch``) is a joint's :class:`JointPhysics`;
+    ``arm.spec("pitch")`` is the whole :class:`Joint`.
+    """
+
+    joints: tuple[Joint, ...]
     encoder_counts: int = ENCODER_COUNTS
     substeps_min: int = 20
     max_substep_s: float = 2.5e-4
+    name: str = "arm"
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "joints", tuple(self.joints))
+        if not self.joints or not all(isinstance(j, Joint) for j in self.joints):
+            raise ConfigError("ArmParams.joints: expected a non-empty sequence of Joint")
+        names = [j.name for j in self.joints]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"ArmParams.joints: joint names must be distinct, got {names}")
         if not (isinstance(self.encoder_counts, int) and self.encoder_counts > 0):
             raise ConfigError(
                 f"ArmParams.encoder_counts: expected int > 0, got {self.encoder_counts!r}"
@@ -151,36 +228,78 @@ class ArmParams:
         if not (math.isfinite(self.max_substep_s) and self.max_substep_s > 0):
             raise ConfigError(f"ArmParams.max_substep_s: expected > 0, got {self.max_substep_s!r}")
 
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The joint names, in order (the record's and the driver's order)."""
+        return tuple(j.name for j in self.joints)
+
+    def __len__(self) -> int:
+        return len(self.joints)
+
+    def spec(self, axis: str) -> Joint:
+        """The :class:`Joint` named ``axis``."""
+        for j in self.joints:
+            if j.name == axis:
+                return j
+        raise ConfigError(f"axis: expected one of {list(self.names)}, got {axis!r}")
+
     def joint(self, axis: str) -> JointPhysics:
-        """The true physics of one joint (``"yaw"`` or ``"pitch"``)."""
-        if axis == "yaw":
-            return self.yaw
-        if axis == "pitch":
-            return self.pitch
-        raise ConfigError(f"axis: expected 'yaw' or 'pitch', got {axis!r}")
+        """The true physics of one joint (e.g. ``"yaw"``)."""
+        return self.spec(axis).physics
+
+    def __getattr__(self, name: str) -> JointPhysics:
+        # arm.yaw / arm.pitch: a joint's physics by name
+        if name.startswith("_") or name in ("joints", "name"):
+            raise AttributeError(name)
+        try:
+            return self.joint(name)
+        except ConfigError:
+            raise AttributeError(f"ArmParams has no joint {name!r}") from None
 
     def replace_joint(self, axis: str, **changes: Any) -> ArmParams:
-        """A copy with one joint's fields changed."""
-        joint: dict[str, Any] = {axis: replace(self.joint(axis), **changes)}
-        return replace(self, **joint)
+        """A copy with one joint's physics fields changed."""
+        spec = self.spec(axis)
+        new = replace(spec, physics=replace(spec.physics, **changes))
+        return replace(self, joints=tuple(new if j.name == axis else j for j in self.joints))
+
+    def with_joint(self, joint: Joint, *, name: str | None = None) -> ArmParams:
+        """A copy with ``joint`` appended (the way to add a joint to a preset)."""
+        return replace(self, joints=(*self.joints, joint),
+                       name=name or f"{self.name}+{joint.name}")  # fmt: skip
+
+    @property
+    def controller_params(self) -> dict[str, ControllerParams]:
+        """Joint name → controller preset."""
+        return {j.name: j.controller for j in self.joints}
 
     @property
     def limits(self) -> ArmLimits:
         """The arm's :class:`~encbilat.plant.ArmLimits` (range, rated current)."""
-        return ArmLimits(self.yaw.limits, self.pitch.limits)
+        return ArmLimits(tuple(j.physics.limits for j in self.joints), names=self.names)
 
 
-#: The default simulated arm (see the module docstring's table).
-DEFAULT_ARM = ArmParams(
-    yaw=JointPhysics(
+#: The seed's yaw joint (see the module docstring's table).
+SEED_YAW_JOINT = Joint(
+    "yaw",
+    JointPhysics(
         inertia=1.1e-3, torque_constant=0.5 * 0.97, f=TRUE_F_YAW, current_max=2.6,
         theta_min=math.radians(-120.0), theta_max=math.radians(120.0), theta0=0.0,
     ),
-    pitch=JointPhysics(
+    SEED_YAW, f_hat=TRUE_F_YAW,
+    motion=JointMotion(0.0, 30.0, 0.25, 0.08, 0.008),
+)  # fmt: skip
+#: The seed's pitch joint.
+SEED_PITCH_JOINT = Joint(
+    "pitch",
+    JointPhysics(
         inertia=4.0e-4, torque_constant=0.5106 * 1.02, f=TRUE_F_PITCH, current_max=4.7,
         theta_min=math.radians(10.0), theta_max=math.radians(80.0), theta0=math.radians(45.0),
     ),
+    SEED_PITCH, f_hat=TRUE_F_PITCH,
+    motion=JointMotion(45.0, 20.0, 0.2, 0.03, 0.005),
 )  # fmt: skip
+#: The default simulated arm: the seed's two joints (yaw, pitch).
+DEFAULT_ARM = ArmParams((SEED_YAW_JOINT, SEED_PITCH_JOINT), name="seed")
 
 
 def _f_coefficients(f: Any) -> tuple[float, ...] | None:
@@ -206,13 +325,14 @@ class _Joint:
 
 
 class SimulatedArm:
-    """A simulated two-axis arm; implements :class:`~encbilat.plant.ArmDriver`.
+    """A simulated N-joint arm (default: the seed's yaw, pitch); implements
+    :class:`~encbilat.plant.ArmDriver`.
 
     Args:
-        params: true physics (default :data:`DEFAULT_ARM`).
-        externals: optional ``{"yaw": [...], "pitch": [...]}`` of
+        params: the arm's joints and true physics (default :data:`DEFAULT_ARM`).
+        externals: optional ``{"yaw": [...], ...}`` of
             :class:`~encbilat.plant.terms.ExternalTorque` objects (hands, blocks).
-        theta0: optional initial angles (yaw, pitch), overriding ``params``.
+        theta0: optional initial angles (one per joint), overriding ``params``.
     """
 
     def __init__(
@@ -220,17 +340,22 @@ class SimulatedArm:
         params: ArmParams | None = None,
         *,
         externals: dict[str, Iterable[ExternalTorque]] | None = None,
-        theta0: tuple[float, float] | None = None,
+        theta0: npt.ArrayLike | None = None,
     ) -> None:
         self.params = DEFAULT_ARM if params is None else params
         if not isinstance(self.params, ArmParams):
             raise ConfigError(f"params: expected ArmParams, got {type(self.params).__name__}")
-        self._joints = [_Joint(self.params.yaw, self.params.yaw.theta0),
-                        _Joint(self.params.pitch, self.params.pitch.theta0)]  # fmt: skip
+        self.names = self.params.names
+        self._joints = [_Joint(j.physics, j.physics.theta0) for j in self.params.joints]
         for j in self._joints:
             j.coeffs = _f_coefficients(j.phys.f)
         if theta0 is not None:
-            for j, th in zip(self._joints, theta0, strict=True):
+            th0 = np.asarray(theta0, dtype=np.float64).reshape(-1)
+            if th0.shape[0] != len(self._joints):
+                raise ConfigError(
+                    f"theta0: expected {len(self._joints)} angles, got {th0.shape[0]}"
+                )
+            for j, th in zip(self._joints, th0.tolist()):
                 j.theta = float(th)
         for axis, items in (externals or {}).items():
             for ext in items:
@@ -239,13 +364,14 @@ class SimulatedArm:
         self._enabled = False
         self._brake = False
         self.t = 0.0
-        self._last_tau_e = [0.0, 0.0]
+        self._last_tau_e = [0.0] * len(self._joints)
+        self._limits = self.params.limits
 
     # -- ArmDriver -------------------------------------------------------------------
     @property
     def limits(self) -> ArmLimits:
         """Joint range, rated current and expected speed/torque per joint."""
-        return self.params.limits
+        return self._limits
 
     @property
     def enabled(self) -> bool:
@@ -253,9 +379,9 @@ class SimulatedArm:
         return self._enabled
 
     @property
-    def saturated(self) -> tuple[bool, bool]:
+    def saturated(self) -> tuple[bool, ...]:
         """Whether the last write was clamped at the rated current, per joint."""
-        return self._joints[0].saturated, self._joints[1].saturated
+        return tuple([j.saturated for j in self._joints])
 
     def enable(self) -> None:
         """Servo on: currents written from now on drive the joints."""
@@ -272,29 +398,28 @@ class SimulatedArm:
         """Disable the arm (idempotent)."""
         self.disable()
 
-    def read_angles(self) -> tuple[float, float]:
-        """Encoder angles (yaw, pitch) in rad, quantized to 131072 counts/rev."""
+    def read_angles(self) -> npt.NDArray[np.float64]:
+        """Encoder angles in rad (joint order), quantized to 131072 counts/rev."""
         q = self._q
-        j0, j1 = self._joints
-        return (math.floor(j0.theta / q + 0.5) * q, math.floor(j1.theta / q + 0.5) * q)
+        return np.array([math.floor(j.theta / q + 0.5) * q for j in self._joints])
 
-    def write_currents(self, i_yaw: float, i_pitch: float) -> None:
-        """Command currents in A (clamped at the rated current), held until the next write."""
+    def write_currents(self, i: npt.ArrayLike, *more: float) -> None:
+        """Command currents in A (an array over the joints, or one float per joint;
+        clamped at the rated current), held until the next write."""
         if not self._enabled:
             raise DriverError("write_currents: the arm is disabled; fix: call enable() first")
-        for j, i in zip(self._joints, (i_yaw, i_pitch)):
-            i = float(i)
-            if not math.isfinite(i):
+        for j, c in zip(self._joints, current_vector(len(self._joints), i, more)):
+            if not math.isfinite(c):
                 for jj in self._joints:
                     jj.current = 0.0
-                raise DriverError(f"write_currents: non-finite current {i!r}; amplifiers zeroed")
+                raise DriverError(f"write_currents: non-finite current {c!r}; amplifiers zeroed")
             lim = j.phys.current_max
-            if i > lim:
+            if c > lim:
                 j.current, j.saturated = lim, True
-            elif i < -lim:
+            elif c < -lim:
                 j.current, j.saturated = -lim, True
             else:
-                j.current, j.saturated = i, False
+                j.current, j.saturated = c, False
 
     def advance(self, dt: float) -> None:
         """Integrate the joint dynamics over dt seconds in fixed sub-steps (ZOH current)."""
@@ -325,39 +450,45 @@ class SimulatedArm:
             for j in self._joints:
                 j.omega = 0.0
 
+    def _index(self, axis: str, what: str) -> int:
+        if axis not in self.names:
+            raise ConfigError(f"{what}: axis must be one of {self.names}, got {axis!r}")
+        return self.names.index(axis)
+
     def attach(self, axis: str, ext: ExternalTorque) -> None:
         """Attach an external torque (hand, block) to a joint."""
-        if axis not in AXES:
-            raise ConfigError(f"attach: axis must be one of {AXES}, got {axis!r}")
+        idx = self._index(axis, "attach")
         if not isinstance(ext, ExternalTorque):
             raise ConfigError(f"attach: expected an object with terms(t), got {type(ext)!r}")
-        self._joints[AXES.index(axis)].externals.append(ext)
+        self._joints[idx].externals.append(ext)
 
     def externals(self, axis: str) -> list[ExternalTorque]:
         """The external torques attached to a joint."""
-        return list(self._joints[AXES.index(axis)].externals)
+        return list(self._joints[self._index(axis, "externals")].externals)
 
-    def true_state(self) -> tuple[tuple[float, float], tuple[float, float]]:
-        """True (unquantized) ((θ_yaw, θ_pitch), (ω_yaw, ω_pitch))."""
-        j0, j1 = self._joints
-        return (j0.theta, j1.theta), (j0.omega, j1.omega)
+    def true_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """True (unquantized) ((θ per joint), (ω per joint))."""
+        return tuple([j.theta for j in self._joints]), tuple([j.omega for j in self._joints])
 
-    def set_state(
-        self, theta: tuple[float, float], omega: tuple[float, float] = (0.0, 0.0)
-    ) -> None:
-        """Place the arm (tests, identification)."""
-        for j, th, w in zip(self._joints, theta, omega, strict=True):
-            j.theta, j.omega = float(th), float(w)
+    def set_state(self, theta: npt.ArrayLike, omega: npt.ArrayLike | None = None) -> None:
+        """Place the arm (tests, identification); ω defaults to 0."""
+        th = np.asarray(theta, dtype=np.float64).reshape(-1)
+        w = np.zeros(len(self._joints)) if omega is None else \
+            np.asarray(omega, dtype=np.float64).reshape(-1)
+        if th.shape[0] != len(self._joints) or w.shape[0] != len(self._joints):
+            raise ConfigError(f"set_state: expected {len(self._joints)} angles and speeds")
+        for j, a, b in zip(self._joints, th.tolist(), w.tolist()):
+            j.theta, j.omega = a, b
 
     @property
-    def applied_currents(self) -> tuple[float, float]:
+    def applied_currents(self) -> tuple[float, ...]:
         """The currents held now (after saturation; 0 while disabled)."""
-        return self._joints[0].current, self._joints[1].current
+        return tuple([j.current for j in self._joints])
 
     @property
-    def last_reaction(self) -> tuple[float, float]:
+    def last_reaction(self) -> tuple[float, ...]:
         """τ_e at the end of the last advance, per joint (Nm)."""
-        return self._last_tau_e[0], self._last_tau_e[1]
+        return tuple(self._last_tau_e)
 
     def _integrate(self, idx: int, j: _Joint, n: int, h: float, t: float) -> None:
         phys = j.phys

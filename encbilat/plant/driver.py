@@ -7,7 +7,8 @@ two-axis arm (servo amplifiers in current mode + encoder counter board).
 Contract
 --------
 
-An arm has two joints, ``axes = ("yaw", "pitch")``, always in that order. Units are SI:
+An arm has N joints, named and ordered by ``limits.names`` (the seed's arm:
+``("yaw", "pitch")``). Angles and currents are arrays in that order. Units are SI:
 angles in rad, speeds in rad/s, currents in A.
 
 ``limits`` → :class:`ArmLimits`
@@ -17,16 +18,16 @@ angles in rad, speeds in rad/s, currents in A.
     ``enable()`` energizes the amplifiers (servo-on). ``disable()`` commands zero
     current and turns them off; it is idempotent and must be safe to call from any state,
     including after a fault (it is what the safety layer calls).
-``read_angles() -> (θ_yaw, θ_pitch)``
+``read_angles() -> ndarray`` (one angle per joint)
     The latest encoder angles (quantized to the encoder resolution, 131072 counts/rev on
     the seed's motors). Never blocks for long; raises :class:`~encbilat.errors.DriverError`
     if the encoder cannot be read.
-``write_currents(i_yaw, i_pitch)``
+``write_currents(i)`` (an array over the joints; ``write_currents(i_yaw, i_pitch)`` too)
     Command motor currents, held until the next write (zero-order hold). Values beyond
     ±rated current are clamped by the driver (as the amplifier would) and reported by
     ``saturated``. Raises :class:`~encbilat.errors.DriverError` when not enabled or on
     non-finite input (the amplifier is then left at zero current).
-``saturated -> (bool, bool)``
+``saturated -> (bool, ...)``
     Whether the last write was clamped, per joint.
 ``advance(dt)``
     Let dt seconds of plant time pass. A simulated arm integrates its dynamics over dt;
@@ -52,10 +53,14 @@ import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
-from encbilat.control.params import F_MAX, signal_bound_kwargs
-from encbilat.errors import ConfigError
+import numpy as np
+import numpy.typing as npt
 
-__all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "BrakedArm", "JointLimits"]
+from encbilat.control.params import F_MAX, signal_bound_kwargs
+from encbilat.errors import ConfigError, DriverError
+
+__all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "BrakedArm", "JointLimits",
+           "current_vector"]
 
 AXES: tuple[str, str] = ("yaw", "pitch")
 
@@ -103,17 +108,52 @@ class JointLimits:
 
 @dataclass(frozen=True, slots=True)
 class ArmLimits:
-    """Limits of both joints."""
+    """Limits of every joint of an arm, in the arm's joint order.
 
-    yaw: JointLimits
-    pitch: JointLimits
+    ``limits["pitch"]``, ``limits.pitch`` and iteration (``for name, lim in limits.items()``)
+    all work; the seed arm's ``ArmLimits(yaw, pitch)`` still builds a two-joint one.
+    """
+
+    joints: tuple[JointLimits, ...]
+    names: tuple[str, ...] = AXES
+
+    def __init__(self, *joints: JointLimits | tuple[JointLimits, ...],
+                 names: tuple[str, ...] | None = None) -> None:  # fmt: skip
+        # ArmLimits(yaw, pitch) or ArmLimits((j0, j1, j2), names=(...))
+        flat: tuple[Any, ...] = tuple(joints[0]) if (
+            len(joints) == 1 and isinstance(joints[0], tuple | list)) else joints
+        names = AXES if names is None else tuple(names)
+        if len(names) != len(flat) or len(set(names)) != len(names):
+            raise ConfigError(
+                f"ArmLimits: {len(flat)} joint limits for the names {list(names)}; "
+                "fix: one JointLimits per distinct joint name"
+            )
+        for j in flat:
+            if not isinstance(j, JointLimits):
+                raise ConfigError(f"ArmLimits: expected JointLimits, got {type(j).__name__}")
+        object.__setattr__(self, "joints", flat)
+        object.__setattr__(self, "names", names)
 
     def __getitem__(self, axis: str) -> JointLimits:
-        if axis == "yaw":
-            return self.yaw
-        if axis == "pitch":
-            return self.pitch
-        raise KeyError(f"axis: expected 'yaw' or 'pitch', got {axis!r}")
+        try:
+            return self.joints[self.names.index(axis)]
+        except ValueError:
+            raise KeyError(f"axis: expected one of {list(self.names)}, got {axis!r}") from None
+
+    def __getattr__(self, name: str) -> JointLimits:
+        if name.startswith("_") or name in ("joints", "names"):
+            raise AttributeError(name)
+        try:
+            return self[name]
+        except KeyError:
+            raise AttributeError(f"ArmLimits has no joint {name!r}") from None
+
+    def __len__(self) -> int:
+        return len(self.joints)
+
+    def items(self) -> list[tuple[str, JointLimits]]:
+        """(joint name, limits) pairs in joint order."""
+        return list(zip(self.names, self.joints))
 
 
 @runtime_checkable
@@ -127,11 +167,11 @@ class BrakedArm(Protocol):
 
 @runtime_checkable
 class ArmDriver(Protocol):
-    """A two-axis arm: read angles, write currents, enable/disable, limits, advance."""
+    """An N-joint arm: read angles, write currents, enable/disable, limits, advance."""
 
     @property
     def limits(self) -> ArmLimits:
-        """Per-joint limits, constant for the driver's life."""
+        """Per-joint limits (``limits.names``: the joint order), constant for the driver's life."""
         ...
 
     @property
@@ -140,7 +180,7 @@ class ArmDriver(Protocol):
         ...
 
     @property
-    def saturated(self) -> tuple[bool, bool]:
+    def saturated(self) -> tuple[bool, ...]:
         """Whether the last write was clamped, per joint."""
         ...
 
@@ -152,12 +192,12 @@ class ArmDriver(Protocol):
         """Zero current and servo off; idempotent and safe after a fault."""
         ...
 
-    def read_angles(self) -> tuple[float, float]:
-        """The latest encoder angles (yaw, pitch) in rad."""
+    def read_angles(self) -> npt.NDArray[np.float64]:
+        """The latest encoder angles in rad, one per joint (joint order)."""
         ...
 
-    def write_currents(self, i_yaw: float, i_pitch: float) -> None:
-        """Command currents in A, held until the next write."""
+    def write_currents(self, i: npt.ArrayLike, *more: float) -> None:
+        """Command currents in A (an array over the joints), held until the next write."""
         ...
 
     def advance(self, dt: float) -> None:
@@ -167,3 +207,20 @@ class ArmDriver(Protocol):
     def close(self) -> None:
         """Disable and release the hardware (idempotent)."""
         ...
+
+
+def current_vector(n: int, i: npt.ArrayLike, more: tuple[float, ...]) -> list[float]:
+    """``write_currents``' arguments as n floats: one array over the joints, or (the seed's
+    two-joint call) one float per joint.
+
+    Raises:
+        DriverError: the number of currents is not the number of joints.
+    """
+    if more:
+        vals = [float(i), *(float(v) for v in more)]  # type: ignore[arg-type]
+    else:
+        a = np.asarray(i, dtype=np.float64).reshape(-1)
+        vals = a.tolist()
+    if len(vals) != n:
+        raise DriverError(f"write_currents: expected {n} currents (one per joint), got {len(vals)}")
+    return vals

@@ -5,28 +5,34 @@ runs a simulated arm as its own process. A real lab's hardware bridge can speak 
 same protocol (a few dozen lines in any language) and the nodes drive it unchanged
 with ``"driver": {"kind": "remote", "address": "HOST:PORT"}``.
 
-Protocol (TCP, one client at a time, ``TCP_NODELAY``, big-endian, request/response).
-Each request is one opcode byte and a fixed payload; each response starts with a
-status byte (0 ok; 1 error, followed by a u16 length and a UTF-8 message).
+Protocol version 2 (TCP, one client at a time, ``TCP_NODELAY``, big-endian,
+request/response) for an arm of N joints. Each request is one opcode byte and a payload;
+each response starts with a status byte (0 ok; 1 error, followed by a u16 length and a
+UTF-8 message). After the hello, N is fixed for the connection.
 
 =======  ==================  ===============================================
 opcode   request payload     ok response payload
 =======  ==================  ===============================================
-``H``    —                   u8 protocol version (1), u8 joints (2), then per
-                             joint (yaw, pitch) f64 theta_min [rad], f64
-                             theta_max [rad], f64 current_max [A], f64
-                             omega_max [rad/s], f64 tau_max [Nm]
+``V``    u8 client version   u8 protocol version (2), u8 joints N, then per
+         (2)                 joint (in order) u8 name length, the name
+                             (UTF-8), f64 theta_min [rad], f64 theta_max
+                             [rad], f64 current_max [A], f64 omega_max
+                             [rad/s], f64 tau_max [Nm]
 ``E``    —                   — (enable the amplifiers)
 ``D``    —                   — (disable: zero current, amplifiers off)
-``R``    —                   f64 × 2 angles [rad] (yaw, pitch)
-``W``    f64 × 2 currents    u8 × 2 saturated flags (held until the next write)
+``R``    —                   f64 × N angles [rad]
+``W``    f64 × N currents    u8 × N saturated flags (held until the next write)
 ``A``    f64 dt [s]          — (simulators: let dt of plant time pass;
                              hardware: ignore, time passes by itself)
-``S``    f64 × 2, f64 dt     u8 × 2 saturated, f64 × 2 angles: W, A, R at once
+``S``    f64 × N, f64 dt     u8 × N saturated, f64 × N angles: W, A, R at once
 ``B``    u8 engaged (0/1)    — (holding brake; a bridge without one ignores it;
                              a simulator restarts its scenario clock on release)
 ``Q``    —                   — (close the connection)
 =======  ==================  ===============================================
+
+Version 1 (hello opcode ``H``, exactly two joints) is refused: a v2 bridge answers ``H``
+with an error naming the versions, and the v2 driver refuses a bridge that does not
+answer ``V`` or reports another version.
 
 A bridge must enforce its own current limits whatever it is sent, and go to zero
 current when the connection drops.
@@ -41,17 +47,18 @@ import struct
 import threading
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
 from encbilat.errors import DriverError
-from encbilat.plant.driver import ArmLimits, BrakedArm, JointLimits
+from encbilat.plant.driver import ArmLimits, BrakedArm, JointLimits, current_vector
 
 __all__ = ["PROTOCOL_VERSION", "ArmServer", "RemoteArmDriver"]
 
-PROTOCOL_VERSION = 1
-_F2 = struct.Struct(">2d")
-_F3 = struct.Struct(">3d")
+PROTOCOL_VERSION = 2
 _F1 = struct.Struct(">d")
 _F5 = struct.Struct(">5d")
-_HELLO_BYTES = 2 + 2 * _F5.size
+_MAX_JOINTS = 32
 
 
 def _recv_exact(sock: socket.socket, n: int) -> bytes:
@@ -64,18 +71,19 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes:
     return bytes(buf)
 
 
-def _limits_of(arm: Any) -> bytes:
+def _hello_of(arm: Any) -> bytes:
     lim = arm.limits
-    return b"".join(
-        _F5.pack(
-            float(j.theta_min),
-            float(j.theta_max),
-            float(j.current_max),
-            float(j.omega_max),
-            float(j.tau_max),
-        )
-        for j in (lim.yaw, lim.pitch)
-    )
+    out = bytearray([PROTOCOL_VERSION, len(lim)])
+    for name, j in lim.items():
+        raw = name.encode()
+        out += bytes([len(raw)]) + raw
+        out += _F5.pack(float(j.theta_min), float(j.theta_max), float(j.current_max),
+                        float(j.omega_max), float(j.tau_max))  # fmt: skip
+    return bytes(out)
+
+
+def _floats(n: int) -> struct.Struct:
+    return struct.Struct(f">{n}d")
 
 
 class RemoteArmDriver:
@@ -94,18 +102,33 @@ class RemoteArmDriver:
         except OSError as exc:
             raise DriverError(f"cannot reach arm bridge at {host}:{port}: {exc}") from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        resp = self._call(b"H", _HELLO_BYTES)
-        version, joints = resp[0], resp[1]
-        if version != PROTOCOL_VERSION or joints != 2:
+        try:
+            head = self._call(b"V" + bytes([PROTOCOL_VERSION]), 2)
+        except DriverError as exc:
+            self._sock.close()
             raise DriverError(
-                f"arm bridge speaks protocol v{version} with {joints} joints; "
-                f"expected v{PROTOCOL_VERSION} with 2"
+                f"arm bridge at {host}:{port} does not speak protocol v{PROTOCOL_VERSION} "
+                f"({exc}); fix: upgrade the bridge (v1, two fixed joints, is no longer "
+                "supported)"
+            ) from None
+        version, n = head[0], head[1]
+        if version != PROTOCOL_VERSION or not 1 <= n <= _MAX_JOINTS:
+            self._sock.close()
+            raise DriverError(
+                f"arm bridge speaks protocol v{version} with {n} joints; "
+                f"expected v{PROTOCOL_VERSION} with 1..{_MAX_JOINTS}"
             )
-        yaw = JointLimits(*_F5.unpack(resp[2 : 2 + _F5.size]))
-        pitch = JointLimits(*_F5.unpack(resp[2 + _F5.size :]))
-        self._limits = ArmLimits(yaw=yaw, pitch=pitch)
+        names, lims = [], []
+        for _ in range(n):
+            ln = _recv_exact(self._sock, 1)[0]
+            names.append(_recv_exact(self._sock, ln).decode("utf-8", "replace"))
+            lims.append(JointLimits(*_F5.unpack(_recv_exact(self._sock, _F5.size))))
+        self._limits = ArmLimits(tuple(lims), names=tuple(names))
+        self._n = n
+        self._fn = _floats(n)
+        self._fn1 = _floats(n + 1)
         self._enabled = False
-        self._saturated = (False, False)
+        self._saturated: tuple[bool, ...] = (False,) * n
 
     def _call(self, request: bytes, expect: int = 0) -> bytes:
         try:
@@ -131,7 +154,7 @@ class RemoteArmDriver:
         return self._enabled
 
     @property
-    def saturated(self) -> tuple[bool, bool]:
+    def saturated(self) -> tuple[bool, ...]:
         """Whether the bridge clamped the last write, per joint."""
         return self._saturated
 
@@ -145,14 +168,15 @@ class RemoteArmDriver:
         self._call(b"D")
         self._enabled = False
 
-    def read_angles(self) -> tuple[float, float]:
-        """Joint angles (yaw, pitch) in rad."""
-        return _F2.unpack(self._call(b"R", 16))
+    def read_angles(self) -> npt.NDArray[np.float64]:
+        """Joint angles in rad (joint order)."""
+        return np.array(self._fn.unpack(self._call(b"R", 8 * self._n)))
 
-    def write_currents(self, i_yaw: float, i_pitch: float) -> None:
-        """Command currents in A, held until the next write."""
-        flags = self._call(b"W" + _F2.pack(float(i_yaw), float(i_pitch)), 2)
-        self._saturated = (bool(flags[0]), bool(flags[1]))
+    def write_currents(self, i: npt.ArrayLike, *more: float) -> None:
+        """Command currents in A (an array over the joints), held until the next write."""
+        c = current_vector(self._n, i, more)
+        flags = self._call(b"W" + self._fn.pack(*c), self._n)
+        self._saturated = tuple([bool(f) for f in flags])
 
     def advance(self, dt: float) -> None:
         """Let dt seconds of plant time pass (a hardware bridge ignores this)."""
@@ -162,11 +186,13 @@ class RemoteArmDriver:
         """Engage or release the holding brake (ignored by bridges without one)."""
         self._call(b"B" + bytes([1 if engaged else 0]))
 
-    def step(self, i_yaw: float, i_pitch: float, dt: float) -> tuple[float, float]:
+    def step(self, i: npt.ArrayLike, dt: float) -> npt.NDArray[np.float64]:
         """Write, advance and read in one round trip; returns the new angles."""
-        out = self._call(b"S" + _F3.pack(float(i_yaw), float(i_pitch), float(dt)), 18)
-        self._saturated = (bool(out[0]), bool(out[1]))
-        return _F2.unpack(out[2:])
+        c = current_vector(self._n, i, ())
+        n = self._n
+        out = self._call(b"S" + self._fn1.pack(*c, float(dt)), n + 8 * n)
+        self._saturated = tuple([bool(f) for f in out[:n]])
+        return np.array(self._fn.unpack(out[n:]))
 
     def close(self) -> None:
         """Close the connection (the bridge then zeroes its current)."""
@@ -192,6 +218,9 @@ class ArmServer:
         self.address = self._srv.getsockname()[:2]
         self._stop = threading.Event()
         self.requests = 0
+        self._n = len(arm.limits)
+        self._fn = _floats(self._n)
+        self._fn1 = _floats(self._n + 1)
 
     def serve_forever(self) -> None:
         """Accept one client at a time until :meth:`close`."""
@@ -212,19 +241,21 @@ class ArmServer:
     def _safe_off(self) -> None:
         # The bridge must always reach zero current, whatever state the arm is in.
         with contextlib.suppress(Exception):
-            self.arm.write_currents(0.0, 0.0)
+            self.arm.write_currents(np.zeros(self._n))
         with contextlib.suppress(Exception):
             self.arm.disable()
 
     def _serve(self, conn: socket.socket) -> None:
+        n = self._n
         handlers = {
-            b"H": (0, self._hello),
+            b"V": (1, self._hello),
+            b"H": (0, self._hello_v1),
             b"E": (0, self._enable),
             b"D": (0, self._disable),
             b"R": (0, self._read),
-            b"W": (16, self._write),
+            b"W": (8 * n, self._write),
             b"A": (8, self._advance),
-            b"S": (24, self._step), b"B": (1, self._brake),
+            b"S": (8 * n + 8, self._step), b"B": (1, self._brake),
         }
         while not self._stop.is_set():
             try:
@@ -260,8 +291,15 @@ class ArmServer:
         except OSError:
             pass
 
-    def _hello(self, _: bytes) -> bytes:
-        return bytes([PROTOCOL_VERSION, 2]) + _limits_of(self.arm)
+    def _hello(self, payload: bytes) -> bytes:
+        if payload[0] != PROTOCOL_VERSION:
+            raise DriverError(f"client speaks protocol v{payload[0]}; this bridge speaks "
+                              f"v{PROTOCOL_VERSION} only")  # fmt: skip
+        return _hello_of(self.arm)
+
+    def _hello_v1(self, _: bytes) -> bytes:
+        raise DriverError(f"protocol v1 (hello 'H', two joints) is not supported; this bridge "
+                          f"speaks v{PROTOCOL_VERSION} (hello 'V'); fix: upgrade the driver")
 
     def _enable(self, _: bytes) -> bytes:
         self.arm.enable()
@@ -272,16 +310,15 @@ class ArmServer:
         return b""
 
     def _read(self, _: bytes) -> bytes:
-        a = self.arm.read_angles()
-        return _F2.pack(float(a[0]), float(a[1]))
+        a = np.asarray(self.arm.read_angles(), dtype=np.float64).reshape(-1)
+        return self._fn.pack(*a.tolist())
 
     def _write(self, payload: bytes) -> bytes:
-        c0, c1 = _F2.unpack(payload)
-        if not (math.isfinite(c0) and math.isfinite(c1)):
+        c = self._fn.unpack(payload)
+        if not all(math.isfinite(v) for v in c):
             raise DriverError("currents must be finite")
-        self.arm.write_currents(c0, c1)
-        sat = tuple(getattr(self.arm, "saturated", (False, False)))
-        return bytes([int(bool(sat[0])), int(bool(sat[1]))])
+        self.arm.write_currents(np.array(c))
+        return bytes([int(bool(s)) for s in self.arm.saturated])
 
     def _advance(self, payload: bytes) -> bytes:
         (dt,) = _F1.unpack(payload)
@@ -296,8 +333,8 @@ class ArmServer:
         return b""
 
     def _step(self, payload: bytes) -> bytes:
-        c0, c1, dt = _F3.unpack(payload)
-        flags = self._write(_F2.pack(c0, c1))
+        *c, dt = self._fn1.unpack(payload)
+        flags = self._write(self._fn.pack(*c))
         self._advance(_F1.pack(dt))
         return flags + self._read(b"")
 

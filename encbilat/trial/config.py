@@ -18,11 +18,11 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
-from encbilat.control.params import CONTROLLER_PARAMS
 from encbilat.control.preflight import check_overflow_preflight
 from encbilat.crypto.group import get_group
 from encbilat.errors import ConfigError
-from encbilat.plant.arm import DEFAULT_ARM
+from encbilat.plant.arm import ArmParams
+from encbilat.plant.presets import arm_names, get_arm
 from encbilat.trial.rotation import validate_rotation_steps
 from encbilat.trial.scenario import SCENARIOS, Scenario, get_scenario
 
@@ -131,6 +131,8 @@ class TrialConfig:
         overrides: scenario fields to change, e.g. ``{"block_stiffness": 500}``.
         rotate_every_steps: encrypted mode: both sides rotate their own key every this
             many steps, in lock-step (:mod:`~encbilat.trial.rotation`); None = never.
+        arm: the simulated arm preset (:data:`~encbilat.plant.presets.ARMS`): "seed"
+            (yaw, pitch) or "three-joint" (yaw, shoulder, elbow).
     """
 
     scenario: str = "free-motion"
@@ -145,9 +147,12 @@ class TrialConfig:
     f_model: str = "identified"
     overrides: dict[str, Any] = field(default_factory=dict)
     rotate_every_steps: int | None = None
+    arm: str = "seed"
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)  # unknown scenario -> ConfigError listing names
+        if self.arm not in arm_names():
+            raise ConfigError(f"TrialConfig.arm: expected one of {arm_names()}, got {self.arm!r}")
         if self.mode not in MODES:
             raise ConfigError(f"TrialConfig.mode: expected one of {list(MODES)}, got {self.mode!r}")
         if not isinstance(self.group, str) or not self.group:
@@ -235,10 +240,15 @@ class TrialConfig:
         """Number of control steps."""
         return max(1, round(self.resolved_duration_s() / self.period_s))
 
-    def check_overflow(self) -> None:
+    def arm_params(self) -> ArmParams:
+        """The preset arm named by :attr:`arm`."""
+        return get_arm(self.arm)
+
+    def check_overflow(self, arm: ArmParams | None = None) -> None:
         """Encrypted mode: refuse γ_c, γ_p that could overflow the group (no-op in plain).
 
-        Uses the same Φ and signal bounds as :func:`~encbilat.trial.run_trial`.
+        Uses the same Φ and signal bounds as :func:`~encbilat.trial.run_trial`, over the
+        joints of ``arm`` (default :meth:`arm_params`).
 
         Raises:
             OverflowRiskError: some |γ_c γ_p Φ_ij ξ_j| could reach q/2.
@@ -246,8 +256,9 @@ class TrialConfig:
         """
         if self.mode != "encrypted":
             return
-        check_overflow_preflight(CONTROLLER_PARAMS, self.period_s, self.gamma_c, self.gamma_p,
-                                 get_group(self.group), DEFAULT_ARM.limits)
+        a = self.arm_params() if arm is None else arm
+        check_overflow_preflight(a.controller_params, self.period_s, self.gamma_c,
+                                 self.gamma_p, get_group(self.group), a.limits)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (inverse of :meth:`from_dict`)."""

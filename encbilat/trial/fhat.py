@@ -20,6 +20,7 @@ import json
 from pathlib import Path
 
 from encbilat.errors import ConfigError
+from encbilat.plant.arm import ArmParams
 from encbilat.plant.nonlinear import (
     SEED_F_PITCH,
     SEED_F_YAW,
@@ -62,14 +63,29 @@ def load_f_models(path: str | Path) -> dict[str, FModel]:
     return {"yaw": model_from_dict(data["yaw"]), "pitch": model_from_dict(data["pitch"])}
 
 
-def resolve_f_models(choice: str) -> dict[str, FModel]:
-    """f̂ per joint for a ``TrialConfig.f_model`` value."""
+def resolve_f_models(choice: str, arm: ArmParams | None = None) -> dict[str, FModel]:
+    """f̂ per joint for a ``TrialConfig.f_model`` value.
+
+    With ``arm``, every joint of the arm gets a model: a joint the choice does not name
+    (the seed's choices name yaw and pitch) gets its true terms for ``"true"``, none for
+    ``"zero"``, else its preset's :attr:`~encbilat.plant.arm.Joint.f_hat`.
+    """
     if choice == "identified":
-        return default_f_hat()
-    if choice == "seed":
-        return {"yaw": SEED_F_YAW, "pitch": SEED_F_PITCH}
-    if choice == "true":
-        return {"yaw": TRUE_F_YAW, "pitch": TRUE_F_PITCH}
-    if choice == "zero":
-        return {"yaw": ZERO_F, "pitch": ZERO_F}
-    return load_f_models(choice)
+        out = default_f_hat()
+    elif choice == "seed":
+        out = {"yaw": SEED_F_YAW, "pitch": SEED_F_PITCH}
+    elif choice == "true":
+        out = {"yaw": TRUE_F_YAW, "pitch": TRUE_F_PITCH}
+    elif choice == "zero":
+        out = {"yaw": ZERO_F, "pitch": ZERO_F}
+    else:
+        out = load_f_models(choice)
+    for j in () if arm is None else arm.joints:
+        if j.name not in out:
+            if choice == "true":
+                out[j.name] = j.physics.f
+            elif choice == "zero" or j.f_hat is None:
+                out[j.name] = ZERO_F
+            else:
+                out[j.name] = j.f_hat
+    return out

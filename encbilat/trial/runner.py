@@ -33,11 +33,11 @@ from typing import Any
 from encbilat.control.bilateral import controller_matrix, signal_bounds
 from encbilat.control.factory import JOINTS, SideKeys, build_side_controllers
 from encbilat.control.interface import JointController, PeerMessage, Role
-from encbilat.control.params import CONTROLLER_PARAMS
+from encbilat.control.params import CONTROLLER_PARAMS, F_MAX
 from encbilat.errors import ConfigError
 from encbilat.link.peer import StepTransport, StepTransportPairFactory, memory_pair
 from encbilat.node.side import Side, StepRow
-from encbilat.plant.arm import DEFAULT_ARM, ArmParams, SimulatedArm
+from encbilat.plant.arm import DEFAULT_ARM, ArmParams, Joint, SimulatedArm
 from encbilat.plant.driver import PREROLL_S, ArmDriver
 from encbilat.plant.environment import Block
 from encbilat.plant.nonlinear import FModel
@@ -52,7 +52,7 @@ from encbilat.plant.operator import (
     Trajectory,
 )
 from encbilat.plant.terms import SpringTerm
-from encbilat.record import NODE_COLUMNS, NodeRecordBuilder, TrialRecord
+from encbilat.record import NodeRecordBuilder, TrialRecord, scene_columns
 from encbilat.trial.config import TrialConfig
 from encbilat.trial.fhat import resolve_f_models
 from encbilat.trial.ident import run_ident_trial
@@ -165,10 +165,22 @@ class SideCore:
                         stale_input=stale, key_epoch=epoch)  # fmt: skip
 
 
-def _trajectory(sc: Scenario, axis: str, rng: random.Random) -> Trajectory:
-    center = math.radians(getattr(sc, f"{axis}_center_deg"))
-    amp = math.radians(getattr(sc, f"{axis}_amplitude_deg"))
-    freq = getattr(sc, f"{axis}_freq_hz")
+def _motion(sc: Scenario, joint: Joint, name: str) -> float:
+    """A scenario's per-joint motion field (``yaw_center_deg``...) if it has one for this
+    joint, else the joint preset's :class:`~encbilat.plant.arm.JointMotion` default."""
+    key = {"center_deg": f"{joint.name}_center_deg", "amplitude_deg":
+           f"{joint.name}_amplitude_deg", "freq_hz": f"{joint.name}_freq_hz",
+           "hand_stiffness": f"hand_stiffness_{joint.name}",
+           "hand_damping": f"hand_damping_{joint.name}"}[name]  # fmt: skip
+    v = getattr(sc, key, None)
+    return float(getattr(joint.motion, name) if v is None else v)
+
+
+def _trajectory(sc: Scenario, joint: Joint, first: bool, rng: random.Random) -> Trajectory:
+    axis = joint.name
+    center = math.radians(_motion(sc, joint, "center_deg"))
+    amp = math.radians(_motion(sc, joint, "amplitude_deg"))
+    freq = _motion(sc, joint, "freq_hz")
     kind = sc.trajectory
     if kind == "sine":
         return Sine(center, amp, freq)
@@ -177,7 +189,7 @@ def _trajectory(sc: Scenario, axis: str, rng: random.Random) -> Trajectory:
     if kind == "interactive":
         return InteractiveTarget(center)
     if kind == "csv":
-        if axis == "yaw":
+        if first:  # the CSV drives the first joint (the seed's yaw)
             return CsvTrajectory.from_csv(sc.csv_path, degrees=True)
         return Constant(center)
     # hold-and-push: only the block's axis moves and pushes; the other holds its center
@@ -194,7 +206,7 @@ def _trajectory(sc: Scenario, axis: str, rng: random.Random) -> Trajectory:
 
 @dataclass
 class Scene:
-    """The physical set-up of a teleoperation trial (two arms, hands, block)."""
+    """The physical set-up of a teleoperation trial (two arms, hands per joint, block)."""
 
     leader_arm: SimulatedArm
     follower_arm: SimulatedArm
@@ -204,20 +216,23 @@ class Scene:
 
 def build_scene(sc: Scenario, *, arm: ArmParams = DEFAULT_ARM, seed: int = 0) -> Scene:
     """Build the arms, the operator's hands and the follower's environment for a scenario."""
+    if sc.environment != "free" and sc.block_axis not in arm.names:
+        raise ConfigError(f"scenario.block_axis: {sc.block_axis!r} is not a joint of the arm "
+                          f"{arm.name!r} (joints {list(arm.names)})")  # fmt: skip
     rng = random.Random(seed)
     theta0 = []
     hands: dict[str, Hand] = {}
-    for axis in ("yaw", "pitch"):
-        traj = _trajectory(sc, axis, rng)
-        hands[axis] = Hand(
-            traj, getattr(sc, f"hand_stiffness_{axis}"), getattr(sc, f"hand_damping_{axis}")
+    for n, joint in enumerate(arm.joints):
+        traj = _trajectory(sc, joint, n == 0, rng)
+        hands[joint.name] = Hand(
+            traj, _motion(sc, joint, "hand_stiffness"), _motion(sc, joint, "hand_damping")
         )
         th0 = traj.sample(0.0)[0]
         if isinstance(traj, InteractiveTarget):
             traj._t_last = None  # sampling at 0 must not consume time
         theta0.append(th0)
-    leader = SimulatedArm(arm, theta0=(theta0[0], theta0[1]))
-    follower = SimulatedArm(arm, theta0=(theta0[0], theta0[1]))
+    leader = SimulatedArm(arm, theta0=theta0)
+    follower = SimulatedArm(arm, theta0=theta0)
     for axis, hand in hands.items():
         leader.attach(axis, hand)
         if sc.hand_noise_nm > 0:
@@ -225,7 +240,7 @@ def build_scene(sc: Scenario, *, arm: ArmParams = DEFAULT_ARM, seed: int = 0) ->
     block = None
     if sc.environment != "free":
         block_theta = math.radians(sc.block_angle_deg)
-        center = math.radians(getattr(sc, f"{sc.block_axis}_center_deg"))
+        center = math.radians(_motion(sc, arm.spec(sc.block_axis), "center_deg"))
         direction = 1 if block_theta >= center else -1
         block = Block(block_theta, sc.block_stiffness, sc.block_damping, direction,
                       "aluminum" if sc.environment == "hard" else "sponge")  # fmt: skip
@@ -302,7 +317,7 @@ def run_trial(
     progress: Callable[[float], None] | None = None,
     stop: threading.Event | None = None,
     endpoints: StepTransportPairFactory | tuple[StepTransport, StepTransport] | None = None,
-    arm: ArmParams = DEFAULT_ARM,
+    arm: ArmParams | None = None,
     group: Any = None,
 ) -> TrialResult:
     """Run one trial to completion (or until ``stop`` is set).
@@ -313,7 +328,8 @@ def run_trial(
         stop: set it to end the trial early (the record keeps the steps run).
         endpoints: factory (or ready pair) of (leader, follower) endpoints; default
             in-memory.
-        arm: the simulated arms' true physics (both arms alike).
+        arm: the simulated arm (both arms alike): its joints, true physics, limits and
+            controller presets; default the preset ``config.arm`` names.
         group: encrypted mode: an existing :class:`~encbilat.crypto.Group` named
             ``config.group`` to use instead of resolving the name (``safe-N`` names give
             a fresh prime each time; pass one group to compare runs bit for bit).
@@ -328,26 +344,34 @@ def run_trial(
     if not isinstance(config, TrialConfig):
         raise ConfigError(f"run_trial: expected a TrialConfig, got {type(config).__name__}")
     sc = config.resolved_scenario()
+    if arm is None:
+        arm = config.arm_params()
+    if not isinstance(arm, ArmParams):
+        raise ConfigError(f"run_trial: arm: expected ArmParams, got {type(arm).__name__}")
     if sc.is_ident:
         return run_ident_trial(config, progress=progress, stop=stop, arm=arm)
     T = config.period_s
     n = config.n_steps()
-    f_hat = resolve_f_models(config.f_model)
-    phis = {j: controller_matrix(CONTROLLER_PARAMS[j], T) for j in JOINTS}
+    joints = arm.names
+    f_hat = resolve_f_models(config.f_model, arm)
+    params = arm.controller_params
+    phis = {j: controller_matrix(params[j], T) for j in joints}
     rotation: Any = None
-    g_p = {j: CONTROLLER_PARAMS[j].g_p for j in JOINTS}
+    g_p = {j: params[j].g_p for j in joints}
     if config.mode == "encrypted":
-        config.check_overflow()  # refuse unsafe γ's before generating keys or stepping
+        config.check_overflow(arm)  # refuse unsafe γ's before generating keys or stepping
         keys_l, keys_f = _make_keys(config, group)
+        limits = arm.limits
         bounds = {
-            j: signal_bounds(CONTROLLER_PARAMS[j], T,
-                             **arm.limits[j].signal_bound_kwargs(f_max=2.0))  # type: ignore[arg-type]
-            for j in JOINTS
-        }  # fmt: skip
+            j: signal_bounds(params[j], T, **limits[j].signal_bound_kwargs(f_max=F_MAX))
+            for j in joints
+        }
         kw: dict[str, Any] = dict(gamma_c=config.gamma_c, gamma_p=config.gamma_p,
                                   xi_bounds=bounds, shadow=config.shadow)  # fmt: skip
-        ctrl_l = build_side_controllers("encrypted", "leader", phis, keys=keys_l, **kw)
-        ctrl_f = build_side_controllers("encrypted", "follower", phis, keys=keys_f, **kw)
+        ctrl_l = build_side_controllers("encrypted", "leader", phis, keys=keys_l,
+                                        joints=joints, **kw)
+        ctrl_f = build_side_controllers("encrypted", "follower", phis, keys=keys_f,
+                                        joints=joints, **kw)
         if config.rotate_every_steps is not None:
             rotation = LockStepRotation(keys_l.own.group, config.rotate_every_steps,
                                         {"leader": ctrl_l, "follower": ctrl_f})  # fmt: skip
@@ -355,22 +379,23 @@ def run_trial(
     else:
         if group is not None:
             raise ConfigError("run_trial: group is only meaningful in mode 'encrypted'")
-        ctrl_l = build_side_controllers("plain", "leader", phis)
-        ctrl_f = build_side_controllers("plain", "follower", phis)
+        ctrl_l = build_side_controllers("plain", "leader", phis, joints=joints)
+        ctrl_f = build_side_controllers("plain", "follower", phis, joints=joints)
     scene = build_scene(sc, arm=arm, seed=config.seed)
     ep_l, ep_f = _resolve_endpoints(endpoints)
-    leader = SideCore("leader", scene.leader_arm, ctrl_l, f_hat, T, g_p)
-    follower = SideCore("follower", scene.follower_arm, ctrl_f, f_hat, T, g_p)
+    leader = SideCore("leader", scene.leader_arm, ctrl_l, f_hat, T, g_p, joints)
+    follower = SideCore("follower", scene.follower_arm, ctrl_f, f_hat, T, g_p, joints)
     meta = {"period_s": T, "mode": config.mode, "scenario": sc.name}
-    rec_l = NodeRecordBuilder("leader", NODE_COLUMNS, meta)
-    rec_f = NodeRecordBuilder("follower", NODE_COLUMNS, meta)
-    extras_rows: list[tuple[float, float, float, int, float]] = []
+    node_columns = StepRow.columns(joints)
+    rec_l = NodeRecordBuilder("leader", node_columns, meta)
+    rec_f = NodeRecordBuilder("follower", node_columns, meta)
+    extras_rows: list[tuple[Any, ...]] = []
     events: list[dict[str, Any]] = [{"step": 0, "t": 0.0, "event": "start",
                                      "scenario": sc.name, "mode": config.mode}]  # fmt: skip
-    hand_y, hand_p = scene.hands["yaw"], scene.hands["pitch"]
+    hand_list = [scene.hands[j] for j in joints]
     block = scene.block
-    block_idx = JOINTS.index(sc.block_axis)
-    sat_names = [f"{s}_{j}" for s in ("l", "f") for j in JOINTS]
+    block_idx = joints.index(sc.block_axis) if sc.block_axis in joints else 0
+    sat_names = [f"{s}_{j}" for s in ("l", "f") for j in joints]
     arm_l, arm_f = scene.leader_arm, scene.follower_arm
     arm_l.enable()
     arm_f.enable()
@@ -428,10 +453,13 @@ def run_trial(
                     in_contact = bool(contact)
                     events.append({"step": k, "t": k * T,
                                    "event": "contact" if contact else "release"})  # fmt: skip
-            extras_rows.append(
-                (hand_y.last_target[0], hand_p.last_target[0], hand_y.last_target[2] +
-                 hand_p.last_target[2], contact, sink)
-            )  # fmt: skip
+            push = 0.0
+            targets = []
+            for h in hand_list:
+                tgt = h.last_target
+                targets.append(tgt[0])
+                push += tgt[2]
+            extras_rows.append((*targets, push, contact, sink))
             sat = row_l.sat + row_f.sat
             if sat != sat_prev:
                 if any(s and not p for s, p in zip(sat, sat_prev)):
@@ -448,17 +476,12 @@ def run_trial(
         arm_f.disable()
     wall = time.perf_counter() - wall0
     node_l, node_f = rec_l.build(), rec_f.build()
+    scene_cols = scene_columns(joints)
     if extras_rows:
         cols: list[Sequence[Any]] = list(zip(*extras_rows))
     else:
-        cols = [[], [], [], [], []]
-    extras = {
-        "target_l_yaw": cols[0],
-        "target_l_pitch": cols[1],
-        "push_nm": cols[2],
-        "contact": cols[3],
-        "sink_deg": cols[4],
-    }
+        cols = [[] for _ in scene_cols]
+    extras = dict(zip(scene_cols, cols))
     trial_meta = {
         "scenario": sc.to_dict(),
         "config": config.to_dict(),
@@ -472,7 +495,9 @@ def run_trial(
             "stiffness": block.stiffness, "direction": block.direction,
         },
     }  # fmt: skip
-    record = TrialRecord.from_nodes(node_l, node_f, extras, trial_meta)
+    trial_meta["joints"] = list(joints)
+    trial_meta["arm"] = arm.name
+    record = TrialRecord.from_nodes(node_l, node_f, extras, trial_meta, joints=joints)
     events.append({"step": len(node_l), "t": len(node_l) * T, "event": "end", "wall_s": wall})
     if progress is not None:
         progress(1.0)

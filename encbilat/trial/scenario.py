@@ -85,9 +85,11 @@ class Scenario:
                 f"scenario.environment: expected one of {list(ENVIRONMENTS)}, "
                 f"got {self.environment!r}"
             )
-        if self.block_axis not in ("yaw", "pitch"):
+        # a joint name; that the arm has it is checked when the scene is built
+        if not (isinstance(self.block_axis, str) and self.block_axis.isidentifier()):
             raise ConfigError(
-                f"scenario.block_axis: expected 'yaw' or 'pitch', got {self.block_axis!r}"
+                f"scenario.block_axis: expected a joint name such as 'yaw' or 'pitch', "
+                f"got {self.block_axis!r}"
             )
         for f in fields(self):
             v = getattr(self, f.name)
