@@ -143,9 +143,9 @@ class EncryptedJointController:
         :class:`~encbilat.errors.OverflowRiskError`) and the run-time decode bound.
     shadow : bool
         Also evaluate Φ ξ in plaintext to report δ_k.
-    joint : {"yaw", "pitch", ""}
-        Which joint (part of the cross values' randomizer index: the two joints of a
-        side share keys).
+    joint : str
+        Which joint, by name ("yaw", "pitch", "elbow"...; "" for a lone joint): part of
+        the cross values' randomizer index, since the joints of a side share keys.
     pool_steps : int
         Randomizer step sets the plant side keeps ready (the refill tops up to it).
     """
@@ -169,8 +169,8 @@ class EncryptedJointController:
             raise ConfigError(f"phi must have shape (7, 11); got {phi.shape}")
         if role not in ("leader", "follower"):
             raise ConfigError(f"role must be 'leader' or 'follower'; got {role!r}")
-        if joint not in ("", "yaw", "pitch"):
-            raise ConfigError(f"joint must be 'yaw', 'pitch' or ''; got {joint!r}")
+        if not (isinstance(joint, str) and (joint == "" or joint.isidentifier())):
+            raise ConfigError(f"joint must be a joint name such as 'yaw' (or ''); got {joint!r}")
         self.role: Role = role
         self._peer_role: Role = "follower" if role == "leader" else "leader"
         self.joint = joint

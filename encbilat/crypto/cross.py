@@ -56,6 +56,22 @@ __all__ = ["CrossKey"]
 
 _ROLES = ("leader", "follower")
 _JOINT_CODES = {"": 0, "yaw": 1, "pitch": 2}
+_NAMED_JOINT = 0xFF
+
+
+def _joint_code(joint: str) -> bytes:
+    """The joint's part of the randomizer message: one byte for the seed's joints (their
+    values are unchanged), else 0xFF and, after the fixed-length fields, the name's length
+    and UTF-8 bytes, so that distinct names never give the same message."""
+    code = _JOINT_CODES.get(joint)
+    if code is not None:
+        return bytes([code])
+    if not (isinstance(joint, str) and joint.isidentifier()):
+        raise ConfigError(f"joint: expected a joint name such as 'yaw', got {joint!r}")
+    raw = joint.encode()
+    if len(raw) > 255:
+        raise ConfigError(f"joint: name longer than 255 bytes: {joint[:20]!r}...")
+    return bytes([_NAMED_JOINT, len(raw)]) + raw
 
 
 def _hkdf(ikm: bytes, salt: bytes, info: bytes, length: int = 32) -> bytes:
@@ -133,21 +149,19 @@ class CrossKey:
         Args:
             sender_role: who encrypts ("leader" or "follower"): the direction.
             index: the sender's step (signed 64-bit).
-            joint: "yaw", "pitch" (or "" for a single-joint controller).
+            joint: the joint's name, e.g. "yaw" (or "" for a single-joint controller).
             column: which value of the message (0 = θ, 1 = τ̂_e).
         """
         if sender_role not in _ROLES:
             raise ConfigError(f"sender_role: expected 'leader' or 'follower', got {sender_role!r}")
-        code = _JOINT_CODES.get(joint)
-        if code is None:
-            raise ConfigError(f"joint: expected one of {sorted(_JOINT_CODES)}, got {joint!r}")
+        code = _joint_code(joint)
         grp = self.group
         full = self.exponent_bits >= grp.full_exponent_bits
         # 128 extra bits make the reduction mod q negligibly biased
         nbits = grp.full_exponent_bits + 128 if full else self.exponent_bits
         nbytes = (nbits + 7) // 8
-        msg = (bytes([_ROLES.index(sender_role), code, int(column) & 0xFF])
-               + int(index).to_bytes(8, "big", signed=True))
+        msg = (bytes([_ROLES.index(sender_role), code[0], int(column) & 0xFF])
+               + int(index).to_bytes(8, "big", signed=True) + code[1:])
         ctr = 0
         while True:
             stream = b""

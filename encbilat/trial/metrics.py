@@ -2,9 +2,10 @@
 
 Keys (JSON-able; ``None`` where a metric does not apply, e.g. δ in plaintext mode):
 
-- ``tracking_error_max_deg`` / ``tracking_error_rms_deg``: {yaw, pitch} of θ_l − θ_f;
+- ``tracking_error_max_deg`` / ``tracking_error_rms_deg``: {joint: ...} of θ_l − θ_f, for
+  every joint of the record (the seed arm: yaw, pitch);
 - ``free_tau_f_max_nm``: max |τ̂_e,f| over samples not in contact (both axes), with
-  ``free_tau_f_max_nm_by_axis`` {yaw, pitch};
+  ``free_tau_f_max_nm_by_axis`` {joint: ...};
 - ``contact_force_residual_max_nm``: max |τ̂_e,l + τ̂_e,f| on the block's axis while in
   contact (None without contact); ``contact_tau_max_nm``: max |τ̂_e,f| there;
   ``contact_residual_ratio``: the residual relative to the contact torque;
@@ -71,7 +72,8 @@ def compute_metrics(record: TrialRecord, *, block_axis: str | None = None) -> di
     emax: dict[str, float | None] = {}
     erms: dict[str, float | None] = {}
     free_by_axis: dict[str, float | None] = {}
-    for ax in ("yaw", "pitch"):
+    joints = record.joints
+    for ax in joints:
         err = np.degrees(record[f"theta_l_{ax}"] - record[f"theta_f_{ax}"])
         err = err[np.isfinite(err)]
         emax[ax] = float(np.abs(err).max()) if err.size else None
@@ -108,7 +110,7 @@ def compute_metrics(record: TrialRecord, *, block_axis: str | None = None) -> di
     out["compute_ms_mean"] = mean
     out["compute_ms_p99"] = p99
     out["quantization_error_max_a"] = _fmax(
-        np.concatenate([record[f"delta_{s}_{ax}"] for s in ("l", "f") for ax in ("yaw", "pitch")])
+        np.concatenate([record[f"delta_{s}_{ax}"] for s in ("l", "f") for ax in joints])
     )
     out["deadline_misses"] = int(
         _col(record, "deadline_miss_l").sum() + _col(record, "deadline_miss_f").sum()
@@ -116,7 +118,7 @@ def compute_metrics(record: TrialRecord, *, block_axis: str | None = None) -> di
     out["stale_inputs"] = int(
         _col(record, "stale_input_l").sum() + _col(record, "stale_input_f").sum()
     )
-    sat_cols = [f"sat_{s}_{ax}" for s in ("l", "f") for ax in ("yaw", "pitch")]
+    sat_cols = [f"sat_{s}_{ax}" for s in ("l", "f") for ax in joints]
     out["saturation_events"] = sum(_rising(_col(record, c)) for c in sat_cols)
     out["saturation_steps"] = {c[4:]: int(_col(record, c).sum()) for c in sat_cols}
     # JSON: no NaN/inf
