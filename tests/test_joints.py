@@ -11,6 +11,7 @@ import socket
 import struct
 import threading
 
+import node_helpers
 import numpy as np
 import pytest
 
@@ -164,3 +165,91 @@ def test_remote_driver_refuses_a_v1_bridge() -> None:
     finally:
         t.join(5)
         lst.close()
+
+
+def test_data_payload_carries_2n_values_and_v1_is_refused() -> None:
+    from encbilat.link import LinkConfig, LinkReceiver, LinkSender, new_link_secret
+    from encbilat.link.packet import VERSION, PacketType, packet_length
+
+    assert VERSION == 2
+    secret = new_link_secret()
+    cfg = LinkConfig(session_id=bytes(range(16)), mode="plain", joints=3)
+    assert packet_length(PacketType.DATA, cfg) == 39 + 8 * 6 + 32
+    tx, rx = LinkSender(secret, cfg, "leader"), LinkReceiver(secret, cfg, "follower")
+    data = tx.pack_data(5, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6], epoch=0)
+    pkt = rx.accept(data)
+    assert pkt is not None and pkt.payload.values == (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+    with pytest.raises(ConfigError, match="6 values"):
+        tx.pack_data(6, [0.0] * 4, epoch=0)
+    old = bytearray(tx.pack_data(7, [0.0] * 6, epoch=0))
+    old[0] = 1  # a version-1 (two-joint) packet
+    assert rx.accept(bytes(old)) is None
+    assert rx.rejections["version"] == 1
+    assert rx.last_rejection is not None and "version 1" in rx.last_rejection
+    # a two-joint session's packet does not fit a three-joint session
+    two = LinkSender(secret, LinkConfig(session_id=bytes(range(16)), mode="plain"), "leader")
+    assert rx.accept(two.pack_data(8, [0.0] * 4, epoch=0)) is None
+    assert rx.rejections["length"] == 1
+
+
+def _check_realtime(leader, follower, arm, n_steps: int) -> None:
+    """Real node records: every joint's columns, tracking, currents within limits."""
+    for rec in (leader, follower):
+        assert rec.joints == arm.names
+        assert rec.meta["stop_reason"] in ("duration reached", "peer stopped")
+        # ran to the end, in order (a stalled machine may skip periods: counted, not run)
+        steps = np.asarray(rec["step"])
+        assert (np.diff(steps) > 0).all() and steps[-1] >= n_steps - 10, steps[-1]
+        link = rec.meta["link"]
+        assert link["accepted"] >= 10
+        assert sum(v for k, v in link.items() if k != "accepted") == 0, link
+        for j in arm.names:
+            i = rec[f"i_{j}"]
+            assert np.isfinite(i).all()
+            assert np.abs(i).max() <= arm.joint(j).current_max + 1e-12
+    # The follower follows on every joint, the added one included: its angle, against
+    # the leader's at the same instants, moves with it. (Correlation and range, not a
+    # degree bound: on this shared host periods get skipped under load, which widens
+    # the error but not the shape; the seed's degree bounds are tests/test_node_realtime.)
+    tl, tf = node_helpers.wall_times(leader), node_helpers.wall_times(follower)
+    inside = (tf >= tl[0]) & (tf <= tl[-1])
+    # only where the follower ran the bilateral loop (a stall makes it hold: safety)
+    inside &= np.asarray(follower["safety_state"]) == node_helpers.RUN_CODE
+    assert inside.sum() >= 20, f"the follower ran the loop for {inside.sum()} steps only"
+    for j in arm.names:
+        lead = np.interp(tf[inside], tl, leader[f"theta_{j}"])
+        foll = follower[f"theta_{j}"][inside]
+        assert np.ptp(lead) > math.radians(2.0), j  # the operator moved this joint
+        assert np.corrcoef(lead, foll)[0, 1] > 0.8, (j, int(inside.sum()))
+        assert np.ptp(foll) > 0.5 * np.ptp(lead), j
+
+
+@pytest.mark.parametrize("which", ["three-joint", "added-joint"])
+def test_realtime_nodes_run_the_joint_list(tmp_path, which: str) -> None:
+    from encbilat.plant.presets import arm_to_dict
+
+    if which == "three-joint":
+        arm, spec = THREE_JOINT_ARM, "three-joint"
+    else:
+        arm = DEFAULT_ARM.with_joint(WRIST)
+        spec = arm_to_dict(arm)  # an arm that is no preset travels as data
+    # plain mode and T = 20 ms (the seed's period): headroom on a busy host; the
+    # encrypted three-joint controllers are covered by the lock-step test above
+    cfgs = node_helpers.pair_configs(tmp_path, node_helpers.fresh_group_json(128),
+                                     duration_s=3.0, period_s=0.02, arm=spec,
+                                     mode="plain")  # fmt: skip
+    with node_helpers.NodePair(cfgs, tmp_path) as pair:
+        leader, follower = pair.wait_done(90)
+    _check_realtime(leader, follower, arm, 150)
+
+
+def test_arm_as_data_round_trips_and_is_validated() -> None:
+    from encbilat.plant.presets import arm_from_dict, arm_to_dict
+
+    arm = DEFAULT_ARM.with_joint(WRIST)
+    back = arm_from_dict(arm_to_dict(arm))
+    assert back == arm
+    bad = arm_to_dict(arm)
+    del bad["joints"][2]["controller"]
+    with pytest.raises(ConfigError, match=r"arm.joints\[2\]: missing field 'controller'"):
+        TrialConfig(arm=bad)

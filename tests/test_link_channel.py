@@ -133,7 +133,7 @@ def test_garbage_between_packets_is_skipped_and_counted():
     leader, follower = make_pair()
     raw = leader.transport
     raw.send(b"\x00" * 10)
-    raw.send(b"\x01\x09" + bytes(101))  # version 1, unknown type 9
+    raw.send(b"\x02\x09" + bytes(101))  # version 2, unknown type 9
     leader.send(0, {"yaw": PeerMessage(1.0, 0.0), "pitch": PeerMessage(2.0, 0.0)})
     assert follower.recv()[0] == 0
     assert follower.rejections["length"] == 1 and follower.rejections["type"] == 1

@@ -67,7 +67,7 @@ def test_wire_layout_matches_the_documented_table():
     tx = LinkSender(secret, cfg, "follower", first_seq=77)
     data = tx.pack_data(1234, [1.0, -2.0, 3.5, 0.25], epoch=0)
     assert len(data) == 103
-    assert data[0] == 1  # version
+    assert data[0] == 2  # version (2: N joints per data payload)
     assert data[1] == PacketType.DATA
     assert data[2:18] == cfg.session_id
     assert data[18] == 2  # follower

@@ -82,7 +82,7 @@ def test_version_type_session_rejected_before_mac():
     link = plain_link()
     data = bytearray(link.tx.pack_data(0, [0.0] * 4))
     v = bytearray(data)
-    v[0] = 2
+    v[0] = 1  # the old two-joint wire format
     assert link.rx.accept(bytes(v)) is None
     t = bytearray(data)
     t[1] = 99

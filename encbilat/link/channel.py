@@ -32,7 +32,7 @@ Example:
 from __future__ import annotations
 
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 from encbilat.control.interface import PeerMessage
@@ -102,7 +102,12 @@ class PeerChannel:
         own_epoch: int = 0,
         keys: DirectionKeys | None = None,
         on_reject: Callable[[str], None] | None = None,
+        joints: Sequence[str] = JOINTS,
     ) -> None:
+        self.joints = tuple(joints)
+        if len(self.joints) != config.joints:
+            raise ConfigError(f"PeerChannel: {len(self.joints)} joint names for a session of "
+                              f"{config.joints} joints (LinkConfig.joints)")  # fmt: skip
         if keys is None:
             if secret is None:
                 raise ConfigError("PeerChannel needs secret= (the link secret) or keys=")
@@ -191,13 +196,14 @@ class PeerChannel:
         Raises:
             ConfigError: missing joints, mixed epochs or values of the wrong kind.
         """
-        missing = [j for j in JOINTS if j not in msgs]
+        joints = self.joints
+        missing = [j for j in joints if j not in msgs]
         if missing:
-            raise ConfigError(f"PeerChannel.send needs messages for {JOINTS}, missing {missing}")
-        epochs = {int(msgs[j].epoch) for j in JOINTS}
+            raise ConfigError(f"PeerChannel.send needs messages for {joints}, missing {missing}")
+        epochs = {int(msgs[j].epoch) for j in joints}
         if len(epochs) != 1:
             raise ConfigError(f"all joints' messages must share one key epoch, got {epochs}")
-        values = [v for j in JOINTS for v in (msgs[j].theta, msgs[j].tau_e)]
+        values = [v for j in joints for v in (msgs[j].theta, msgs[j].tau_e)]
         datagram = self.sender.pack_data(step, values, epoch=epochs.pop())
         self.receiver.current_step = max(step, self.receiver.current_step or 0)
         if isinstance(self.transport, Impairment):  # step delays follow the step
@@ -274,8 +280,8 @@ class PeerChannel:
             if packet.type == PacketType.DATA:
                 v = packet.payload.values
                 return packet.step, {
-                    "yaw": PeerMessage(v[0], v[1], packet.epoch, packet.step, True),
-                    "pitch": PeerMessage(v[2], v[3], packet.epoch, packet.step, True),
+                    j: PeerMessage(v[2 * n], v[2 * n + 1], packet.epoch, packet.step, True)
+                    for n, j in enumerate(self.joints)
                 }
         return None
 

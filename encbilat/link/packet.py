@@ -5,7 +5,7 @@ Every packet is ``header ‖ payload ‖ tag`` (big-endian, no padding):
 ======  =====  ==========  ==============================================
 offset  bytes  field       meaning
 ======  =====  ==========  ==============================================
-0       1      version     :data:`VERSION` (1)
+0       1      version     :data:`VERSION` (2)
 1       1      type        :class:`PacketType`
 2       16     session id  random per session; also the HKDF salt
 18      1      role        sender role: 1 leader, 2 follower
@@ -74,8 +74,10 @@ __all__ = [
     "peer_role",
 ]
 
-VERSION = 1
-"""Wire-format version; a receiver rejects any other value ("version")."""
+VERSION = 2
+"""Wire-format version; a receiver rejects any other value ("version"). Version 2: the
+data payload carries (θ, τ̂_e) for each of the session's N joints (:attr:`LinkConfig.joints`);
+version 1 carried exactly two joints and is refused."""
 
 HEADER = struct.Struct(">BB16sBQQI")
 """version, type, session id, role, seq, step, epoch."""
@@ -84,8 +86,9 @@ HEADER_BYTES = HEADER.size  # 39
 TAG_BYTES = 32
 FINGERPRINT_BYTES = 32
 
-JOINTS: tuple[str, str] = ("yaw", "pitch")
-"""Joint order in a data payload: yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e."""
+JOINTS: tuple[str, ...] = ("yaw", "pitch")
+"""The seed arm's joint order in a data payload: yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e."""
+_MAX_JOINTS = 64
 
 LinkMode = Literal["plain", "encrypted"]
 
@@ -171,6 +174,7 @@ class LinkConfig:
             newest step seen (or the receiver's own step) is rejected "stale".
         public_key_length: bytes of ``PublicKey.to_bytes()``; default
             ``4 + group.byte_length`` (epoch u32 + h). 0 in plain mode.
+        joints: the arm's number of joints N; a data payload carries 2N values.
 
     Example:
         >>> LinkConfig(session_id=bytes(16), mode="plain").max_age_steps
@@ -182,6 +186,7 @@ class LinkConfig:
     group: Any = None
     max_age_steps: int = 4
     public_key_length: int | None = None
+    joints: int = 2
     fingerprint: bytes = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -202,6 +207,11 @@ class LinkConfig:
                 or self.max_age_steps < 0:
             raise ConfigError(
                 f"LinkConfig.max_age_steps must be an int >= 0, got {self.max_age_steps!r}"
+            )
+        if isinstance(self.joints, bool) or not isinstance(self.joints, int) \
+                or not 1 <= self.joints <= _MAX_JOINTS:
+            raise ConfigError(
+                f"LinkConfig.joints must be an int in 1..{_MAX_JOINTS}, got {self.joints!r}"
             )
         if self.mode == "plain":
             object.__setattr__(self, "group", None)
@@ -225,13 +235,14 @@ class LinkConfig:
 
 @dataclass(frozen=True, slots=True)
 class DataPayload:
-    """Per-step signals: (θ, τ̂_e) for yaw then pitch.
+    """Per-step signals: (θ, τ̂_e) per joint, in the arm's joint order.
 
-    ``values`` holds 4 :class:`~encbilat.crypto.Ciphertext` (encrypted mode) or 4
-    floats (plain mode), in the order yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e.
+    ``values`` holds 2N :class:`~encbilat.crypto.Ciphertext` (encrypted mode) or 2N
+    floats (plain mode) for the session's N joints: joint 0 θ, joint 0 τ̂_e, joint 1 θ,
+    ... (the seed arm: yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e).
     """
 
-    values: tuple[Any, Any, Any, Any]
+    values: tuple[Any, ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -339,7 +350,8 @@ def payload_length(ptype: PacketType | int, config: LinkConfig) -> int:
     """
     t = PacketType(ptype)
     if t == PacketType.DATA:
-        return 8 * 4 if config.mode == "plain" else 4 * 2 * config.element_bytes
+        n = 2 * config.joints
+        return 8 * n if config.mode == "plain" else n * 2 * config.element_bytes
     if t in (PacketType.HELLO, PacketType.KEY_ANNOUNCE):
         return _key_payload_fixed(t) + int(config.public_key_length or 0)
     if t == PacketType.KEY_ACK:
@@ -406,16 +418,16 @@ def encode_payload(ptype: PacketType | int, payload: Any, config: LinkConfig) ->
         )
     if t == PacketType.DATA:
         values = tuple(payload.values)
-        if len(values) != 4:
+        if len(values) != 2 * config.joints:
             raise ConfigError(
-                f"a data payload has 4 values (yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e), "
-                f"got {len(values)}"
+                f"a data payload has {2 * config.joints} values ((θ, τ̂_e) for each of the "
+                f"session's {config.joints} joints), got {len(values)}"
             )
         if config.mode == "plain":
             floats = [float(v) for v in values]
             if not all(math.isfinite(v) for v in floats):
                 raise ConfigError(f"plain data values must be finite, got {floats}")
-            out = struct.pack(">4d", *floats)
+            out = struct.pack(f">{len(floats)}d", *floats)
         else:
             parts = []
             for v in values:
@@ -488,20 +500,20 @@ def decode_payload(ptype: PacketType | int, data: bytes, config: LinkConfig) -> 
     t = PacketType(ptype)
     if t == PacketType.DATA:
         if config.mode == "plain":
-            floats = struct.unpack(">4d", data)
+            floats = struct.unpack(f">{2 * config.joints}d", data)
             if not all(math.isfinite(v) for v in floats):
                 raise PacketError("ciphertext", "plain data value is not finite")
-            return DataPayload(tuple(floats))  # type: ignore[arg-type]
+            return DataPayload(tuple(floats))
 
         n = 2 * config.element_bytes
         values = []
-        for i in range(4):
+        for i in range(2 * config.joints):
             chunk = bytes(data[i * n : (i + 1) * n])
             try:
                 values.append(Ciphertext.from_bytes(config.group, chunk))
             except (CiphertextError, ValueError, TypeError) as exc:
                 raise PacketError("ciphertext", f"ciphertext {i} invalid: {exc}") from None
-        return DataPayload(tuple(values))  # type: ignore[arg-type]
+        return DataPayload(tuple(values))
     if t in (PacketType.HELLO, PacketType.KEY_ANNOUNCE):
         return _decode_key_payload(t, data, config)
     if t == PacketType.KEY_ACK:

@@ -154,6 +154,9 @@ class LinkReceiver:
         out.update({r: self.rejections.get(r, 0) for r in REJECTION_REASONS})
         return out
 
+    #: "reason: message" of the latest rejected datagram (None before any), for logs
+    last_rejection: str | None = None
+
     def _reject(self, reason: str) -> None:
         self.rejections[reason] += 1
         if self.on_reject is not None:
@@ -170,6 +173,7 @@ class LinkReceiver:
         try:
             packet = self._check(datagram)
         except PacketError as exc:
+            self.last_rejection = f"{exc.reason}: {exc}"
             self._reject(exc.reason)
             return None
         self.accepted += 1
@@ -184,7 +188,10 @@ class LinkReceiver:
         if len(data) < self._min_len:
             raise PacketError("length", f"{len(data)} bytes < minimum {self._min_len}")
         if data[0] != VERSION:
-            raise PacketError("version", f"version {data[0]}, expected {VERSION}")
+            old = " (version 1: the two-joint wire format, no longer accepted)" \
+                if data[0] == 1 else ""
+            raise PacketError("version", f"version {data[0]}, expected {VERSION}{old}; "
+                              "fix: run the same encbilat version on both nodes")
         if data[1] not in _TYPES:
             raise PacketError("type", f"unknown packet type {data[1]}")
         expected = self._lengths[data[1]]

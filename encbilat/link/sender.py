@@ -142,12 +142,13 @@ class LinkSender:
     # --------------------------------------------------------- conveniences
 
     def pack_data(self, step: int, values: Sequence[Any], *, epoch: int = 0) -> bytes:
-        """A data packet: ``values`` = yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e.
+        """A data packet: ``values`` = (θ, τ̂_e) per joint of the session, in joint order
+        (the seed arm: yaw θ, yaw τ̂_e, pitch θ, pitch τ̂_e).
 
         In encrypted mode the values are Ciphertexts under the receiver's key of
         ``epoch``; in plain mode floats (epoch 0).
         """
-        return self.pack(PacketType.DATA, DataPayload(tuple(values)), step=step, epoch=epoch)  # type: ignore[arg-type]
+        return self.pack(PacketType.DATA, DataPayload(tuple(values)), step=step, epoch=epoch)
 
     def pack_hello(self, step: int, *, public_key: Any = None, epoch: int = 0) -> bytes:
         """A hello: this side's role, key epoch, group fingerprint and public key."""

@@ -18,6 +18,7 @@ the fix. Example (leader of a two-process run on loopback)::
       "watchdog_periods": null,       # default: the number of periods in 100 ms
       "rotate_every_s": null,         # periodic key rotation
       "f_model": "identified",        # f̂ source: identified | seed | true | zero
+      "arm": "seed",                  # arm preset (seed | three-joint) or an arm object
       "record_path": "out/leader.npz",
       "recovery_dir": "recovery",     # recovery file: run-<run_id>-<role>.npz
       "run_id": 17,                   # optional, set by the lab server
@@ -34,6 +35,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from encbilat.errors import ConfigError
+from encbilat.plant.presets import arm_names, resolve_arm
 
 __all__ = ["NodeConfig", "parse_address"]
 
@@ -88,6 +90,7 @@ class NodeConfig:
     f_model: str = "identified"
     run_id: int | None = None
     realtime_priority: int | None = None
+    arm: Any = "seed"  # a preset name or an arm object (encbilat.plant.presets)
 
     @classmethod
     def load(cls, path: str | Path) -> NodeConfig:
@@ -180,6 +183,10 @@ class NodeConfig:
                                  or not 1 <= prio <= 99):
             raise ConfigError(f"realtime_priority must be null or an integer 1…99 (the "
                               f"SCHED_FIFO priority of the step loop); got {prio!r}")
+        arm = data.get("arm", "seed")
+        if isinstance(arm, str) and arm not in arm_names():
+            raise ConfigError(f"arm must be one of {arm_names()} or an arm object; got {arm!r}")
+        resolve_arm(arm)  # an inline arm is validated now (errors name the field)
         seed = data.get("seed", 0)
         if not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer; got {seed!r}")
@@ -195,5 +202,5 @@ class NodeConfig:
             record_path=Path(data["record_path"]) if data.get("record_path") else None,
             recovery_dir=Path(data.get("recovery_dir", "recovery")),
             telemetry_period_s=float(data.get("telemetry_period_s", 0.02)),
-            f_model=f_model, run_id=run_id, realtime_priority=prio,
+            f_model=f_model, run_id=run_id, realtime_priority=prio, arm=arm,
         )

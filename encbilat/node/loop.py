@@ -116,9 +116,10 @@ class RealtimeNode:
         self.channel = channel
         self.group = group
         self.monitor = SafetyMonitor(node=self.role)
+        n_joints = len(tuple(getattr(setup, "joints", JOINTS)))
         link_cfg = LinkConfig(session_id=config.session_id, mode=config.mode,
                               group=group if config.mode == "encrypted" else None,
-                              max_age_steps=config.stale_steps)
+                              max_age_steps=config.stale_steps, joints=n_joints)
         self.tx = LinkSender(link_secret, link_cfg, self.role)
         self.rx = LinkReceiver(link_secret, link_cfg, self.role)
         self.counters: Counter[str] = Counter()
@@ -284,7 +285,8 @@ class RealtimeNode:
             keys = SideKeys(own=self._keypair, peer_public=self._peer_pk)
         self._ctrl = build_side_controllers(
             self.cfg.mode, self.role, self.setup.phis, keys=keys, gamma_c=self.cfg.gamma_c,
-            gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True)
+            gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True,
+            joints=self.joints)
         self.side.set_controllers(self._ctrl)
 
     # ------------------------------------------------------------------ rotation

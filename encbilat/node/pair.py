@@ -271,7 +271,7 @@ def tracking_error_deg(leader: NodeRecord, follower: NodeRecord,
     if mask is not None:
         inside &= mask
     out = {}
-    for ax in ("yaw", "pitch"):
+    for ax in follower.joints:
         lf = np.interp(tf[inside], tl, leader[f"theta_{ax}"])
         out[ax] = float(np.degrees(np.abs(lf - follower[f"theta_{ax}"][inside])).max())
     return out

@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 
 from encbilat.control.bilateral import controller_matrix
-from encbilat.control.params import CONTROLLER_PARAMS
 from encbilat.control.preflight import check_overflow_preflight, xi_bounds
 from encbilat.crypto.group import Group, get_group
 from encbilat.errors import ConfigError
@@ -30,12 +29,12 @@ from encbilat.trial.runner import build_scene
 __all__ = ["SideLimits", "SideSetup", "hold_params", "make_driver", "make_side_setup",
            "make_sim_arm"]
 
-JOINTS = ("yaw", "pitch")
+JOINTS = DEFAULT_ARM.names
 
 
 @dataclass(frozen=True)
 class SideLimits:
-    """Plant-side limits enforced whatever the controller outputs (arrays: yaw, pitch)."""
+    """Plant-side limits enforced whatever the controller outputs (arrays in joint order)."""
 
     current_max: np.ndarray
     angle_min: np.ndarray
@@ -52,17 +51,17 @@ class SideSetup:
     hold_inertia: np.ndarray
     xi_bounds: dict[str, np.ndarray]
     f_models: dict[str, Any]
-    g_p: tuple[float, float]
+    g_p: tuple[float, ...]
     limits: SideLimits
     torque_constant: np.ndarray
     nominal_inertia: np.ndarray
     preroll_steps: int
+    joints: tuple[str, ...] = JOINTS
 
     def f_hat(self, theta: np.ndarray, omega: np.ndarray) -> np.ndarray:
         """f̂(θ, ω) per joint (Nm)."""
-        fy, fp = self.f_models["yaw"], self.f_models["pitch"]
-        return np.array([fy(float(theta[0]), float(omega[0])),
-                         fp(float(theta[1]), float(omega[1]))])
+        return np.array([self.f_models[j](float(theta[n]), float(omega[n]))
+                         for n, j in enumerate(self.joints)])
 
 
 def hold_params(params: Any, T: float, inertia: float) -> Any:
@@ -83,43 +82,46 @@ def _trial_config(config: Any) -> Any:
     # The group is irrelevant here (the node resolves it itself); validate the rest.
     return TrialConfig(scenario=config.scenario, mode="plain", period_s=config.period_s,
                        duration_s=config.duration_s, seed=config.seed,
-                       overrides=dict(config.overrides), f_model=config.f_model)
+                       overrides=dict(config.overrides), f_model=config.f_model,
+                       arm=getattr(config, "arm", "seed"))
 
 
 def make_side_setup(config: Any) -> SideSetup:
     """Build the :class:`SideSetup` for a :class:`~encbilat.node.config.NodeConfig`."""
     tc = _trial_config(config)
     T = config.period_s
-    params = CONTROLLER_PARAMS
-    # The plant side's knowledge of its arm (the default simulated arm; a lab puts its
+    # The plant side's knowledge of its arm (the preset's simulated arm; a lab puts its
     # identified reflected inertia here).
-    arm = DEFAULT_ARM
+    arm = tc.arm_params()
+    joints = arm.names
+    params = arm.controller_params
     limits = arm.limits
-    phis = {j: controller_matrix(params[j], T) for j in JOINTS}
+    phis = {j: controller_matrix(params[j], T) for j in joints}
     if config.mode == "encrypted":
         # The overflow margin depends only on q: check it against the group named or
         # given, before anything is enabled.
         group = (get_group(config.group) if isinstance(config.group, str)
                  else Group.from_json(config.group["json"]))
-        bounds = check_overflow_preflight({j: params[j] for j in JOINTS}, T, config.gamma_c,
-                                          config.gamma_p, group, limits)
+        bounds = check_overflow_preflight(params, T, config.gamma_c, config.gamma_p, group,
+                                          limits)
     else:
-        bounds = {j: xi_bounds(params[j], T, limits[j]) for j in JOINTS}
+        bounds = {j: xi_bounds(params[j], T, limits[j]) for j in joints}
     tc.resolved_scenario()  # validates the scenario and its overrides
     return SideSetup(
         params=dict(params), phis=phis,
         hold_phis={j: controller_matrix(hold_params(params[j], T, arm.joint(j).inertia), T)
-                   for j in JOINTS},
-        hold_inertia=np.array([arm.joint(j).inertia for j in JOINTS]),
-        xi_bounds=bounds, f_models=resolve_f_models(config.f_model),
-        g_p=(params["yaw"].g_p, params["pitch"].g_p),
+                   for j in joints},
+        hold_inertia=np.array([arm.joint(j).inertia for j in joints]),
+        xi_bounds=bounds, f_models=resolve_f_models(config.f_model, arm),
+        g_p=tuple(params[j].g_p for j in joints),
         limits=SideLimits(
-            current_max=np.array([limits.yaw.current_max, limits.pitch.current_max]),
-            angle_min=np.array([limits.yaw.theta_min, limits.pitch.theta_min]),
-            angle_max=np.array([limits.yaw.theta_max, limits.pitch.theta_max])),
-        torque_constant=np.array([params["yaw"].K_nom, params["pitch"].K_nom]),
-        nominal_inertia=np.array([params["yaw"].J_nom, params["pitch"].J_nom]),
+            current_max=np.array([limits[j].current_max for j in joints]),
+            angle_min=np.array([limits[j].theta_min for j in joints]),
+            angle_max=np.array([limits[j].theta_max for j in joints])),
+        torque_constant=np.array([params[j].K_nom for j in joints]),
+        nominal_inertia=np.array([params[j].J_nom for j in joints]),
         preroll_steps=max(1, round(PREROLL_S / T)),
+        joints=joints,
     )
 
 
@@ -152,12 +154,13 @@ class _SimArm:
                 hand.trajectory.set(value)
 
 
-def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
-    """The simulated arm of one side of a scenario (hand on the leader, block on the follower)."""
+def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int,
+                 arm: str = "seed") -> Any:
+    """The simulated arm of one side of a scenario (hand on the leader, block on the
+    follower); ``arm`` names the preset (:data:`~encbilat.plant.presets.ARMS`)."""
 
-    sc = TrialConfig(scenario=scenario, mode="plain", overrides=dict(overrides)
-                     ).resolved_scenario()
-    scene = build_scene(sc, seed=seed)
+    tc = TrialConfig(scenario=scenario, mode="plain", overrides=dict(overrides), arm=arm)
+    scene = build_scene(tc.resolved_scenario(), arm=tc.arm_params(), seed=seed)
     if role == "leader":
         return _SimArm(scene.leader_arm, scene.hands)
     return _SimArm(scene.follower_arm, None)
@@ -169,4 +172,5 @@ def make_driver(config: Any) -> Any:
 
         host, port = parse_address(config.driver["address"], "driver.address")
         return RemoteArmDriver(host, port)
-    return make_sim_arm(config.role, config.scenario, config.overrides, config.seed)
+    return make_sim_arm(config.role, config.scenario, config.overrides, config.seed,
+                        getattr(config, "arm", "seed"))

@@ -25,6 +25,8 @@ Example:
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, fields
+from typing import Any
 
 from encbilat.control.params import ControllerParams
 from encbilat.errors import ConfigError
@@ -37,9 +39,10 @@ from encbilat.plant.arm import (
     JointMotion,
     JointPhysics,
 )
-from encbilat.plant.nonlinear import GravityFrictionModel
+from encbilat.plant.nonlinear import GravityFrictionModel, model_from_dict
 
-__all__ = ["ARMS", "ELBOW_JOINT", "THREE_JOINT_ARM", "arm_names", "get_arm"]
+__all__ = ["ARMS", "ELBOW_JOINT", "THREE_JOINT_ARM", "arm_from_dict", "arm_names", "arm_to_dict",
+           "get_arm", "resolve_arm"]
 
 #: The elbow's true terms: a lighter link hanging below the horizontal (gravity
 #: 0.03·sin(θ − 90°), i.e. −0.03 cos θ Nm, pulling it toward 90°) and friction.
@@ -88,3 +91,61 @@ def get_arm(name: str) -> ArmParams:
         return ARMS[name]
     except (KeyError, TypeError):
         raise ConfigError(f"arm: expected one of {arm_names()}, got {name!r}") from None
+
+
+def arm_to_dict(arm: ArmParams) -> dict[str, Any]:
+    """A JSON-able form of an arm (inverse of :func:`arm_from_dict`), e.g. for a node
+    config's ``"arm"``."""
+    joints = []
+    for j in arm.joints:
+        phys = {f.name: getattr(j.physics, f.name) for f in fields(j.physics)}
+        phys["f"] = j.physics.f.to_dict()
+        joints.append({"name": j.name, "physics": phys, "controller": j.controller.to_dict(),
+                       "f_hat": None if j.f_hat is None else j.f_hat.to_dict(),
+                       "motion": asdict(j.motion)})  # fmt: skip
+    return {"name": arm.name, "joints": joints, "encoder_counts": arm.encoder_counts,
+            "substeps_min": arm.substeps_min, "max_substep_s": arm.max_substep_s}
+
+
+def arm_from_dict(data: Any) -> ArmParams:
+    """An arm from :func:`arm_to_dict`'s form (validated; errors name the field).
+
+    Raises:
+        ConfigError: a missing or invalid field.
+    """
+    if not isinstance(data, dict) or not isinstance(data.get("joints"), list):
+        raise ConfigError("arm: expected a preset name or an object with a 'joints' list")
+    joints = []
+    for n, jd in enumerate(data["joints"]):
+        where = f"arm.joints[{n}]"
+        if not isinstance(jd, dict):
+            raise ConfigError(f"{where}: expected an object")
+        try:
+            phys = dict(jd["physics"])
+            phys["f"] = model_from_dict(dict(phys["f"]))
+            fh = jd.get("f_hat")
+            joints.append(Joint(
+                str(jd["name"]), JointPhysics(**phys),
+                ControllerParams.from_dict(dict(jd["controller"])),
+                None if fh is None else model_from_dict(dict(fh)),
+                JointMotion(**dict(jd.get("motion") or {})),
+            ))  # fmt: skip
+        except KeyError as exc:
+            raise ConfigError(f"{where}: missing field {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    extra = {k: data[k] for k in ("encoder_counts", "substeps_min", "max_substep_s")
+             if k in data}  # fmt: skip
+    try:
+        return ArmParams(tuple(joints), name=str(data.get("name", "custom")), **extra)
+    except TypeError as exc:
+        raise ConfigError(f"arm: {exc}") from None
+
+
+def resolve_arm(arm: Any) -> ArmParams:
+    """An arm from a preset name, an :func:`arm_to_dict` object or an ``ArmParams``."""
+    if isinstance(arm, ArmParams):
+        return arm
+    if isinstance(arm, str):
+        return get_arm(arm)
+    return arm_from_dict(arm)

@@ -22,7 +22,7 @@ from encbilat.control.preflight import check_overflow_preflight
 from encbilat.crypto.group import get_group
 from encbilat.errors import ConfigError
 from encbilat.plant.arm import ArmParams
-from encbilat.plant.presets import arm_names, get_arm
+from encbilat.plant.presets import arm_names, resolve_arm
 from encbilat.trial.rotation import validate_rotation_steps
 from encbilat.trial.scenario import SCENARIOS, Scenario, get_scenario
 
@@ -131,8 +131,9 @@ class TrialConfig:
         overrides: scenario fields to change, e.g. ``{"block_stiffness": 500}``.
         rotate_every_steps: encrypted mode: both sides rotate their own key every this
             many steps, in lock-step (:mod:`~encbilat.trial.rotation`); None = never.
-        arm: the simulated arm preset (:data:`~encbilat.plant.presets.ARMS`): "seed"
-            (yaw, pitch) or "three-joint" (yaw, shoulder, elbow).
+        arm: the simulated arm: a preset name (:data:`~encbilat.plant.presets.ARMS`),
+            "seed" (yaw, pitch) or "three-joint" (yaw, shoulder, elbow), or an arm as
+            data (:func:`~encbilat.plant.presets.arm_to_dict`).
     """
 
     scenario: str = "free-motion"
@@ -147,12 +148,14 @@ class TrialConfig:
     f_model: str = "identified"
     overrides: dict[str, Any] = field(default_factory=dict)
     rotate_every_steps: int | None = None
-    arm: str = "seed"
+    arm: str | dict[str, Any] = "seed"
 
     def __post_init__(self) -> None:
         get_scenario(self.scenario)  # unknown scenario -> ConfigError listing names
-        if self.arm not in arm_names():
-            raise ConfigError(f"TrialConfig.arm: expected one of {arm_names()}, got {self.arm!r}")
+        if isinstance(self.arm, str) and self.arm not in arm_names():
+            raise ConfigError(f"TrialConfig.arm: expected one of {arm_names()} or an arm "
+                              f"object, got {self.arm!r}")  # fmt: skip
+        self.arm_params()  # an inline arm is validated now
         if self.mode not in MODES:
             raise ConfigError(f"TrialConfig.mode: expected one of {list(MODES)}, got {self.mode!r}")
         if not isinstance(self.group, str) or not self.group:
@@ -241,8 +244,8 @@ class TrialConfig:
         return max(1, round(self.resolved_duration_s() / self.period_s))
 
     def arm_params(self) -> ArmParams:
-        """The preset arm named by :attr:`arm`."""
-        return get_arm(self.arm)
+        """The arm :attr:`arm` names (or defines)."""
+        return resolve_arm(self.arm)
 
     def check_overflow(self, arm: ArmParams | None = None) -> None:
         """Encrypted mode: refuse γ_c, γ_p that could overflow the group (no-op in plain).
