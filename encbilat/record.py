@@ -50,6 +50,7 @@ __all__ = [
     "node_columns",
     "scene_columns",
     "trial_columns",
+    "trial_record_columns",
 ]
 
 Array = npt.NDArray[Any]
@@ -83,6 +84,15 @@ def trial_columns(joints: Sequence[str] = JOINTS) -> tuple[str, ...]:
 def scene_columns(joints: Sequence[str] = JOINTS) -> tuple[str, ...]:
     """The scene columns of a trial record for these joints (see :data:`SCENE_COLUMNS`)."""
     return (*(f"target_l_{j}" for j in joints), "push_nm", "contact", "sink_deg")
+
+
+def trial_record_columns(joints: Sequence[str] = JOINTS) -> tuple[str, ...]:
+    """Every column a trial record of these joints has: :func:`trial_columns`, ``step``,
+    the node extras and :func:`scene_columns` (what the API lists for an arm)."""
+    extra = [f"{q}_{s}_{j}" for q in _TRIAL_EXTRA_PER_JOINT for j in joints for s in _SIDE_KEYS]
+    extra += [f"{q}_{s}" for q in ("deadline_miss", "stale_input", "jitter_ms", "key_epoch")
+              for s in _SIDE_KEYS]  # fmt: skip
+    return (*trial_columns(joints), "step", *extra, *scene_columns(joints))
 
 
 def is_int_column(col: str) -> bool:

@@ -257,6 +257,7 @@ class NodeBackend:
                 "gamma_c": float(config.get("gamma_c") or 1e16),
                 "gamma_p": float(config.get("gamma_p") or 1e16),
                 "f_model": config.get("f_model") or "identified",
+                "arm": config.get("arm") or "seed",
                 "record_path": str(run_dir / f"{role}.npz"),
                 "recovery_dir": str(self.recovery_dir), "run_id": run_id,
                 # SCHED_FIFO where permitted (the node falls back and says so otherwise):

@@ -55,6 +55,9 @@ class RunCreate(_Body):
     f_model: Literal["identified", "seed", "true", "zero"] | None = Field(
         None, description="built-in f̂ source; overrides any stored model")
     shadow: bool | None = Field(None, description="encrypted: run a plaintext shadow for δ")
+    arm: Literal["seed", "three-joint"] = Field(
+        "seed", description="simulated arm preset: seed (yaw, pitch) or three-joint (yaw, "
+        "shoulder, elbow); see encbilat.plant.presets")
     force: bool = Field(False, description="real-time: start even if the preflight "
                         "estimates that the per-period crypto cannot keep the period "
                         "(recorded on the run)")

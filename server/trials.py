@@ -103,7 +103,7 @@ def record_to_array(record: Any) -> tuple[list[str], np.ndarray]:
 
 
 _REQUEST_TO_CONFIG = ("scenario", "mode", "group", "period_s", "duration_s", "seed",
-                      "gamma_c", "gamma_p", "overrides", "f_model", "shadow")
+                      "gamma_c", "gamma_p", "overrides", "f_model", "shadow", "arm")
 
 
 def _preflight_overflow(cfg: Any) -> None:
