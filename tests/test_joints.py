@@ -253,3 +253,22 @@ def test_arm_as_data_round_trips_and_is_validated() -> None:
     del bad["joints"][2]["controller"]
     with pytest.raises(ConfigError, match=r"arm.joints\[2\]: missing field 'controller'"):
         TrialConfig(arm=bad)
+
+
+def test_readme_adding_an_arm_example_runs() -> None:
+    import contextlib
+    import io
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("### Adding an arm"):]
+    m = re.search(r"```python\n(.*?)```", section, re.S)
+    assert m, "README: no python block under 'Adding an arm'"
+    ns: dict = {}
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        exec(compile(m.group(1), "README.md", "exec"), ns)  # our own README, verbatim
+    assert ns["arm"].names == ("yaw", "pitch", "wrist")
+    assert 0.0 <= float(out.getvalue()) < 3.0  # the wrist's follower tracks its leader
+    assert ns["node_arm"]["joints"][2]["name"] == "wrist"
