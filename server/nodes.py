@@ -50,6 +50,7 @@ import numpy as np
 from encbilat.crypto import generate_group
 from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
+from encbilat.node.process import NodeProcess, describe_exit
 from encbilat.node.safety import SafetyState
 from encbilat.record import NodeRecord, TrialRecord
 from encbilat.trial import TrialConfig
@@ -111,10 +112,10 @@ def _trial_array(rec: Any) -> tuple[list[str], np.ndarray]:
 class _Node:
     """One spawned node process and what it reported."""
 
-    def __init__(self, role: str, proc: subprocess.Popen, log_path: Path) -> None:
+    def __init__(self, role: str, log_path: Path) -> None:
         self.role = role
-        self.proc = proc
         self.log_path = log_path
+        self.process: NodeProcess | None = None  # set right after the spawn
         self.rows: dict[int, list[float]] = {}  # reported, not merged yet
         self.latest: list[float] | None = None  # newest row (the live feed)
         self.top = -1  # newest step reported
@@ -126,19 +127,23 @@ class _Node:
         self.bye: str | None = None
         self.misses = 0
         self.telemetry_wall: float | None = None  # node's clock when it sent its last batch
-        self.ready = threading.Event()
-        self.reader: threading.Thread | None = None
         self.expected_record: Path | None = None
         self.lock = threading.Lock()
 
+    @property
+    def sup(self) -> NodeProcess:
+        """The process supervisor (present once spawned)."""
+        assert self.process is not None
+        return self.process
+
+    @property
+    def proc(self) -> subprocess.Popen:
+        """The child process."""
+        return self.sup.proc
+
     def send(self, cmd: dict[str, Any]) -> bool:
-        try:
-            assert self.proc.stdin is not None
-            self.proc.stdin.write(json.dumps(cmd) + "\n")
-            self.proc.stdin.flush()
-            return True
-        except (OSError, ValueError, AssertionError):
-            return False
+        """One command line to the node; False if it is gone."""
+        return self.sup.send(cmd)
 
 
 class NodeBackend:
@@ -207,11 +212,10 @@ class NodeBackend:
         """
         deadline = time.monotonic() + timeout
         for node in list(self._nodes.values()):
-            while not node.ready.wait(0.05):
-                if node.proc.poll() is not None or time.monotonic() > deadline:
-                    log.warning("node %s not ready (exit code %s)", node.role,
-                                node.proc.returncode)
-                    return False
+            if not node.sup.wait_ready(max(0.0, deadline - time.monotonic())):
+                log.warning("node %s not ready (exit code %s)", node.role,
+                            node.sup.returncode)
+                return False
         return True
 
     def _spawn(self, run_id: int, config: dict[str, Any], sink: RealtimeSink,
@@ -245,6 +249,7 @@ class NodeBackend:
                 fh.write(str(config["trajectory_csv"]))
             overrides["csv_path"] = str(csv_path)
         nodes: dict[str, _Node] = {}
+        self._nodes = nodes  # filled as they spawn: a node's handlers may run at once
         for role in ROLES:
             peer = "follower" if role == "leader" else "leader"
             node_cfg = {
@@ -269,55 +274,34 @@ class NodeBackend:
             with os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
                            "w") as fh:
                 fh.write(json.dumps(node_cfg, indent=2))
-            log_path = run_dir / f"{role}.log"
-            with os.fdopen(os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600),
-                           "w") as err:
-                proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
-                    [self.python, "-m", "encbilat.cli", "node", role, "--config", str(path),
-                     "--supervised"],
-                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
-                    bufsize=1, start_new_session=True,
-                )
-            node = _Node(role, proc, log_path)
-            node.send({"cmd": "link_secret", "hex": secret.hex()})
+            node = _Node(role, run_dir / f"{role}.log")
+            node.expected_record = run_dir / f"{role}.npz"
             nodes[role] = node
-        self._nodes = nodes
-        for node in nodes.values():
-            node.expected_record = run_dir / f"{node.role}.npz"
-            node.reader = threading.Thread(target=self._reader, args=(node,), daemon=True,
-                                           name=f"node-{node.role}-reader")
-            node.reader.start()
-        for node in nodes.values():
-            threading.Thread(target=self._wait_node, args=(node,), daemon=True,
-                             name=f"node-{node.role}-exit").start()
+            node.process = NodeProcess(
+                role, path, node.log_path, secret, python=self.python, new_session=True,
+                on_message=lambda msg, n=node: self._dispatch(n, msg),
+                on_exit=lambda rc, n=node: self._wait_node(n, rc))
         threading.Thread(target=self._watch, args=(run_id,), daemon=True,
                          name="node-watch").start()
 
     def _kill_all(self) -> None:
         for node in self._nodes.values():
-            with contextlib.suppress(OSError):
-                node.proc.kill()
+            if node.process is not None:
+                node.process.kill()
 
     # ---------------------------------------------------------------- node output
-    def _reader(self, node: _Node) -> None:
-        assert node.proc.stdout is not None
-        for line in node.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if not isinstance(msg, dict):
-                continue
-            try:
-                self._handle(node, msg)
-            except Exception:  # a bad message must not kill the reader
-                log.exception("node %s: message %s failed", node.role, msg.get("type"))
+    def _dispatch(self, node: _Node, msg: dict[str, Any]) -> None:
+        """One message from a node's reader thread (lines that are not JSON are dropped)."""
+        if msg.get("type") == "garbage":
+            return
+        try:
+            self._handle(node, msg)
+        except Exception:  # a bad message must not kill the reader
+            log.exception("node %s: message %s failed", node.role, msg.get("type"))
 
     def _handle(self, node: _Node, msg: dict[str, Any]) -> None:
         sink = self._sink
         kind = msg.get("type")
-        if kind in ("keys", "event", "heartbeat", "samples"):
-            node.ready.set()  # sent only once the node is built and takes commands
         if kind == "samples":
             cols = msg.get("columns") or []
             with node.lock:
@@ -439,13 +423,13 @@ class NodeBackend:
         return state
 
     # ---------------------------------------------------------------- the end
-    def _wait_node(self, node: _Node) -> None:
+    def _wait_node(self, node: _Node, rc: int) -> None:
         """Notice a node's exit at once; one that dies fails the run within a period."""
-        rc = node.proc.wait()
-        if rc == 0 or self._failure is not None or self._sink is None:
+        if rc == 0 or self._failure is not None or self._sink is None \
+                or self._run_id is None:  # a start that failed cleans up by itself
             return
-        how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
-        tail = _tail(node.log_path, 300)
+        how = describe_exit(rc)
+        tail = node.sup.log_tail(300)
         reason = (f"the {node.role} node died ({how}) after step {node.top}"
                   + (f": {tail}" if tail and rc > 0 else ""))
         self._failure = reason
@@ -497,8 +481,7 @@ class NodeBackend:
             node.proc.wait()
         for node in nodes.values():
             # The reader may still be behind on the node's last lines ("record", "bye").
-            if node.reader is not None:
-                node.reader.join(30.0)
+            node.sup.reader.join(30.0)
         sink = self._sink
         status, reason, metrics = "completed", None, {}
         cols: list[str] | None = None
@@ -530,7 +513,7 @@ class NodeBackend:
             elif len(records) < 2:
                 missing = [r for r in ROLES if r not in records]
                 codes = {r: nodes[r].proc.returncode for r in ROLES}
-                errors = {r: _tail(nodes[r].log_path) for r in missing}
+                errors = {r: nodes[r].sup.log_tail(400) for r in missing}
                 status = "failed"
                 reason = f"no record from {missing} (exit codes {codes}): {errors}"
             elif self._stop_reason:
@@ -646,18 +629,11 @@ class NodeBackend:
         deadline = time.monotonic() + timeout
         for node in list(self._nodes.values()):
             try:
-                node.proc.wait(max(0.1, deadline - time.monotonic()))
+                node.sup.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 log.error("node %s did not stop in %.1f s; killing it", node.role, timeout)
-                node.proc.kill()
+                node.sup.kill()
         self._idle.wait(max(1.0, deadline - time.monotonic()) + 10.0)
-
-
-def _tail(path: Path, n: int = 400) -> str:
-    try:
-        return path.read_text(errors="replace")[-n:].strip()
-    except OSError:
-        return ""
 
 
 def merge_node_recovery(recovery_dir: Path, configs: Any = None, *,

@@ -16,10 +16,7 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import subprocess
 import sys
 import threading
 import time
@@ -32,6 +29,7 @@ import numpy as np
 from encbilat.crypto.group import generate_group
 from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
+from encbilat.node.process import NodeProcess
 from encbilat.node.safety import SafetyState
 from encbilat.record import NodeRecord
 
@@ -78,7 +76,12 @@ def pair_configs(tmp: Path, group: Any, *, leader_local: str | None = None,
 
 
 class NodeProc:
-    """One supervised node process (see the module docstring)."""
+    """One supervised node process that keeps its messages to wait on.
+
+    The process itself is a :class:`~encbilat.node.process.NodeProcess` (spawn, secret
+    by pipe, reader, stop/kill); this class adds the list of received messages
+    (``{"type": "eof"}`` last) and waits on it.
+    """
 
     def __init__(self, cfg: dict, tmp: Path, secret: bytes, *,
                  prefix: Sequence[str] = ()) -> None:
@@ -86,39 +89,24 @@ class NodeProc:
         path = tmp / f"{self.role}.json"
         path.write_text(json.dumps(cfg))
         self.stderr_path = tmp / f"{self.role}.stderr"
-        self._stderr = open(self.stderr_path, "w")
-        env = dict(os.environ)
-        self.proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
-            [*prefix, PY, "-m", "encbilat.cli", "node", self.role, "--config", str(path),
-             "--supervised"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
-            bufsize=1, cwd=str(tmp), env=env)
         self.messages: list[dict] = []
         self._cond = threading.Condition()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        self.send({"cmd": "link_secret", "hex": secret.hex()})
+        self.process = NodeProcess(self.role, path, self.stderr_path, secret,
+                                   on_message=self._got, on_eof=self._eof, python=PY,
+                                   prefix=prefix, cwd=tmp)
+        self.proc = self.process.proc
 
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except json.JSONDecodeError:
-                msg = {"type": "garbage", "line": line}
-            with self._cond:
-                self.messages.append(msg)
-                self._cond.notify_all()
+    def _got(self, msg: dict) -> None:
         with self._cond:
-            self.messages.append({"type": "eof"})
+            self.messages.append(msg)
             self._cond.notify_all()
+
+    def _eof(self) -> None:
+        self._got({"type": "eof"})
 
     def send(self, cmd: dict) -> None:
         """Write one command line to the node's stdin."""
-        assert self.proc.stdin is not None
-        with contextlib.suppress(BrokenPipeError, OSError, ValueError):
-            self.proc.stdin.write(json.dumps(cmd) + "\n")
-            self.proc.stdin.flush()
+        self.process.send(cmd)
 
     def wait_for(self, pred: Callable[[dict], bool], timeout: float, what: str) -> dict:
         """The first message (already received or coming) for which ``pred`` holds."""
@@ -179,32 +167,11 @@ class NodeProc:
 
     def stderr(self) -> str:
         """What the node wrote to stderr so far."""
-        try:
-            return self.stderr_path.read_text()[-4000:]
-        except OSError:
-            return ""
+        return self.process.log_tail(4000)
 
     def close(self) -> None:
         """Stop the process (stop command, then terminate, then kill)."""
-        if self.proc.poll() is None:
-            self.send({"cmd": "stop"})
-            try:
-                self.proc.wait(timeout=3)
-            except subprocess.TimeoutExpired:
-                self.proc.terminate()
-                try:
-                    self.proc.wait(timeout=3)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait(timeout=3)
-        with contextlib.suppress(OSError, ValueError):
-            if self.proc.stdin is not None:
-                self.proc.stdin.close()
-        self._reader.join(timeout=2)
-        with contextlib.suppress(OSError, ValueError):
-            if self.proc.stdout is not None:
-                self.proc.stdout.close()
-        self._stderr.close()
+        self.process.close()
 
 
 class NodePair:
