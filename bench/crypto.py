@@ -1,4 +1,4 @@
-"""Benchmark of the encrypted controller step; thin wrapper of :mod:`encbilat.crypto.bench`.
+"""Benchmark of the encrypted controller step; thin wrapper of :mod:`encbilat.node.period_bench`.
 
 Usage: ``python bench/crypto.py --json [--groups safe-128,ffdhe2048,ffdhe3072]``
 """
@@ -10,7 +10,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from encbilat.crypto.bench import main
+from encbilat.node.period_bench import main
 
 if __name__ == "__main__":
     raise SystemExit(main(sys.argv[1:]))

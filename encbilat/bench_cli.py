@@ -2,7 +2,7 @@
 
 Each benchmark prints one JSON object to stdout:
 
-- ``crypto``   → :mod:`encbilat.crypto.bench` (one encrypted controller step per group)
+- ``crypto``   → :mod:`encbilat.node.period_bench` (one encrypted controller step per group)
 - ``trial``    → :mod:`encbilat.trial.bench` (lock-step trial throughput)
 - ``realtime`` → :mod:`encbilat.node.bench` (real-time node loop)
 
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 __all__ = ["BENCHES", "main"]
 
 BENCHES: dict[str, str] = {
-    "crypto": "encbilat.crypto.bench",
+    "crypto": "encbilat.node.period_bench",
     "trial": "encbilat.trial.bench",
     "realtime": "encbilat.node.bench",
 }

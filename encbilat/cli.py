@@ -20,15 +20,16 @@ from encbilat.errors import EncbilatError
 
 __all__ = ["COMMANDS", "main"]
 
-# name -> (module with main(argv), one-line help)
+# name -> (module with main(argv), or "module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("server.cli", "run the lab server (REST API, console, 3D scene) on simulated arms"),
     "token": ("server.cli_token", "create, list or revoke API tokens in the server's database"),
     "trial": ("encbilat.trial.cli", "run one lock-step trial (both sides in this process)"),
     "plot": ("encbilat.trial.plot", "draw the seed's figure set from a trial CSV"),
     "ident": ("encbilat.trial.ident_cli", "identify the arm's nonlinear terms f(θ, ω)"),
-    "node": ("encbilat.node.cli", "run the leader or follower node in real time"),
-    "arm-sim": ("encbilat.node.armsim", "serve a simulated arm over the remote-driver protocol"),
+    "node": ("encbilat.node_app:node_main", "run the leader or follower node in real time"),
+    "arm-sim": ("encbilat.node_app:arm_sim_main",
+                "serve a simulated arm over the remote-driver protocol"),
     "group": ("encbilat.crypto.cli", "generate, inspect or validate ElGamal groups"),
     "sweep": ("encbilat.sweep_cli", "run a parameter sweep on a lab server (one batch trial "
               "per grid point)"),
@@ -64,6 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"encbilat: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, _ = COMMANDS[name]
+    module_name, _, entry = module_name.partition(":")
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
@@ -74,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     try:
-        return int(module.main(rest) or 0)
+        return int(getattr(module, entry or "main")(rest) or 0)
     except EncbilatError as exc:
         print(f"encbilat {name}: error: {exc}", file=sys.stderr)
         return 2

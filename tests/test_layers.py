@@ -32,18 +32,9 @@ OPTIONAL_HEAVY = {
     "msgspec.msgpack",  # viser_proxy.py: only when decoding relayed frames
 }
 
-# Upward imports not yet moved down (issue 12, left for its next round), pinned exactly:
-# the test fails when one is added, and when one is fixed (delete its entry then).
-# - crypto/bench.py: ``node_period`` builds both sides' controllers (control/, plant/);
-#   it belongs above node (e.g. in encbilat/node/bench.py).
-# - node/plant.py: the node's simulated arm and f̂ come from trial's scene builder.
-KNOWN_UPWARD: dict[str, set[str]] = {
-    "encbilat/crypto/bench.py": {"encbilat.control", "encbilat.control.factory",
-                                 "encbilat.control.params", "encbilat.control.preflight",
-                                 "encbilat.plant.arm"},
-    "encbilat/node/plant.py": {"encbilat.trial", "encbilat.trial.fhat",
-                               "encbilat.trial.runner"},
-}
+# Upward imports not yet moved down, pinned exactly: the test fails when one is added,
+# and when one is fixed (delete its entry then). None are left (issue 12).
+KNOWN_UPWARD: dict[str, set[str]] = {}
 
 # Bottom-layer value types next to errors/types: the record row, the records and the
 # safety states, which the node, the trial and the server all share.

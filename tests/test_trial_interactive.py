@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from encbilat.node.plant import make_sim_arm
 from encbilat.trial import TrialConfig, get_scenario, run_trial
+from encbilat.trial.nodescene import make_sim_arm
 
 
 def test_interactive_preset_holds_still_until_a_target_is_set() -> None:

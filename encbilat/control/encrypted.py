@@ -66,13 +66,14 @@ from encbilat.crypto.encoding import int_to_real
 from encbilat.crypto.fastexp import key_table_steps
 from encbilat.errors import ConfigError, DecodeBoundError, KeyEpochError
 
-__all__ = ["EncryptedJointController"]
+__all__ = ["SHARED_COLUMNS", "EncryptedJointController"]
 
 _FOREIGN = (XI_THETA_PEER, XI_TAU_PEER)
 #: Own ξ columns that are also sent to the peer (θ_own, τ̂_e,own): they reuse the cross
 #: values' randomizers r, whose g^r is computed anyway (multi-recipient ElGamal; see
 #: :mod:`encbilat.crypto.plant`), in the order of the cross columns (0 = θ, 1 = τ̂_e).
 _SHARED: tuple[int, ...] = (XI_THETA_OWN, XI_TAU_OWN)
+SHARED_COLUMNS = _SHARED
 
 
 @dataclass(slots=True)
@@ -93,9 +94,10 @@ PEER_TABLE_WIDTH = 8
 
 
 def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
-                 xi_bound: np.ndarray, pool_steps: int = 4) -> _KeyedSides:
+                 xi_bound: np.ndarray, pool_steps: int = 4,
+                 shared_columns: tuple[int, ...] = _SHARED) -> _KeyedSides:
     gen = _build_sides_steps(keypair, phi, gamma_c, gamma_p, xi_bound, chunk=0,
-                             pool_steps=pool_steps)
+                             pool_steps=pool_steps, shared_columns=shared_columns)
     while True:
         try:
             next(gen)
@@ -104,12 +106,13 @@ def _build_sides(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
 
 
 def _build_sides_steps(keypair: Any, phi: np.ndarray, gamma_c: float, gamma_p: float,
-                       xi_bound: np.ndarray, chunk: int = 128, pool_steps: int = 4
+                       xi_bound: np.ndarray, chunk: int = 128, pool_steps: int = 4,
+                       shared_columns: tuple[int, ...] = _SHARED
                        ) -> Generator[None, None, _KeyedSides]:
 
     # θ_peer and τ̂_e,peer always come from the peer: no randomizers pooled for them
     kw: dict[str, Any] = dict(gamma_c=gamma_c, gamma_p=gamma_p, xi_bound=xi_bound,
-                              foreign_columns=_FOREIGN, shared_columns=_SHARED,
+                              foreign_columns=_FOREIGN, shared_columns=shared_columns,
                               pool_steps=pool_steps)
     if chunk:
         plant = yield from PlantSide.build_steps(keypair, phi, chunk=chunk, **kw)
@@ -148,6 +151,9 @@ class EncryptedJointController:
         side share keys).
     pool_steps : int
         Randomizer step sets the plant side keeps ready (the refill tops up to it).
+    shared_columns : tuple of int
+        ``SHARED_COLUMNS`` (default: θ_own and τ̂_e,own reuse the cross values'
+        randomizers) or ``()`` (they draw their own; a benchmark lever).
     """
 
     def __init__(
@@ -163,6 +169,7 @@ class EncryptedJointController:
         shadow: bool = True,
         joint: str = "",
         pool_steps: int = 4,
+        shared_columns: tuple[int, ...] = _SHARED,
     ) -> None:
         phi = np.asarray(phi, dtype=float)
         if phi.shape != (7, N_XI):
@@ -180,8 +187,14 @@ class EncryptedJointController:
         self._xi_bound = np.asarray(xi_bound, dtype=float)
         self._shadow = bool(shadow)
         self._pool_steps = int(pool_steps)
+        # Both or none: the shared columns take the cross values' r in their order.
+        if tuple(shared_columns) not in (_SHARED, ()):
+            raise ConfigError(f"shared_columns: {list(_SHARED)} (θ_own, τ̂_e,own reuse the "
+                              f"cross randomizers) or () (their own); got "
+                              f"{list(shared_columns)}")
+        self._shared_columns = tuple(shared_columns)
         self._sides = _build_sides(own_keypair, phi, self._gamma_c, self._gamma_p,
-                                   self._xi_bound, self._pool_steps)
+                                   self._xi_bound, self._pool_steps, self._shared_columns)
         self._old: _KeyedSides | None = None
         self._next: _KeyedSides | None = None
         self._lock = threading.Lock()
@@ -280,7 +293,7 @@ class EncryptedJointController:
             )
         sides = yield from _build_sides_steps(new_keypair, self._phi, self._gamma_c,
                                               self._gamma_p, self._xi_bound, chunk,
-                                              self._pool_steps)
+                                              self._pool_steps, self._shared_columns)
         for pk in list(self._peer_keys.values()):
             if chunk:
                 yield
@@ -549,7 +562,7 @@ class EncryptedJointController:
             plant = self._sides.plant
             if plant.shared_columns:
                 self._pre_own = plant.shared_randomizers(
-                    _SHARED, rs, [gr for gr, _ in pairs])
+                    self._shared_columns, rs, [gr for gr, _ in pairs])
 
     def __reduce_ex__(self, protocol: Any) -> Any:
         raise TypeError("EncryptedJointController holds secret keys; it cannot be pickled")

@@ -60,6 +60,7 @@ def build_side_controllers(
     gamma_p: float = 1e16,
     xi_bounds: Mapping[str, npt.NDArray[np.float64]] | None = None,
     shadow: bool = True,
+    shared_columns: tuple[int, ...] | None = None,
 ) -> dict[str, JointController]:
     """One controller per joint ("yaw", "pitch") for one side.
 
@@ -72,6 +73,8 @@ def build_side_controllers(
         xi_bounds: per joint |ξ| bounds for the overflow check (encrypted only); see
             :func:`~encbilat.control.signal_bounds`.
         shadow: encrypted only: run a plaintext shadow to report δ_k.
+        shared_columns: encrypted only: ``()`` gives θ_own and τ̂_e,own their own
+            randomizers (default: the controller's, reusing the cross values').
 
     Raises:
         ConfigError: unknown mode, missing joint, missing keys.
@@ -108,5 +111,6 @@ def build_side_controllers(
             xi_bound=None if xi_bounds is None else xi_bounds[j],
             shadow=shadow,
             joint=j,
+            **({} if shared_columns is None else {"shared_columns": shared_columns}),
         )
     return ctrls

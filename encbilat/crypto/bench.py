@@ -14,14 +14,12 @@ Each row also has ``primitives``: one fixed-base exponentiation from the window 
 ``c1^s`` (one :meth:`PlantSide.prepare_foreign`, and per value in a batch of 4 with
 :meth:`PlantSide.prepare_foreign_many`).
 
-Run: ``encbilat bench crypto --json`` or ``python bench/crypto.py --json``.
+Run: ``encbilat bench crypto --json`` or ``python bench/crypto.py --json`` (both go
+through :mod:`encbilat.node.period_bench`, which adds one node's whole period).
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
 import statistics
 import time
 from collections.abc import Sequence
@@ -40,7 +38,7 @@ from encbilat.crypto.matrix import ControllerSide, EncryptedMatrix
 from encbilat.crypto.overflow import check_overflow
 from encbilat.crypto.plant import PlantSide
 
-__all__ = ["bench_group", "calibration", "main", "run", "table_width_cache"]
+__all__ = ["bench_group", "calibration", "run", "table_width_cache"]
 
 DEFAULT_GROUPS = ("safe-128", "ffdhe2048", "ffdhe3072")
 _STEPS = {"safe-128": 1000, "ffdhe2048": 300, "ffdhe3072": 150, "ffdhe4096": 60}
@@ -289,140 +287,16 @@ def _primitives(grp: Any, kp: KeyPair, plant: PlantSide, ebits: int) -> dict[str
     }
 
 
-def node_period(group: str = "ffdhe2048", *, periods: int = 60, period_s: float = 0.01,
-                calib: dict[str, Any] | None = None, exponent_bits: int | None = None,
-                share_cross: bool = True) -> dict[str, Any]:
-    """All crypto of one node in one period, as the real-time loop does it, in-process.
-
-    A leader and a follower side (yaw and pitch encrypted controllers each, the
-    project's Φ at ``period_s``) exchange messages for ``periods`` periods; per side
-    the thread CPU time of online (outgoing, step), unmask (incoming), refill is
-    measured and given in ms and in modmul-times (``calib["modmul_2048_us"]``).
-    ``exponent_bits`` overrides the group's key and randomizer length, and
-    ``share_cross=False`` gives θ_own and τ̂_e,own their own randomizers instead of the
-    cross values' (the levers).
-    """
-    from encbilat.control import encrypted
-
-    saved = encrypted._SHARED
-    if not share_cross:
-        encrypted._SHARED = ()
-    try:
-        return _node_period(group, periods, period_s, calib, exponent_bits, share_cross)
-    finally:
-        encrypted._SHARED = saved
-
-
-def _node_period(group: str, periods: int, period_s: float, calib: dict[str, Any] | None,
-                 exponent_bits: int | None, share_cross: bool) -> dict[str, Any]:
-    from encbilat.control import controller_matrix
-    from encbilat.control.factory import SideKeys, build_side_controllers
-    from encbilat.control.params import CONTROLLER_PARAMS
-    from encbilat.control.preflight import xi_bounds
-    from encbilat.plant.arm import DEFAULT_ARM
-
-    calib = calib or calibration(repeats=3)
-    grp = get_group(group)
-    if exponent_bits is not None:
-        grp = dataclasses.replace(grp, _exp_bits=int(exponent_bits))
-    lim = DEFAULT_ARM.limits
-    phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in ("yaw", "pitch")}
-    bounds = {j: xi_bounds(CONTROLLER_PARAMS[j], period_s, lim[j]) for j in phis}
-    kl, kf = KeyPair.generate(grp), KeyPair.generate(grp)
-    sides: dict[str, dict[str, Any]]  # encrypted controllers: refill(), pool_misses
-    sides = {"leader": build_side_controllers("encrypted", "leader", phis,
-                                              keys=SideKeys(kl, kf.public), xi_bounds=bounds,
-                                              shadow=False),
-             "follower": build_side_controllers("encrypted", "follower", phis,
-                                                keys=SideKeys(kf, kl.public),
-                                                xi_bounds=bounds, shadow=False)}
-    del kl, kf
-    ns = {r: {"online": 0, "unmask": 0, "refill": 0} for r in sides}
-    clock = time.thread_time_ns
-    msgs: dict[str, dict[str, Any]] = {}
-    for k in range(periods + 5):
-        for role, ctrls in sides.items():
-            t0 = clock()
-            out = {j: c.outgoing(0.01 * j.__len__(), k) for j, c in ctrls.items()}
-            t1 = clock()
-            msgs[role] = out
-            if k >= 5:
-                ns[role]["online"] += t1 - t0
-        for role, ctrls in sides.items():
-            peer = msgs["follower" if role == "leader" else "leader"]
-            t0 = clock()
-            for j, c in ctrls.items():
-                c.incoming(peer[j])
-            t1 = clock()
-            for c in ctrls.values():
-                c.step(0.0, 0.0, 0.0)
-            t2 = clock()
-            for c in ctrls.values():
-                c.refill(k + 1)
-            t3 = clock()
-            if k >= 5:
-                ns[role]["unmask"] += t1 - t0
-                ns[role]["online"] += t2 - t1
-                ns[role]["refill"] += t3 - t2
-    mm_us = float(calib["modmul_2048_us"])
-    out_: dict[str, Any] = {"group": group, "period_ms": period_s * 1e3, "periods": periods,
-                            "exponent_bits": grp.default_exponent_bits,
-                            "share_cross_randomizers": share_cross}
-    for role, d in ns.items():
-        per = {ph: v / periods for ph, v in d.items()}
-        out_[role] = {
-            "phase_ms": {ph: round(v / 1e6, 4) for ph, v in per.items()},
-            "phase_modmuls": {ph: round(v / 1e3 / mm_us, 1) for ph, v in per.items()},
-            "total_modmuls": round(sum(per.values()) / 1e3 / mm_us, 1),
-            "pool_misses": sum(c.pool_misses for c in sides[role].values()),
-        }
-    return out_
-
-
 def run(groups: Sequence[str] = DEFAULT_GROUPS, *, widths: bool = True,
         **kw: Any) -> dict[str, Any]:
-    """Benchmark each group; returns ``{"calibration", "results", "table_width_cache"}``."""
+    """Benchmark each group's primitives: ``{"calibration", "bench", "results"[,
+    "table_width_cache"]}``.
+
+    The whole ``encbilat bench crypto`` (with one node's period and the levers) is
+    :func:`encbilat.node.period_bench.run`: it needs the controllers, a layer above.
+    """
     out: dict[str, Any] = {"calibration": calibration(), "bench": "crypto"}
     out["results"] = [bench_group(g, **kw) for g in groups]
-    out["node_period"] = node_period(calib=out["calibration"])
-    # the levers, each against the same period without it (modmul-times per period)
-    cal = out["calibration"]
-    long_exp = node_period(calib=cal, exponent_bits=256)
-    unshared = node_period(calib=cal, share_cross=False)
-
-    def total(n: dict[str, Any]) -> dict[str, Any]:
-        return {r: n[r]["total_modmuls"] for r in ("leader", "follower")} | {
-            "refill": {r: n[r]["phase_modmuls"]["refill"] for r in ("leader", "follower")}}
-
-    out["levers"] = {
-        "exponent_bits": {str(n["exponent_bits"]): total(n)
-                          for n in (out["node_period"], long_exp)},
-        "shared_cross_randomizers": {"on": total(out["node_period"]),
-                                     "off": total(unshared)}}
     if widths:
         out["table_width_cache"] = table_width_cache()
     return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """CLI: ``encbilat bench crypto [--json] [--groups G,G] [--steps N]``."""
-    ap = argparse.ArgumentParser(prog="encbilat bench crypto",
-                                 description="benchmark one encrypted controller step")
-    ap.add_argument("--json", action="store_true", help="print one JSON object (default)")
-    ap.add_argument("--groups", default=",".join(DEFAULT_GROUPS),
-                    help="comma-separated group names (default: %(default)s)")
-    ap.add_argument("--steps", type=int, default=None, help="online steps per group")
-    ap.add_argument("--exponent-bits", type=int, default=None,
-                    help="exponent length (default: the group's)")
-    ap.add_argument("--no-widths", action="store_true",
-                    help="skip the table width vs cache measurement (6 tables per width)")
-    args = ap.parse_args(list(argv) if argv is not None else None)
-    groups = [g.strip() for g in args.groups.split(",") if g.strip()]
-    out = run(groups, widths=not args.no_widths, steps=args.steps,
-              exponent_bits=args.exponent_bits)
-    print(json.dumps(out))
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

@@ -10,18 +10,20 @@ Example::
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 
 from encbilat.node.config import parse_address
-from encbilat.node.plant import make_sim_arm
+from encbilat.node.plant import SceneSource, make_sim_arm
 from encbilat.plant.remote import ArmServer
 
 __all__ = ["main"]
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``encbilat arm-sim``: serve a simulated arm over the bridge protocol."""
+def main(argv: Sequence[str] | None = None, *, scenes: SceneSource) -> int:
+    """``encbilat arm-sim``: serve a simulated arm over the bridge protocol.
+
+    ``scenes``: the scenario layer (:data:`encbilat.trial.nodescene.TRIAL_SCENES`).
+    """
 
     p = argparse.ArgumentParser(
         prog="encbilat arm-sim",
@@ -44,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     host, port = parse_address(args.listen, "--listen")
-    arm = make_sim_arm(args.role, args.scenario, {}, args.seed)
+    arm = make_sim_arm(args.role, args.scenario, {}, args.seed, scenes)
     server = ArmServer(arm, host, port)
     print(
         f"arm-sim ({args.role}, {args.scenario}) listening on "
@@ -59,6 +61,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         server.close()
     return 0
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

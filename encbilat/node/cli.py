@@ -27,7 +27,7 @@ from encbilat.link import UdpTransport, load_link_secret
 from encbilat.node.channel import SupervisorChannel
 from encbilat.node.config import NodeConfig
 from encbilat.node.loop import RealtimeNode
-from encbilat.node.plant import make_driver, make_side_setup
+from encbilat.node.plant import SceneSource, make_driver, make_side_setup
 
 __all__ = ["main", "prepare_node"]
 
@@ -42,13 +42,14 @@ def _resolve_group(spec: Any) -> Any:
         raise ConfigError(f"unknown group {spec!r}: {exc}") from None
 
 
-def prepare_node(config: Any, *, link_secret: bytes, channel: Any = None,
+def prepare_node(config: Any, *, link_secret: bytes, scenes: SceneSource, channel: Any = None,
                  transport: Any = None, arm: Any = None) -> Any:
     """Build a :class:`~encbilat.node.loop.RealtimeNode` from a validated config.
 
     Resolves the group (refusing a ``safe-N`` name: both nodes must share one fresh
     group, so pass it as ``{"json": ...}``), opens the UDP transport and the arm
-    driver. Raises ConfigError/DriverError before anything is enabled.
+    driver. Raises ConfigError/DriverError before anything is enabled. ``scenes``: the
+    scenario layer (presets, f̂, simulated arms).
     """
 
     group = None
@@ -59,17 +60,21 @@ def prepare_node(config: Any, *, link_secret: bytes, channel: Any = None,
                 "share; generate one ('encbilat group generate --bits 128 --out g.json') and "
                 "pass it as \"group\": {\"json\": <contents>}")
         group = _resolve_group(config.group)
-    setup = make_side_setup(config)
+    setup = make_side_setup(config, scenes)
     if arm is None:
-        arm = make_driver(config)
+        arm = make_driver(config, scenes)
     if transport is None:
         transport = UdpTransport(local=config.local, peer=config.peer)
     return RealtimeNode(config, link_secret=link_secret, transport=transport, arm=arm,
                         setup=setup, channel=channel, group=group)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``encbilat node``; returns the exit code."""
+def main(argv: Sequence[str] | None = None, *, scenes: SceneSource) -> int:
+    """Run ``encbilat node``; returns the exit code.
+
+    ``scenes`` is the scenario layer (``encbilat node`` passes
+    :data:`encbilat.trial.nodescene.TRIAL_SCENES`).
+    """
 
     p = argparse.ArgumentParser(prog="encbilat node",
                                 description="Run the leader or follower node in real time.")
@@ -123,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.supervised:
         channel = SupervisorChannel(sys.stdin, sys.stdout, on_command)
         channel.send({"type": "hello", "role": config.role, "pid": os.getpid()})
-    node = prepare_node(config, link_secret=secret, channel=channel)
+    node = prepare_node(config, link_secret=secret, scenes=scenes, channel=channel)
     with lock:
         node_ref.append(node)
         queued, early[:] = list(early), []
@@ -172,6 +177,3 @@ def main(argv: Sequence[str] | None = None) -> int:
                           "record": str(path)}))
     return 0
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -2,14 +2,16 @@
 
 Mirrors what the lock-step runner uses (:mod:`encbilat.trial.runner`) so a real-time
 node and a lock-step trial of the same scenario run the same controllers on the same
-simulated arms.
+simulated arms. The scenario presets, f̂ and the scene builder live a layer up (in
+trial/): the caller passes them in as a :class:`SceneSource`
+(:data:`encbilat.trial.nodescene.TRIAL_SCENES` for ``encbilat node``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -23,14 +25,28 @@ from encbilat.plant.arm import DEFAULT_ARM
 from encbilat.plant.driver import PREROLL_S
 from encbilat.plant.operator import InteractiveTarget
 from encbilat.plant.remote import RemoteArmDriver
-from encbilat.trial import TrialConfig
-from encbilat.trial.fhat import resolve_f_models
-from encbilat.trial.runner import build_scene
 
-__all__ = ["SideLimits", "SideSetup", "hold_params", "make_driver", "make_side_setup",
-           "make_sim_arm"]
+__all__ = ["SceneSource", "SideLimits", "SideSetup", "SimArm", "hold_params", "make_driver",
+           "make_side_setup", "make_sim_arm"]
 
 JOINTS = ("yaw", "pitch")
+
+
+class SceneSource(Protocol):
+    """The scenario layer as the node needs it (injected: it lives above the node)."""
+
+    def check(self, config: Any) -> None:
+        """Validate a node config's scenario, overrides and f̂ choice (ConfigError)."""
+        ...
+
+    def f_models(self, choice: str) -> dict[str, Any]:
+        """f̂ per joint, ``f(θ, ω) -> Nm``, for a config's ``f_model`` value."""
+        ...
+
+    def sim_arm(self, role: str, scenario: str, overrides: dict, seed: int
+                ) -> tuple[Any, dict[str, Any] | None]:
+        """One side's simulated arm of a scenario and (leader) the operator's hands."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -78,17 +94,8 @@ def hold_params(params: Any, T: float, inertia: float) -> Any:
     return params.replace(J_nom=float(inertia), K_p=2.0 * wn * wn, K_d=2.0 * 2.0 * wn)
 
 
-def _trial_config(config: Any) -> Any:
-
-    # The group is irrelevant here (the node resolves it itself); validate the rest.
-    return TrialConfig(scenario=config.scenario, mode="plain", period_s=config.period_s,
-                       duration_s=config.duration_s, seed=config.seed,
-                       overrides=dict(config.overrides), f_model=config.f_model)
-
-
-def make_side_setup(config: Any) -> SideSetup:
+def make_side_setup(config: Any, scenes: SceneSource) -> SideSetup:
     """Build the :class:`SideSetup` for a :class:`~encbilat.node.config.NodeConfig`."""
-    tc = _trial_config(config)
     T = config.period_s
     params = CONTROLLER_PARAMS
     # The plant side's knowledge of its arm (the default simulated arm; a lab puts its
@@ -105,13 +112,13 @@ def make_side_setup(config: Any) -> SideSetup:
                                           config.gamma_p, group, limits)
     else:
         bounds = {j: xi_bounds(params[j], T, limits[j]) for j in JOINTS}
-    tc.resolved_scenario()  # validates the scenario and its overrides
+    scenes.check(config)  # validates the scenario and its overrides
     return SideSetup(
         params=dict(params), phis=phis,
         hold_phis={j: controller_matrix(hold_params(params[j], T, arm.joint(j).inertia), T)
                    for j in JOINTS},
         hold_inertia=np.array([arm.joint(j).inertia for j in JOINTS]),
-        xi_bounds=bounds, f_models=resolve_f_models(config.f_model),
+        xi_bounds=bounds, f_models=scenes.f_models(config.f_model),
         g_p=(params["yaw"].g_p, params["pitch"].g_p),
         limits=SideLimits(
             current_max=np.array([limits.yaw.current_max, limits.pitch.current_max]),
@@ -123,7 +130,7 @@ def make_side_setup(config: Any) -> SideSetup:
     )
 
 
-class _SimArm:
+class SimArm:
     """A simulated arm as the node's driver, plus the interactive-target hook."""
 
     simulated = True
@@ -152,21 +159,17 @@ class _SimArm:
                 hand.trajectory.set(value)
 
 
-def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int) -> Any:
+def make_sim_arm(role: str, scenario: str, overrides: dict, seed: int,
+                 scenes: SceneSource) -> SimArm:
     """The simulated arm of one side of a scenario (hand on the leader, block on the follower)."""
-
-    sc = TrialConfig(scenario=scenario, mode="plain", overrides=dict(overrides)
-                     ).resolved_scenario()
-    scene = build_scene(sc, seed=seed)
-    if role == "leader":
-        return _SimArm(scene.leader_arm, scene.hands)
-    return _SimArm(scene.follower_arm, None)
+    arm, hands = scenes.sim_arm(role, scenario, dict(overrides), seed)
+    return SimArm(arm, hands if role == "leader" else None)
 
 
-def make_driver(config: Any) -> Any:
+def make_driver(config: Any, scenes: SceneSource) -> Any:
     """The arm driver a node config asks for (in-process simulation or remote bridge)."""
     if config.driver.get("kind") == "remote":
 
         host, port = parse_address(config.driver["address"], "driver.address")
         return RemoteArmDriver(host, port)
-    return make_sim_arm(config.role, config.scenario, config.overrides, config.seed)
+    return make_sim_arm(config.role, config.scenario, config.overrides, config.seed, scenes)
