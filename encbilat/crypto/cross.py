@@ -46,8 +46,6 @@ import hashlib
 import hmac
 from typing import Any
 
-import gmpy2
-
 from encbilat.crypto.group import Group
 from encbilat.crypto.keys import KeyPair, PublicKey
 from encbilat.errors import CiphertextError, ConfigError
@@ -110,7 +108,7 @@ class CrossKey:
         h = grp.validate_element(peer.h, "peer public key")
         if h == 1:
             raise CiphertextError("peer public key: h = 1 is not a valid public key")
-        dh = gmpy2.powmod(h, own._s, grp.p)
+        dh = own.power(h)
         if own_role == "leader":
             epochs = (own.epoch, peer.epoch)
             pks = (own.public, peer)

@@ -95,12 +95,7 @@ def update_key(keypair: KeyPair, t: int | None = None) -> tuple[KeyPair, KeyUpda
     tt = random_exponent(grp, keypair.exponent_bits) if t is None else mpz(t) % grp.q
     if tt == 0:
         raise ConfigError("update_key: t must be nonzero mod q")
-    s_new = (keypair._s + tt) % grp.q
-    if s_new == 0:
-        raise ConfigError("update_key: s + t = 0 mod q; choose another t")
-    bits = max(keypair.exponent_bits + 1, int(s_new.bit_length()))
-    new = KeyPair(grp, s_new, epoch=keypair.epoch + 1,
-                  exponent_bits=min(bits, grp.full_exponent_bits))
+    new = keypair.shifted(tt)
     return new, KeyUpdate(tt, keypair.public, new.public)
 
 

@@ -164,7 +164,9 @@ class PublicKey:
 class KeyPair:
     """An ElGamal key pair. The secret exponent is hidden from repr/str/pickle/copy.
 
-    Use :meth:`generate`; only code in :mod:`encbilat.crypto` reads the secret.
+    Use :meth:`generate`. Only this class reads the secret exponent: the rest of the
+    library uses :meth:`power`, :meth:`powers`, :meth:`decrypt_element` and
+    :meth:`shifted` (a test greps the tree for ``._s``).
 
     Attributes:
         group: the group.
@@ -230,6 +232,36 @@ class KeyPair:
         return self is other
 
     __hash__ = object.__hash__
+
+    # The only uses of the secret exponent s: every operation that needs it is here.
+    def power(self, x: Any) -> Any:
+        """``x^s mod p`` (the unmasking ``c1^s`` of a ciphertext, or a DH value ``h^s``)."""
+        return gmpy2.powmod(x, self._s, self.group.p)
+
+    def powers(self, xs: list[Any]) -> list[Any]:
+        """``[x^s mod p for x in xs]`` in one batched call (the same exponent for all)."""
+        if not xs:
+            return []
+        return list(gmpy2.powmod_base_list(xs, self._s, self.group.p))
+
+    def decrypt_element(self, c1: Any, c2: Any) -> Any:
+        """Textbook ElGamal decryption ``c2 · c1^(−s) mod p`` (the group element)."""
+        p = self.group.p
+        return c2 * gmpy2.invert(gmpy2.powmod(c1, self._s, p), p) % p
+
+    def shifted(self, t: Any) -> KeyPair:
+        """The key pair with secret ``s + t mod q`` at the next epoch (key update).
+
+        Raises:
+            ConfigError: ``s + t = 0 mod q``.
+        """
+        grp = self.group
+        s_new = (self._s + mpz(t)) % grp.q
+        if s_new == 0:
+            raise ConfigError("update_key: s + t = 0 mod q; choose another t")
+        bits = max(self.exponent_bits + 1, int(s_new.bit_length()))
+        return KeyPair(grp, s_new, epoch=self.epoch + 1,
+                       exponent_bits=min(bits, grp.full_exponent_bits))
 
     def describe(self) -> str:
         """JSON line with the public facts only (for logs)."""

@@ -291,7 +291,7 @@ class PlantSide:
             raise ConfigError("encrypted_phi: shape or nonzero mask differs from phi")
         p = self.group.p
         c1s = [ct.c1 for ct in em.ciphertexts]
-        pw = gmpy2.powmod_base_list(c1s, self._kp._s, p) if c1s else []
+        pw = self._kp.powers(c1s)
         masks = batch_invert(pw, p)
         for k, (ct, mk, m) in enumerate(zip(em.ciphertexts, masks, plain)):
             if ct.c2 * mk % p != m:
@@ -467,7 +467,7 @@ class PlantSide:
         grp = self.group
         ct = ct.validated(grp)
         p = grp.p
-        n_inv = gmpy2.invert(gmpy2.powmod(ct.c1, self._kp._s, p), p)
+        n_inv = gmpy2.invert(self._kp.power(ct.c1), p)
         return self._foreign(ct, n_inv, column)
 
     def _foreign(self, ct: Ciphertext, n_inv: Any, column: int | None) -> ForeignInput:
@@ -526,7 +526,7 @@ class PlantSide:
         if not checked:
             return []
         p = grp.p
-        pw = gmpy2.powmod_base_list([ct.c1 for ct in checked], self._kp._s, p)
+        pw = self._kp.powers([ct.c1 for ct in checked])
         return [self._foreign(ct, n_inv, col)
                 for ct, n_inv, col in zip(checked, batch_invert(pw, p), cols)]
 

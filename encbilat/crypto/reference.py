@@ -42,8 +42,7 @@ def encrypt_with(pk: PublicKey, m: Any, r: Any) -> Ciphertext:
 
 def decrypt(keypair: KeyPair, ct: Ciphertext) -> Any:
     """``Dec(c) = c2 · c1^(−s) mod p`` (one powmod and one inverse)."""
-    p = keypair.group.p
-    return ct.c2 * gmpy2.invert(gmpy2.powmod(ct.c1, keypair._s, p), p) % p
+    return keypair.decrypt_element(ct.c1, ct.c2)
 
 
 def multiply(a: Ciphertext, b: Ciphertext, group: Group) -> Ciphertext:
