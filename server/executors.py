@@ -368,7 +368,7 @@ class DaskExecutor:
 
 def make_executor(settings: Any) -> Executor:
     """The executor the settings ask for (``batch_cluster`` set → Dask)."""
-    if getattr(settings, "batch_cluster", None):
+    if settings.batch_cluster:
         return DaskExecutor(settings.batch_cluster, settings.trial_backend,
                             connect_timeout_s=settings.batch_cluster_connect_timeout_s)
     return LocalPoolExecutor(settings.trial_backend, workers=settings.batch_workers,

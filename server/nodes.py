@@ -439,9 +439,7 @@ class NodeBackend:
         sink.event({"kind": "node_died", "step": node.top, "node": node.role,
                     "detail": {"node": node.role, "exit_code": rc, "reason": reason,
                                "detected_at": time.time()}})
-        failing = getattr(sink, "failing", None)
-        if callable(failing):
-            failing(reason)  # the run says "failed" now, not when the survivor is collected
+        sink.failing(reason)  # the run says "failed" now, not when the survivor is collected
         lead, foll = self._nodes.get("leader"), self._nodes.get("follower")
         if lead is not None and foll is not None and lead.latest and foll.latest \
                 and lead.columns is not None:

@@ -92,6 +92,14 @@ class RealtimeBackend(Protocol):
         """The run id of the active real-time trial, if any."""
         ...
 
+    def set_target(self, yaw: float, pitch: float) -> None:
+        """Interactive operator: move the leader's hand target (rad); no-op when idle."""
+        ...
+
+    def shutdown(self, timeout: float = 10.0, reason: str = "server shut down") -> None:
+        """Stop the active trial and wait until its record is stored (server exit)."""
+        ...
+
 
 class NoRealtimeBackend:
     """The default until the node supervisor is wired: nothing real-time is possible."""
@@ -122,3 +130,9 @@ class NoRealtimeBackend:
 
     def active_run(self) -> int | None:
         return None
+
+    def set_target(self, yaw: float, pitch: float) -> None:
+        """No arms, no operator target: nothing to move."""
+
+    def shutdown(self, timeout: float = 10.0, reason: str = "server shut down") -> None:
+        """Nothing runs, nothing to stop."""

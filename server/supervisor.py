@@ -227,12 +227,8 @@ class Supervisor:
             self._request_stop(act, "server shut down during the trial")
         if rt is not None:
             reason = "server shut down during the trial"
-            stopper = getattr(self.realtime, "shutdown", None)
-            try:
-                if callable(stopper):  # stops the nodes and waits until the record is stored
-                    stopper(timeout=self.shutdown_timeout_s, reason=reason)
-                else:
-                    self.realtime.stop(reason)
+            try:  # stops the nodes and waits until the record is stored
+                self.realtime.shutdown(timeout=self.shutdown_timeout_s, reason=reason)
             except RealtimeUnavailable:
                 pass
         deadline = time.monotonic() + self.shutdown_timeout_s
@@ -361,16 +357,13 @@ class Supervisor:
     def set_target(self, yaw: float, pitch: float) -> bool:
         """Move the interactive operator's hand target of the active real-time trial.
 
-        Ignored (returns False) when no real-time trial runs, the safety state is not
-        normal, or the backend has no interactive operator.
+        Ignored (returns False) when no real-time trial runs or the safety state is not
+        normal.
         """
         with self._cv:
             if self._realtime_run is None or self._safety != SafetyState.NORMAL:
                 return False
-        setter = getattr(self.realtime, "set_target", None)
-        if not callable(setter):
-            return False
-        setter(float(yaw), float(pitch))
+        self.realtime.set_target(float(yaw), float(pitch))
         return True
 
     def rotate_keys(self, node: str, *, actor: str) -> list[dict[str, Any]]:

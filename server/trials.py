@@ -128,10 +128,9 @@ class EncbilatTrialBackend:
         out = []
         for name in sorted(trial.SCENARIOS):
             sc = trial.SCENARIOS[name]
-            desc = getattr(sc, "description", None) or (sc.__doc__ or "").strip().split("\n")[0]
-            dur = getattr(sc, "duration_s", None)
-            out.append({"name": name, "description": desc,
-                        "duration_s": float(dur) if isinstance(dur, int | float) else None})
+            # A Scenario: every preset has a description and a duration.
+            out.append({"name": name, "description": str(sc.description),
+                        "duration_s": float(sc.duration_s)})
         return out
 
     def _make_config(self, config: dict[str, Any], model_file: Path | None = None,
@@ -170,7 +169,7 @@ class EncbilatTrialBackend:
         _preflight_overflow(cfg)
         out = dict(request)
         for k in ("period_s", "duration_s", "gamma_c", "gamma_p", "group", "mode", "seed"):
-            v = getattr(cfg, k, None)
+            v = getattr(cfg, k)  # TrialConfig fields
             if isinstance(v, int | float | str) and not isinstance(v, bool):
                 out[k] = v
         return out

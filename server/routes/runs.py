@@ -64,8 +64,8 @@ def _scenario_duration(config: dict[str, Any]) -> float | None:
         sc = TrialConfig(**kwargs, mode="plain").resolved_scenario()
     except Exception:  # a backend may know scenarios encbilat.trial does not
         return None
-    d = getattr(sc, "duration_s", None)
-    return float(d) if isinstance(d, int | float) and d > 0 else None
+    d = float(sc.duration_s)
+    return d if d > 0 else None
 
 
 def _complete_realtime_config(config: dict[str, Any], s: Any) -> None:
