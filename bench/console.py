@@ -26,12 +26,8 @@ import argparse
 import asyncio
 import contextlib
 import json
-import os
-import re
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -43,41 +39,23 @@ ROOT = Path(__file__).resolve().parents[1]
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)  # bench/server.py would shadow the server package
 
-from encbilat.link.ports import free_port  # noqa: E402 - after the path fix-up
+from encbilat.labproc import LabProcess  # noqa: E402 - after the path fix-up
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--disable-gpu"]
 
 
-class Server:
-    """``encbilat serve`` in a subprocess; reads the admin token it prints once."""
+class Server(LabProcess):
+    """``encbilat serve`` in a subprocess, started at construction (admin token read)."""
 
     def __init__(self, workdir: Path) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.token = ""
-        cmd = [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
-               "--db", str(workdir / "bench.db"), "--recovery-dir", str(workdir / "rec")]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        ready = threading.Event()
-
-        def read() -> None:
-            assert self.proc.stdout is not None
-            for line in self.proc.stdout:
-                m = re.search(r"admin token: (ebt_\S+)", line)
-                if m:
-                    self.token = m.group(1)
-                if "console at" in line:
-                    ready.set()
-            ready.set()
-
-        threading.Thread(target=read, daemon=True).start()
-        if not ready.wait(60) or not self.token:
+        super().__init__(workdir, db=workdir / "bench.db", recovery_dir=workdir / "rec",
+                         cwd=ROOT)
+        self.start()
+        if not self.token:
             self.stop()
-            raise RuntimeError("encbilat serve did not start")
+            raise RuntimeError("encbilat serve printed no admin token:\n" + self.log_tail())
         self.headers = {"Authorization": f"Bearer {self.token}"}
 
     def api(self, method: str, path: str, **kw: Any) -> Any:
@@ -86,14 +64,6 @@ class Server:
         if r.status_code >= 400:
             raise RuntimeError(f"{method} {path}: HTTP {r.status_code}: {r.text[:500]}")
         return r.json()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(30)
-        if self.proc.poll() is None:
-            self.proc.kill()
 
 
 def _run_trial(srv: Server, args: argparse.Namespace) -> tuple[int, dict]:

@@ -49,7 +49,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from encbilat.link.ports import free_port  # noqa: E402 - after the path fix-up
+from encbilat.labproc import LabProcess  # noqa: E402 - after the path fix-up
 
 
 def _trial_columns() -> list[str]:
@@ -96,51 +96,33 @@ def build_db(db: Path, n_samples: int) -> dict[str, Any]:
         storage.close()
 
 
-class Server:
-    """``encbilat serve`` in a subprocess (real backends) on a free loopback port."""
+class Server(LabProcess):
+    """``encbilat serve`` in a subprocess (real backends) on a free loopback port.
+
+    Started at construction; ``token`` is the admin token it printed, or the one given
+    (a restart on the same database prints none).
+    """
 
     def __init__(self, tmp: Path, db: Path, token: str | None = None) -> None:
-        self.tmp, self.db = tmp, db
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.lines: list[str] = []
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "ENCBILAT_WRITER_INTERVAL_S": "0.1",
-               "ENCBILAT_VISER_ENABLED": "false"}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "encbilat.cli", "serve", "--port", str(self.port),
-             "--db", str(db), "--recovery-dir", str(tmp / "recovery"),
-             "--log-level", "warning"],
-            cwd=tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            bufsize=1)
-        threading.Thread(target=self._pump, daemon=True).start()
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError("server exited:\n" + "".join(self.lines))
-            try:
-                if httpx.get(self.url + "/api/v1/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        else:
-            raise RuntimeError("server did not start:\n" + "".join(self.lines))
-        self.token = token or next(ln.rsplit(":", 1)[1].strip() for ln in self.lines
-                                   if "admin token:" in ln)
-
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
+        super().__init__(tmp, db=db, recovery_dir=tmp / "recovery",
+                         env={"PYTHONPATH": str(ROOT), "ENCBILAT_WRITER_INTERVAL_S": "0.1",
+                              "ENCBILAT_VISER_ENABLED": "false"},
+                         args=["--log-level", "warning"])
+        self.start()
+        self.token = token or self.token
+        if not self.token:
+            self.stop()
+            raise RuntimeError("the server printed no admin token:\n" + self.log_tail())
 
     def client(self) -> httpx.Client:
         return httpx.Client(base_url=self.url + "/api/v1", timeout=120,
                             headers={"Authorization": f"Bearer {self.token}"})
 
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(60)
+    @property
+    def popen(self) -> subprocess.Popen[str]:
+        """The running server process."""
+        assert self.proc is not None
+        return self.proc
 
 
 def realtime_trial(c: httpx.Client, duration: float, period: float) -> dict[str, Any]:
@@ -238,8 +220,8 @@ def fault_case(tmp: Path, *, repeats: int = 3, duration: float = 10.0, period: f
                         raise TimeoutError(f"run {rid} stored nothing")
                     time.sleep(0.1)
                 time.sleep(max(0.0, kill_after - (time.monotonic() - t0)))
-            srv.proc.send_signal(signal.SIGKILL)
-            srv.proc.wait(30)
+            srv.popen.send_signal(signal.SIGKILL)
+            srv.popen.wait(30)
             names = [f"run-{rid}-{r}.npz" for r in ("leader", "follower")]
             deadline = time.monotonic() + 60
             while not all((rec_dir / n).exists() for n in names):

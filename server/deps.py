@@ -21,7 +21,7 @@ import sqlite_utils
 from fastapi import Depends, HTTPException, status
 from starlette.requests import HTTPConnection
 
-from server import auth
+from server import auth, crud
 from server.auth import CSRF_HEADER, SESSION_COOKIE, Principal
 from server.storage import utcnow
 
@@ -141,3 +141,16 @@ def require_role(role: auth.Role) -> Callable[..., Principal]:
 ViewerDep = Annotated[Principal, Depends(require_role("viewer"))]
 OperatorDep = Annotated[Principal, Depends(require_role("operator"))]
 AdminDep = Annotated[Principal, Depends(require_role("admin"))]
+
+
+def run_not_found(run_id: int) -> HTTPException:
+    """The API's 404 for a run id that is not in the database."""
+    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found")
+
+
+def require_run(db: sqlite_utils.Database, run_id: int) -> dict[str, Any]:
+    """The run ``run_id`` (:func:`server.crud.get_run`), or the API's 404."""
+    from_db = crud.get_run(db, run_id)
+    if from_db is None:
+        raise run_not_found(run_id)
+    return from_db

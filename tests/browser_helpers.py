@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
 from encbilat.labproc import LabProcess
@@ -106,3 +107,29 @@ def login(page: Any, lab: LabProcess, token: str | None = None, hash_: str = "#/
     page.click("#login-form button[type=submit]")
     page.wait_for_selector("#who:has-text('·')",
                            **({} if timeout_ms is None else {"timeout": timeout_ms}))
+
+
+def api(lab: LabProcess, token: str | None = None) -> Any:
+    """An httpx client on the lab's ``/api/v1`` with ``token`` (default: the admin's)."""
+    return httpx.Client(base_url=lab.url + "/api/v1", timeout=60.0,
+                        headers={"Authorization": f"Bearer {token or lab.token}"})
+
+
+def logged_in_page(browser: Any, lab: LabProcess, token: str | None = None,
+                   hash_: str = "#/live", *, init_script: str = "",
+                   timeout_ms: float = 60_000) -> Any:
+    """A fresh 1280×900 context and page, logged in at ``hash_``.
+
+    ``init_script`` runs before the console's code (e.g. turning the 3D scene off);
+    page errors are collected in ``page.errors``.
+    """
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+    if init_script:
+        ctx.add_init_script(init_script)
+    pg = ctx.new_page()
+    pg.set_default_timeout(timeout_ms)
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.errors = errors
+    login(pg, lab, token, hash_, timeout_ms=None)
+    return pg

@@ -4,6 +4,8 @@
   one :func:`_crypto_fixtures.group128` returns).
 - ``leader_keys`` / ``follower_keys`` / ``keys``: key pairs of that group, per module.
 - ``link_secret``: a fresh link secret per test.
+- ``lab``: a real lab server (``encbilat serve`` with the real trial and node backends,
+  its own SQLite file) per module; a test module may override it with its own settings.
 
 Helpers that tests import (not fixtures) live in ``encbilat.labproc`` (the lab server in a
 subprocess, ``wait_until``), ``encbilat.link.ports`` (``free_port``), ``browser_helpers``
@@ -13,12 +15,27 @@ subprocess, ``wait_until``), ``encbilat.link.ports`` (``free_port``), ``browser_
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import pytest
 from _crypto_fixtures import group128
+from test_server_fakes import LabServer
 
 from encbilat.crypto.group import Group
 from encbilat.crypto.keys import KeyPair
 from encbilat.link import new_link_secret
+
+REAL_BACKEND = "server.trials:EncbilatTrialBackend"
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
+    """The real lab server (real trial backend, real node processes) for one module."""
+    server = LabServer(tmp_path_factory.mktemp("lab"), backend=REAL_BACKEND).start()
+    try:
+        yield server
+    finally:
+        server.stop()
 
 
 @pytest.fixture(scope="session")

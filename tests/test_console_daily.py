@@ -15,7 +15,6 @@ import re
 from typing import Any
 
 import browser_helpers as bh
-import httpx
 import pytest
 
 from encbilat.labproc import wait_until
@@ -31,21 +30,11 @@ SCENE_OFF = """for (const n of ['bootstrap-admin', 'daily-viewer', 'daily-operat
   localStorage.setItem('encbilat.scene.' + n, 'off');"""
 
 
-def api(lab: Any, token: str | None = None) -> httpx.Client:
-    return httpx.Client(base_url=lab.url + "/api/v1", timeout=60.0,
-                        headers={"Authorization": f"Bearer {token or lab.token}"})
+api = bh.api
 
 
 def new_page(browser: Any, lab: Any, token: str | None = None, hash_: str = "#/live") -> Any:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
-    ctx.add_init_script(SCENE_OFF)
-    pg = ctx.new_page()
-    pg.set_default_timeout(T)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.errors = errors
-    bh.login(pg, lab, token, hash_, timeout_ms=None)
-    return pg
+    return bh.logged_in_page(browser, lab, token, hash_, init_script=SCENE_OFF, timeout_ms=T)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
-import time
 from typing import Any
 
 import browser_helpers as bh
@@ -22,6 +21,7 @@ import httpx
 import numpy as np
 import pytest
 
+from encbilat.labproc import wait_until
 from server.scene_wire import ViserWireClient
 
 pytestmark = pytest.mark.browser
@@ -35,34 +35,11 @@ SCENE_OFF = """for (const n of ['bootstrap-admin', 'replay-viewer'])
   localStorage.setItem('encbilat.scene.' + n, 'off');"""
 
 
-def api(lab: Any, token: str | None = None) -> httpx.Client:
-    return httpx.Client(base_url=lab.url + "/api/v1", timeout=60.0,
-                        headers={"Authorization": f"Bearer {token or lab.token}"})
-
-
-def wait_until(cond: Any, timeout_s: float = 60.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+api = bh.api
 
 
 def new_page(browser: Any, lab: Any, token: str | None = None, hash_: str = "#/runs") -> Any:
-    ctx = browser.new_context(viewport={"width": 1280, "height": 900})
-    ctx.add_init_script(SCENE_OFF)
-    pg = ctx.new_page()
-    pg.set_default_timeout(T)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.errors = errors
-    pg.goto(lab.url + "/" + hash_)
-    pg.fill("#login-token", token or lab.token)
-    pg.click("#login-form button[type=submit]")
-    pg.wait_for_selector("#who:has-text('·')")
-    return pg
+    return bh.logged_in_page(browser, lab, token, hash_, init_script=SCENE_OFF, timeout_ms=T)
 
 
 def stored(c: httpx.Client, rid: int) -> dict[str, np.ndarray]:

@@ -29,18 +29,11 @@ from server.live import LiveMessage
 from server.scene import default_T_world_base
 from server.scene_wire import ViserWireClient
 
-REAL_BACKEND = "server.trials:EncbilatTrialBackend"
 RT = {"kind": "realtime", "mode": "encrypted", "group": "safe-128", "period_s": 0.01}
 KEY_FIELDS = {"id", "run_id", "node", "group", "epoch", "fingerprint", "created", "retired"}
 
 
-@pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
-    server = LabServer(tmp_path_factory.mktemp("rt"), backend=REAL_BACKEND).start()
-    try:
-        yield server
-    finally:
-        server.stop()
+# ``lab``: the real lab server of tests/conftest.py (one per module).
 
 
 @pytest.fixture(scope="module")

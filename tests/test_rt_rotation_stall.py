@@ -9,6 +9,10 @@ ms stall measured at every rotation). These tests check object identity, not tim
 from __future__ import annotations
 
 import gc
+import weakref
+from collections.abc import Callable
+
+import pytest
 
 from encbilat.control import controller_matrix, signal_bounds
 from encbilat.control.encrypted import EncryptedJointController
@@ -19,6 +23,24 @@ from encbilat.plant.arm import DEFAULT_ARM
 from encbilat.trial.runner import CONTROLLER_PARAMS
 
 
+@pytest.fixture
+def record_table_builds(monkeypatch: pytest.MonkeyPatch) -> Callable[[], list[object]]:
+    """Call it to start recording every FixedBaseTable built from then on (its args)."""
+
+    def start() -> list[object]:
+        built: list[object] = []
+        real_init = FixedBaseTable.__init__
+
+        def spy(self, *a, **kw):
+            built.append(a)
+            real_init(self, *a, **kw)
+
+        monkeypatch.setattr(FixedBaseTable, "__init__", spy)
+        return built
+
+    return start
+
+
 def _drain(gen) -> int:
     n = 0
     for _ in gen:  # the value is dropped, as the node's slack runner does
@@ -26,19 +48,12 @@ def _drain(gen) -> int:
     return n
 
 
-def test_slice_built_key_table_survives_until_its_first_user(monkeypatch) -> None:
+def test_slice_built_key_table_survives_until_its_first_user(record_table_builds) -> None:
     grp = get_group("ffdhe2048")
     kp = KeyPair.generate(grp)
     assert _drain(key_table_steps(kp.public.h, grp.p, 64, 8, chunk=256)) > 1
     gc.collect()
-    built: list[object] = []
-    real_init = FixedBaseTable.__init__
-
-    def spy(self, *a, **kw):
-        built.append(a)
-        real_init(self, *a, **kw)
-
-    monkeypatch.setattr(FixedBaseTable, "__init__", spy)
+    built = record_table_builds()
     enc = Encryptor(kp.public, 1e6, exponent_bits=64, pool_capacity=0, table_width=8)
     assert [a for a in built if int(a[0]) == int(kp.public.h)] == []  # not rebuilt
     # handed over: the weak cache now lives as long as the encryptor, no longer
@@ -51,8 +66,6 @@ def test_handed_over_table_is_freed_with_its_last_user() -> None:
     kp = KeyPair.generate(grp)
     _drain(key_table_steps(kp.public.h, grp.p, 127, 8, chunk=16))
     enc = Encryptor(kp.public, 1e6, pool_capacity=0, table_width=8)
-    import weakref
-
     ref = weakref.ref(enc._h_table)
     del enc
     gc.collect()
@@ -70,15 +83,13 @@ def test_slice_built_plant_side_does_not_pin_its_table() -> None:
         except StopIteration as stop:
             plant = stop.value
             break
-    import weakref
-
     ref = weakref.ref(plant._h_table)
     del plant, gen
     gc.collect()
     assert ref() is None  # a retired key's table can be released (in slices) and freed
 
 
-def test_peer_key_switch_uses_the_slice_built_table(monkeypatch) -> None:
+def test_peer_key_switch_uses_the_slice_built_table(record_table_builds) -> None:
     """The node's order: build the peer's rotated key in slices, then set_peer_key."""
     grp = get_group("ffdhe2048")
     prm = CONTROLLER_PARAMS["yaw"]
@@ -91,14 +102,7 @@ def test_peer_key_switch_uses_the_slice_built_table(monkeypatch) -> None:
     lead.note_peer_key(kf1.public)
     assert _drain(lead.prepare_peer_key_steps(kf1.public, chunk=512)) > 1
     gc.collect()
-    built: list[object] = []
-    real_init = FixedBaseTable.__init__
-
-    def spy(self, *a, **kw):
-        built.append(a)
-        real_init(self, *a, **kw)
-
-    monkeypatch.setattr(FixedBaseTable, "__init__", spy)
+    built = record_table_builds()
     lead.set_peer_key(kf1.public)  # what the node's done-callback calls (no handle)
     assert built == []  # the switch builds nothing
     assert lead.peer_epoch == 1

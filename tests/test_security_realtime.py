@@ -34,17 +34,10 @@ from server.auth import SESSION_COOKIE
 from server.scene import SCENE_KEY_HEADER, default_T_world_base
 from server.scene_wire import VISER_SUBPROTOCOL, ViserWireClient, encode_client_message
 
-REAL_BACKEND = "server.trials:EncbilatTrialBackend"
 RT = {"kind": "realtime", "mode": "encrypted", "group": "safe-128", "period_s": 0.01}
 
 
-@pytest.fixture(scope="module")
-def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
-    server = LabServer(tmp_path_factory.mktemp("secrt"), backend=REAL_BACKEND).start()
-    try:
-        yield server
-    finally:
-        server.stop()
+# ``lab``: the real lab server of tests/conftest.py (one per module).
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
 
-from server import crud
-from server.deps import DbDep, ViewerDep
+from server.deps import DbDep, ViewerDep, require_run
 from server.schemas import MAX_DB_ID
 
 router = APIRouter(tags=["compare"])
@@ -40,12 +39,7 @@ def compare(db: DbDep, _: ViewerDep,
     if not 2 <= len(run_ids) <= 4 or len(set(run_ids)) != len(run_ids):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
                             detail=f"compare needs 2 to 4 distinct run ids; got {run_ids}")
-    runs = []
-    for rid in run_ids:
-        run = crud.get_run(db, rid)
-        if run is None:
-            raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {rid} not found")
-        runs.append(run)
+    runs = [require_run(db, rid) for rid in run_ids]
     flat = [_flatten(r["metrics"]) for r in runs]
     keys = sorted(set().union(*flat))
     return {

@@ -22,8 +22,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import HTTPConnection, Request
 
-from server import crud
-from server.deps import AppContext, CtxDep, ViewerDep, get_principal, require_role
+from server.deps import (
+    AppContext,
+    CtxDep,
+    ViewerDep,
+    get_principal,
+    require_role,
+    require_run,
+)
 from server.scene_replay import ReplayLimit, ReplayManager, ReplaySession
 from server.schemas import DbId
 from server.viser_proxy import relay_http, relay_ws
@@ -82,9 +88,7 @@ async def open_replay(run_id: DbId, who: ViewerDep, ctx: CtxDep) -> dict[str, An
 
     def work() -> dict[str, Any]:
         with ctx.storage.reader() as db:
-            run = crud.get_run(db, run_id)
-            if run is None:
-                raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found")
+            run = require_run(db, run_id)
             if run.get("status") in ("queued", "running"):
                 raise HTTPException(status.HTTP_409_CONFLICT, detail=(
                     f"run {run_id} is {run['status']}: watch it live on the Live page; "

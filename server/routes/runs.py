@@ -13,7 +13,15 @@ from encbilat.errors import ConfigError
 from encbilat.trial import TrialConfig
 from encbilat.trial.config import check_time_limits
 from server import crud
-from server.deps import AdminDep, CtxDep, DbDep, OperatorDep, ViewerDep
+from server.deps import (
+    AdminDep,
+    CtxDep,
+    DbDep,
+    OperatorDep,
+    ViewerDep,
+    require_run,
+    run_not_found,
+)
 from server.preflight import estimate
 from server.realtime import RealtimeUnavailable
 from server.routes.trajectories import load_for_run
@@ -24,10 +32,6 @@ router = APIRouter(prefix="/runs", tags=["runs"])
 
 Status = Literal["queued", "running", "completed", "stopped", "failed", "aborted",
                  "cancelled"]
-
-
-def _not_found(run_id: int) -> HTTPException:
-    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found")
 
 
 def _unprocessable(msg: str) -> HTTPException:
@@ -338,9 +342,7 @@ def _sort_clause(db: Any, sort: str | None) -> tuple[str, list[Any]]:
 @router.get("/{run_id}")
 def get_run(run_id: DbId, db: DbDep, ctx: CtxDep, _: ViewerDep) -> dict[str, Any]:
     """One run: config, metrics, status, events."""
-    run = crud.get_run(db, run_id)
-    if run is None:
-        raise _not_found(run_id)
+    run = require_run(db, run_id)
     run["events"] = crud.list_events(db, run_id)
     for a in ctx.supervisor.status()["active_batch"]:
         if a["run_id"] == run_id:
@@ -352,8 +354,7 @@ def get_run(run_id: DbId, db: DbDep, ctx: CtxDep, _: ViewerDep) -> dict[str, Any
 def stop_run(run_id: DbId, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
     """Stop a queued or running trial; its record so far is stored."""
     with ctx.storage.reader() as db:
-        if crud.get_run(db, run_id) is None:
-            raise _not_found(run_id)
+        require_run(db, run_id)
     result = ctx.supervisor.stop_run(run_id, actor=who.actor)
     ctx.storage.submit(lambda db: crud.audit(db, actor=who.actor, action="run.stop",
                                              target=str(run_id), detail={"result": result}))
@@ -385,7 +386,7 @@ def patch_run(run_id: DbId, body: RunPatch, ctx: CtxDep, who: OperatorDep) -> di
     except ValueError as exc:
         raise _unprocessable(str(exc)) from None
     if run is None:
-        raise _not_found(run_id)
+        raise run_not_found(run_id)
     return run
 
 
@@ -405,5 +406,5 @@ def delete_run(run_id: DbId, ctx: CtxDep, who: AdminDep) -> dict[str, Any]:
         return ok
 
     if not ctx.storage.write(tx):
-        raise _not_found(run_id)
+        raise run_not_found(run_id)
     return {"id": run_id, "deleted": True}
