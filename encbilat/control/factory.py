@@ -61,6 +61,7 @@ def build_side_controllers(
     xi_bounds: Mapping[str, npt.NDArray[np.float64]] | None = None,
     shadow: bool = True,
     joints: Sequence[str] = JOINTS,
+    shared_columns: tuple[int, ...] | None = None,
 ) -> dict[str, JointController]:
     """One controller per joint (default the seed's "yaw", "pitch") for one side.
 
@@ -74,6 +75,8 @@ def build_side_controllers(
             :func:`~encbilat.control.signal_bounds`.
         shadow: encrypted only: run a plaintext shadow to report δ_k.
         joints: the arm's joint names, in order.
+        shared_columns: encrypted only: ``()`` gives θ_own and τ̂_e,own their own
+            randomizers (default: the controller's, reusing the cross values').
 
     Raises:
         ConfigError: unknown mode, missing joint, missing keys.
@@ -111,5 +114,6 @@ def build_side_controllers(
             xi_bound=None if xi_bounds is None else xi_bounds[j],
             shadow=shadow,
             joint=j,
+            **({} if shared_columns is None else {"shared_columns": shared_columns}),
         )
     return ctrls
