@@ -19,6 +19,17 @@ function setConn(on, text) {
   if (p) { p.textContent = text; p.dataset.state = on ? "normal" : "unknown"; }
 }
 
+/** Hand one live message to every subscriber (what each WebSocket message does).
+ * Subscribers must stay cheap: they store state and mark the view dirty; drawing
+ * happens in the next animation frame, once for any number of messages. */
+export function dispatch(msg) {
+  last = msg;
+  stats.messages++;
+  for (const fn of subs) {
+    try { fn(msg); } catch (e) { console.error("live subscriber failed", e); }
+  }
+}
+
 export function start() {
   wanted = true;
   if (ws) return;
@@ -29,11 +40,7 @@ export function start() {
   sock.onmessage = (ev) => {
     let msg;
     try { msg = JSON.parse(ev.data); } catch { return; }
-    last = msg;
-    stats.messages++;
-    for (const fn of subs) {
-      try { fn(msg); } catch (e) { console.error("live subscriber failed", e); }
-    }
+    dispatch(msg);
   };
   sock.onclose = () => { ws = null; setConn(false, "feed: off"); if (wanted) schedule(); };
   sock.onerror = () => {};

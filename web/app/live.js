@@ -5,10 +5,11 @@ import * as api from "./api.js";
 import * as feed from "./feed.js";
 import { setSafetyState } from "./safety.js";
 import { loadMeta, plotGroups, signalChooser } from "./columns.js";
+import { capFrames } from "./frames.js";
 import { fitWidth, timePlot } from "./plots.js";
 import { Ring } from "./ring.js";
 import { sideColor } from "./sides.js";
-import { clear, clock, field, fmt, h, outcomeOf, pill, requireRole, select, toast } from "./util.js";
+import { clear, clock, field, fmt, h, outcomeOf, pending, pill, requireRole, select, toast } from "./util.js";
 
 const FALLBACK_SCENARIOS = ["free-motion", "hard-block", "soft-block"];
 export const GROUPS = [
@@ -25,6 +26,13 @@ export const isInsecure = (g) => /^safe-/.test(String(g || ""));
 export const RESYNC_MAX_SPEED_DEG_S = 45;
 const RING = 900; // samples kept per channel (~30 s at 30 Hz)
 const FRAME_MS = 33; // redraw at most ~30 Hz
+const MAX_FRAME_MS = 500; // ... and at least 2 Hz, however slow the machine
+const DRAW_BUDGET_MS = 8; // plot drawing per frame before the rest waits for the next
+const PLOT_DUTY = 0.25; // the live plots' most share of the main thread
+const INPUT_HOLD_MS = 150; // no plot drawing this long after a click or key press
+const UI_MS = 100; // run box and counters: at most 10 updates per second
+const OFFSCREEN_MS = 1000; // plots out of view: redrawn once a second
+const SOFTWARE_SCENE_FPS = 15; // the 3D scene's frame cap where WebGL runs on the CPU
 
 /** The samples of a live entry (server/live.py LiveMessage, docs/server.md "Live feed"):
  * an active real-time run is one sample (its `t` and the per-joint channels such as
@@ -240,6 +248,7 @@ export async function render(main, ctx = {}) {
       // keep the metadata order whatever arrives first
       const after = [...plotsEl.children].find((el) => groups.findIndex((x) => x.id === el.dataset.plot) > groups.indexOf(g));
       plotsEl.insertBefore(box, after || null);
+      if (io) io.observe(box);
       const u = timePlot(box, {
         title: g.title, yLabel: g.yLabel, live: true,
         series: series.map((x) => ({ label: x.label, color: sideColor(x.side), dash: x.dash })),
@@ -251,24 +260,85 @@ export async function render(main, ctx = {}) {
   addEventListener("resize", onResize);
   disposers.push(() => removeEventListener("resize", onResize));
 
-  let dirty = false, lastDraw = 0, raf = 0;
+  // The plots are redrawn from the rings, never per WebSocket message: messages only
+  // mark them dirty, and one pass redraws each plot once. A pass draws plots until
+  // DRAW_BUDGET_MS is spent in a frame and goes on in the next one, so a click waits
+  // for one plot at most, not all of them; plots scrolled out of view are redrawn once
+  // a second only; the next pass starts no sooner than its cost / PLOT_DUTY later (the
+  // plots take at most that share of the main thread), and not within INPUT_HOLD_MS of
+  // an input event, so the frame that answers a click carries no plot work.
+  let dirty = false, lastDraw = -Infinity, raf = 0, interval = FRAME_MS;
+  let queue = [], passCost = 0, redraws = 0, holdUntil = 0, lastUi = -Infinity;
+  let latestEntry = null; // the newest live entry not yet shown (run box, counters)
+  const visible = new Set(); // plot boxes on screen
+  const io = typeof IntersectionObserver === "function" ? new IntersectionObserver((items) => {
+    for (const it of items) {
+      if (it.isIntersecting) { visible.add(it.target); dirty = true; } else visible.delete(it.target);
+    }
+  }) : null;
+  disposers.push(() => io && io.disconnect());
+  const onScreen = (u) => !io || visible.has(u.root.parentElement);
+  const onInput = () => { holdUntil = performance.now() + INPUT_HOLD_MS; };
+  for (const ev of ["pointerdown", "keydown"]) addEventListener(ev, onInput, true);
+  disposers.push(() => { for (const ev of ["pointerdown", "keydown"]) removeEventListener(ev, onInput, true); });
+  // The scene draws on this page's main thread: where WebGL runs in software its frames
+  // are capped (SOFTWARE_SCENE_FPS), and on any machine it draws none while the user
+  // clicks or types in the console (the same INPUT_HOLD_MS as the plots).
+  const sceneFps = software ? SOFTWARE_SCENE_FPS : 0;
+  const paceScene = () => {
+    try {
+      const w = scene.contentWindow;
+      if (!w || !/\/viser\//.test(String(w.location.href))) return;
+      scene.frameStats = capFrames(w, { minIntervalMs: () => (sceneFps ? 1000 / sceneFps : 0), holdUntil: () => holdUntil });
+      scene.dataset.maxFps = sceneFps ? String(sceneFps) : "";
+    } catch { /* another origin: nothing to pace */ }
+  };
+  scene.addEventListener("load", paceScene);
+
+  let lastFull = -Infinity;
+  function startPass(now) {
+    ensurePlots();
+    // plots scrolled out of view are brought up to date once a second only
+    const all = now - lastFull >= OFFSCREEN_MS;
+    if (all) lastFull = now;
+    const shown = plots.filter(({ u }) => !(u.root.parentElement && u.root.parentElement.hidden) && (all || onScreen(u)));
+    const need = [...new Set(["t", ...shown.flatMap(({ series }) => series.flatMap((x) => (x.col ? [x.col] : x.needs)))])];
+    const cols = ring.view(need);
+    const byName = Object.fromEntries(need.map((n, i) => [n, cols[i]]));
+    const t = byName.t.slice();
+    queue = shown.map((p) => ({ ...p, t, byName }));
+    passCost = 0;
+  }
+  function drawOne({ u, g, series, t, byName }) {
+    const ys = series.map((x) => {
+      const arr = x.col ? byName[x.col].slice() : x.derive(byName).map((v) => (Number.isFinite(v) ? v : null));
+      return g.scale ? arr.map((v) => (v == null ? null : g.scale(v))) : arr;
+    });
+    u.setData([t, ...ys]);
+  }
   function frame(now) {
     raf = requestAnimationFrame(frame);
-    if (!dirty || now - lastDraw < FRAME_MS) return;
-    dirty = false; lastDraw = now;
-    ensurePlots();
-    const [t] = ring.view(["t"]);
-    const cols = ring.view(ring.names);
-    const byName = Object.fromEntries(ring.names.map((n, i) => [n, cols[i]]));
-    for (const { u, g, series } of plots) {
-      if (u.root.parentElement && u.root.parentElement.hidden) continue;
-      const ys = series.map((x) => {
-        const arr = x.col ? byName[x.col].slice() : x.derive(byName).map((v) => (Number.isFinite(v) ? v : null));
-        return g.scale ? arr.map((v) => (v == null ? null : g.scale(v))) : arr;
-      });
-      u.setData([t.slice(), ...ys]);
+    if (latestEntry && now - lastUi >= UI_MS) {
+      const e = latestEntry; latestEntry = null; lastUi = now;
+      renderRun(e); renderCounters(e);
     }
-    plotsEl.dataset.samples = String(ring.total);
+    if (now < holdUntil) return;
+    if (!queue.length) {
+      if (!dirty || now - lastDraw < interval) return;
+      dirty = false; lastDraw = now;
+      startPass(now);
+    }
+    const t0 = performance.now();
+    // the first plot of a frame is always drawn: a pass always ends
+    while (queue.length) {
+      drawOne(queue.shift());
+      if (performance.now() - t0 >= DRAW_BUDGET_MS) break;
+    }
+    passCost += performance.now() - t0;
+    if (queue.length) return;
+    redraws++;
+    interval = Math.min(MAX_FRAME_MS, Math.max(FRAME_MS, passCost / PLOT_DUTY));
+    Object.assign(plotsEl.dataset, { samples: String(ring.total), redraws: String(redraws), intervalMs: interval.toFixed(0) });
     document.getElementById("live-info").textContent = `${ring.count} samples shown · ${ring.total} received · run ${currentRun ?? "—"}`;
   }
   raf = requestAnimationFrame(frame);
@@ -290,12 +360,12 @@ export async function render(main, ctx = {}) {
     if (entry && (currentRun == null || entry.run_id === currentRun)) {
       seenActive = true;
       for (const s of extractSamples(entry)) ingest(s, msg.server_time);
-      renderRun(entry);
-      renderCounters(entry);
+      latestEntry = entry; // shown by the next frame: several messages, one update
       if (entry.epoch_l != null || entry.epoch_f != null) renderLiveKeys(entry);
     } else if (currentRun != null && seenActive) {
       // the followed run left the live state: show its stored final status
       seenActive = false;
+      latestEntry = null; // the stored final status replaces it
       const id = currentRun;
       clearNodes();
       const show = () => api.getRun(id).then((r) => {
@@ -405,7 +475,7 @@ export async function render(main, ctx = {}) {
   async function doResume() {
     const from = lastSafety === "safe_hold" ? "safe hold" : "e-stop";
     try {
-      const r = await api.resume();
+      const r = await pending(document.getElementById("resume"), "Resuming…", () => api.resume());
       renderSafety(r.safety || "normal");
       toast(currentRun != null && seenActive ? `resumed from ${from}: trial ${currentRun} re-synchronizes the follower to the leader, then continues`
         : `resumed from ${from}: new trials may start`, "ok");
@@ -452,7 +522,7 @@ export async function render(main, ctx = {}) {
   }
   async function rotate(node) {
     try {
-      const r = await api.rotateKeys(node);
+      const r = await pending(document.getElementById(`rotate-${node}`), "Rotating…", () => api.rotateKeys(node));
       setKeys(api.listOf(r, "keys", "rotated").items);
       toast(`rotated ${node} key(s)`, "ok");
     } catch (e) { toast(`rotate failed: ${e.message}`, "error"); }
@@ -470,9 +540,8 @@ export async function render(main, ctx = {}) {
     // empty duration: the scenario's own (the server fills it in)
     if (f.duration_s.value !== "") body.duration_s = Number(f.duration_s.value);
     const btn = document.getElementById("start");
-    btn.disabled = true;
     try {
-      const r = await api.createRun(body);
+      const r = await pending(btn, "Starting…", () => api.createRun(body));
       const id = r.id ?? r.run_id ?? r.run?.id;
       follow(id);
       runInfo = r;
@@ -485,7 +554,7 @@ export async function render(main, ctx = {}) {
   }
   async function stopTrial() {
     if (currentRun == null) return;
-    try { await api.stopRun(currentRun); toast(`stopping run ${currentRun}`); } catch (e) { toast(`stop failed: ${e.message}`, "error"); }
+    try { await pending(document.getElementById("stop"), "Stopping…", () => api.stopRun(currentRun)); toast(`stopping run ${currentRun}`); } catch (e) { toast(`stop failed: ${e.message}`, "error"); }
   }
 
   // viewers see the controls they cannot use disabled, with the reason as a tooltip

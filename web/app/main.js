@@ -2,7 +2,7 @@
 import * as api from "./api.js";
 import * as feed from "./feed.js";
 import { setSafetyState } from "./safety.js";
-import { h, clear, toast, parseHash, requireRole } from "./util.js";
+import { h, clear, toast, parseHash, pending, requireRole } from "./util.js";
 
 const PAGES = {
   live: () => import("./live.js"),
@@ -139,16 +139,15 @@ export function estopText(r, active) {
 async function doEstop() {
   const btn = document.getElementById("estop");
   if (btn.dataset.disabledReason) { toast(btn.dataset.disabledReason, "error"); return; }
-  btn.disabled = true;
   const active = feed.last && feed.last.active;
   try {
-    const r = await api.estop();
+    // shown pending in the click's own frame; the toast confirms what the server did
+    const r = await pending(btn, "E-STOP…", () => api.estop());
     setSafety(r.safety || "estop");
     toast(estopText(r, active), "error");
   } catch (e) {
     toast(`E-STOP failed: ${e.message}`, "error");
   } finally {
-    btn.disabled = false;
     if (session.user) applyRole(session.user);
   }
 }

@@ -124,3 +124,26 @@ export function requireRole(el, user, role, what) {
   }
   return !!ok;
 }
+
+/**
+ * A button's immediate answer to a click that waits for the server: it shows the
+ * click was taken ("Stopping…", `data-pending`, `aria-busy`, disabled) in the same
+ * frame, and its own label again once `work()` settles (the caller then shows the
+ * confirmed state). Returns work()'s promise.
+ */
+export async function pending(btn, text, work) {
+  if (!btn) return work();
+  const label = btn.textContent, wasDisabled = btn.disabled;
+  btn.dataset.pending = "true";
+  btn.setAttribute("aria-busy", "true");
+  btn.disabled = true;
+  btn.textContent = text;
+  try {
+    return await work();
+  } finally {
+    delete btn.dataset.pending;
+    btn.removeAttribute("aria-busy");
+    if (btn.textContent === text) btn.textContent = label;
+    btn.disabled = wasDisabled;
+  }
+}
