@@ -471,6 +471,8 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
                     browser.stop_tracing()
                     profile["trace_scene_on_plots_on"] = _trace_summary(
                         trace, time.monotonic() - t0)
+                    print(json.dumps({"scene_on_plots_on": main, "trace": profile[
+                        "trace_scene_on_plots_on"]}), file=sys.stderr, flush=True)
                     for scene, plots in ((False, True), (True, False), (False, False)):
                         page.reload()
                         page.wait_for_selector(f"{_CHOOSER} summary")
@@ -479,6 +481,8 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
                         name = f"scene_{'on' if scene else 'off'}_plots_{'on' if plots else 'off'}"
                         profile[name] = _click_session(srv, page, args,
                                                        max(10, args.clicks // 2))
+                        # as it comes: a long profile cut short still says something
+                        print(json.dumps({name: profile[name]}), file=sys.stderr, flush=True)
                     if spy is not None:
                         spy.send_signal(2)  # SIGINT: py-spy writes what it has
                         with contextlib.suppress(subprocess.TimeoutExpired):

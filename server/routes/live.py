@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
+import weakref
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, status
 
 from server import crud
 from server.deps import get_ctx, get_principal
-from server.live import LiveMessage
+from server.live import LiveHub, LiveMessage
 from server.origin import normalize_origins, origin_allowed
 
 router = APIRouter(tags=["live"])
@@ -41,12 +43,33 @@ async def live(websocket: WebSocket) -> None:
     last = -1
     try:
         while True:
-            version, snap = ctx.hub.snapshot()
-            if version != last:
+            # copied, checked and encoded off the event loop (and once per version for
+            # every client): a click's API call is not queued behind the live feed
+            version, text = await asyncio.to_thread(_encoded, ctx.hub, last)
+            if text is not None:
                 last = version
-                msg = crud.clean_json(snap)
-                LiveMessage.model_validate(msg)  # refuse an undocumented field loudly
-                await websocket.send_text(json.dumps(msg))
+                await websocket.send_text(text)
             await asyncio.sleep(period)
     except (WebSocketDisconnect, RuntimeError):
         return
+
+
+_CACHE: weakref.WeakKeyDictionary[LiveHub, tuple[int, str]] = weakref.WeakKeyDictionary()
+_CACHE_LOCK = threading.Lock()
+
+
+def _encoded(hub: LiveHub, last: int) -> tuple[int, str | None]:
+    """The hub's state as the JSON text of one message, or None if still ``last``."""
+    version, snap = hub.snapshot()
+    if version == last:
+        return version, None
+    with _CACHE_LOCK:
+        hit = _CACHE.get(hub)
+    if hit is not None and hit[0] == version:
+        return hit
+    msg = crud.clean_json(snap)
+    LiveMessage.model_validate(msg)  # refuse an undocumented field loudly
+    text = json.dumps(msg)
+    with _CACHE_LOCK:
+        _CACHE[hub] = (version, text)
+    return version, text

@@ -382,6 +382,7 @@ export async function render(main, ctx = {}) {
   function follow(id) {
     if (currentRun === id) return;
     currentRun = id;
+    latestEntry = null; // an entry of the run followed before is not shown any more
     runGroup = null; runInfo = null;
     ring.clear(); lastSampleT = -Infinity; dirty = true;
     if (id != null) api.getRun(id).then((r) => { if (currentRun === id) { runGroup = r.group; runInfo = r; } }).catch(() => {});
