@@ -467,10 +467,10 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
                                                       "devtools.timeline"])
                 t0 = time.monotonic()
                 main = _click_session(srv, page, args, args.clicks)
+                traced_s = time.monotonic() - t0  # writing the trace out is not counted
                 if args.profile:
                     browser.stop_tracing()
-                    profile["trace_scene_on_plots_on"] = _trace_summary(
-                        trace, time.monotonic() - t0)
+                    profile["trace_scene_on_plots_on"] = _trace_summary(trace, traced_s)
                     print(json.dumps({"scene_on_plots_on": main, "trace": profile[
                         "trace_scene_on_plots_on"]}), file=sys.stderr, flush=True)
                     for scene, plots in ((False, True), (True, False), (False, False)):

@@ -157,3 +157,24 @@ def test_live_scene_iframe_is_paced(browser: Any, lab: Any) -> None:
         assert held[1] == held[0] + 1
     finally:
         ctx.close()
+
+
+def test_scene_frame_already_requested_is_taken_back_on_input(page: Any) -> None:
+    # a frame the scene requested before the click (already with the browser) is held too
+    out = page.evaluate("""async () => {
+      const { capFrames } = await import('/app/frames.js');
+      const win = { requestAnimationFrame: (cb) => window.requestAnimationFrame(cb),
+                    cancelAnimationFrame: (id) => window.cancelAnimationFrame(id) };
+      let hold = 0;
+      const stats = capFrames(win, { minIntervalMs: () => 0, holdUntil: () => hold });
+      let ran = null, done;
+      const fired = new Promise((r) => { done = r; });
+      win.requestAnimationFrame(() => { ran = performance.now(); done(); });  // not deferred
+      const deferredBefore = stats.deferred;
+      hold = performance.now() + 200;  // then the user clicks
+      stats.hold();
+      await fired;
+      return { deferredBefore, hold, ran, held: stats.held, frames: stats.frames };
+    }""")
+    assert out["deferredBefore"] == 0 and out["held"] == 1 and out["frames"] == 1
+    assert out["ran"] is not None and out["ran"] >= out["hold"]

@@ -10,8 +10,9 @@
  * @param {Window} win  the iframe's window (same origin)
  * @param {{minIntervalMs: () => number, holdUntil: () => number}} o  on this
  *   document's performance.now() clock
- * @returns {{frames: number, deferred: number, held: number}} live counters: frames run,
- *   frames deferred, of those deferred by the input hold (for tests and the devtools)
+ * @returns {{frames: number, deferred: number, held: number, hold: () => void}} live
+ *   counters (frames run, deferred, deferred by the input hold; for tests and the
+ *   devtools) and hold(): call it on input to take back frames already requested
  */
 export function capFrames(win, o) {
   const raf = win.requestAnimationFrame.bind(win), caf = win.cancelAnimationFrame.bind(win);
@@ -20,9 +21,9 @@ export function capFrames(win, o) {
   let last = -Infinity, nextId = 1;
   win.requestAnimationFrame = (cb) => {
     const id = nextId++;
-    const entry = { timer: 0, raf: 0 };
+    const entry = { timer: 0, raf: 0, go: null };
     pendingIds.set(id, entry);
-    const go = () => {
+    const go = entry.go = () => {
       entry.raf = raf((t) => {
         pendingIds.delete(id);
         last = performance.now();
@@ -39,6 +40,19 @@ export function capFrames(win, o) {
       entry.timer = setTimeout(go, wait);
     } else go();
     return id;
+  };
+  // A frame already requested from the browser would still be drawn with the frame
+  // that answers a click: hold() takes such frames back until holdUntil().
+  stats.hold = () => {
+    const wait = o.holdUntil() - performance.now();
+    if (wait <= 1) return;
+    for (const e of pendingIds.values()) {
+      if (!e.raf) continue;
+      caf(e.raf); e.raf = 0;
+      clearTimeout(e.timer);
+      e.timer = setTimeout(e.go, wait);
+      stats.held++;
+    }
   };
   win.cancelAnimationFrame = (id) => {
     const e = pendingIds.get(id);

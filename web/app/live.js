@@ -278,7 +278,10 @@ export async function render(main, ctx = {}) {
   }) : null;
   disposers.push(() => io && io.disconnect());
   const onScreen = (u) => !io || visible.has(u.root.parentElement);
-  const onInput = () => { holdUntil = performance.now() + INPUT_HOLD_MS; };
+  const onInput = () => {
+    holdUntil = performance.now() + INPUT_HOLD_MS;
+    if (scene.frameStats) scene.frameStats.hold();
+  };
   for (const ev of ["pointerdown", "keydown"]) addEventListener(ev, onInput, true);
   disposers.push(() => { for (const ev of ["pointerdown", "keydown"]) removeEventListener(ev, onInput, true); });
   // The scene draws on this page's main thread: where WebGL runs in software its frames
