@@ -292,12 +292,17 @@ def _set_view(page: Any, scene: bool, plots: bool) -> None:
     """Put the Live page's 3D scene and live plots on or off (as a user would)."""
     if (page.inner_text("#scene-toggle") == "Show 3D") == scene:
         page.click("#scene-toggle")
-    if not plots:  # every signal off in the chooser (then closed again)
-        page.click(f"{_CHOOSER} summary")
-        for box in page.query_selector_all(f"{_CHOOSER} input[type=checkbox]"):
-            if box.is_checked():
-                box.uncheck()
-        page.click(f"{_CHOOSER} summary")
+    if not plots:  # every signal off, as the chooser stores it for this user; reloaded
+        page.evaluate("""() => { const who = document.querySelector('#who').textContent;
+          const groups = [...document.querySelectorAll('#live-chooser input[data-group]')]
+            .map((i) => i.dataset.group);
+          for (const k of Object.keys(localStorage)) if (k.startsWith('encbilat.signals.')
+              && k.endsWith('.live')) localStorage.removeItem(k);
+          const off = Object.fromEntries(groups.map((g) => [g, false]));
+          for (const n of who.split(/[\\s·]+/).filter(Boolean))
+            localStorage.setItem(`encbilat.signals.${n}.live`, JSON.stringify(off)); }""")
+        page.reload()
+        page.wait_for_selector(f"{_CHOOSER} summary")
 
 
 def _trace_summary(path: Path, seconds: float) -> dict[str, Any]:
@@ -359,6 +364,7 @@ def _py_spy_summary(out: Path) -> dict[str, Any] | None:
     if not out.exists():
         return None
     own: dict[str, int] = {}
+    roots: dict[str, int] = {}  # the thread's entry (event loop, node reader, db writer)
     total = 0
     for line in out.read_text().splitlines():
         stack, _, n = line.rpartition(" ")
@@ -366,11 +372,17 @@ def _py_spy_summary(out: Path) -> dict[str, Any] | None:
             continue
         total += int(n)
         frames = stack.split(";")
-        pick = next((f for f in reversed(frames) if "/server/" in f or "/encbilat/" in f
-                     or "viser" in f or "starlette" in f or "uvicorn" in f), frames[-1])
+        # py-spy names files relative to sys.path: "(server/crud.py:403)"
+        pick = next((f for f in reversed(frames) if "(server/" in f or "(encbilat/" in f
+                     or "(viser/" in f), frames[-1])
+        where = next((f for f in frames[3:6] if "(server/" in f or "(viser/" in f
+                      or "(uvicorn/" in f), frames[min(3, len(frames) - 1)])
+        roots[where] = roots.get(where, 0) + int(n)
         own[pick] = own.get(pick, 0) + int(n)
     top = sorted(own.items(), key=lambda kv: -kv[1])[:12]
-    return {"samples": total,
+    top_roots = sorted(roots.items(), key=lambda kv: -kv[1])[:8]
+    return {"samples": total, "unit": "share of the server's non-idle samples",
+            "by_thread_entry": {k[-90:]: round(v / max(total, 1), 3) for k, v in top_roots},
             "top_frames_share": {k[-90:]: round(v / max(total, 1), 3) for k, v in top}}
 
 
@@ -380,21 +392,27 @@ def _click_session(srv: Server, page: Any, args: argparse.Namespace, clicks: int
     from playwright.sync_api import TimeoutError as PwTimeout
 
     page.evaluate(_CLICK_PROBE, _CHOOSER)
-    box = page.locator(f"{_CHOOSER} summary").bounding_box()
-    assert box is not None, "the signal chooser is not on the page"
-    x, y = box["x"] + min(20.0, box["width"] / 2), box["y"] + box["height"] / 2
+    summary = page.locator(f"{_CHOOSER} summary")
+
+    def where() -> tuple[float, float]:
+        # measured before every click: the layout moves while the scene and plots load
+        box = summary.bounding_box()
+        assert box is not None, "the signal chooser is not on the page"
+        return box["x"] + min(20.0, box["width"] / 2), box["y"] + box["height"] / 2
+
     lost = 0
     t0 = time.monotonic()
     for n in range(1, clicks + 1):
+        x, y = where()
         page.mouse.click(x, y)
         try:
             page.wait_for_function(f"window.__clickLat.length >= {n - lost}",
-                                   timeout=60_000, polling=50)
+                                   timeout=30_000, polling=50)
         except PwTimeout:
-            lost += 1  # no visible response within a minute
+            lost += 1  # no visible response within 30 s
         time.sleep(0.15)  # a user's pace, not a flood
     if clicks % 2:
-        page.mouse.click(x, y)  # leave the chooser closed
+        page.mouse.click(*where())  # leave the chooser closed
     wall = time.monotonic() - t0
     r = page.evaluate("({lat: window.__clickLat, seen: window.__clicks, "
                       "delay: window.__inputDelay, et: window.__eventTiming, "
@@ -473,7 +491,10 @@ def _click_latency(srv: Server, args: argparse.Namespace) -> dict[str, Any]:
                     profile["trace_scene_on_plots_on"] = _trace_summary(trace, traced_s)
                     print(json.dumps({"scene_on_plots_on": main, "trace": profile[
                         "trace_scene_on_plots_on"]}), file=sys.stderr, flush=True)
-                    for scene, plots in ((False, True), (True, False), (False, False)):
+                    for scene, plots in ((False, True), (False, False), (True, False)):
+                        page.evaluate("() => { for (const k of Object.keys(localStorage)) "
+                                      "if (k.startsWith('encbilat.signals.')) "
+                                      "localStorage.removeItem(k); }")
                         page.reload()
                         page.wait_for_selector(f"{_CHOOSER} summary")
                         _set_view(page, scene=scene, plots=plots)
