@@ -152,9 +152,11 @@ def test_live_scene_iframe_is_paced(browser: Any, lab: Any) -> None:
           const before = s.frameStats.held;
           document.querySelector('#live-chooser summary').dispatchEvent(
             new PointerEvent('pointerdown', { bubbles: true }));
+          const deferred = s.frameStats.deferred;
           s.contentWindow.requestAnimationFrame(() => {});
-          return [before, s.frameStats.held]; }""")
-        assert held[1] == held[0] + 1
+          return [before, s.frameStats.held, s.frameStats.deferred - deferred]; }""")
+        # the new request waits, and so do frames the scene had requested before (hold())
+        assert held[2] == 1 and held[1] >= held[0] + 1
     finally:
         ctx.close()
 
