@@ -26,6 +26,7 @@ __all__ = [
     "add_events",
     "append_samples",
     "audit",
+    "compact_samples",
     "create_model",
     "create_run",
     "delete_run",
@@ -367,7 +368,12 @@ def append_samples(
             raise ValueError(
                 f"run {run_id} stores columns {stored_cols}; cannot append {cols}"
             )
-    count0 = sample_step_count(db, run_id)
+    # the run row's count is kept with every append in the same transaction; summing the
+    # chunks instead grows with the run and is paid on every live batch
+    row = db.execute("SELECT n_samples FROM runs WHERE id = ?", [run_id]).fetchone()
+    count0 = int(row[0] or 0) if row is not None and last_chunk is not None else 0
+    if row is not None and last_chunk is not None and row[0] is None:
+        count0 = sample_step_count(db, run_id)
     chunk = -1 if last_chunk is None else int(last_chunk)
     ti = cols.index("t")
     cols_json = _dumps(cols)
@@ -394,16 +400,29 @@ def append_samples(
 
 def stored_steps(db: sqlite_utils.Database, run_id: int, lo: int | None = None,
                  hi: int | None = None) -> np.ndarray:
-    """Sorted steps already stored for the run (optionally only those in ``[lo, hi]``)."""
-    sql = "SELECT step0, n FROM sample_chunks WHERE run_id = ?"
-    params: list[Any] = [run_id]
+    """Sorted steps already stored for the run (optionally only those in ``[lo, hi]``).
+
+    With a window, only the chunks that can overlap it are read: the last chunk that
+    starts at or before ``lo`` and those starting inside the window (chunks of a run hold
+    disjoint steps, which :func:`merge_samples` guarantees). A live trial merges a small
+    batch per telemetry period, so this is what keeps each batch's cost flat instead of
+    re-reading every chunk stored so far (quadratic in the run's length).
+    """
     if lo is not None and hi is not None:
-        sql += " AND step0 <= ? AND step0 + n - 1 >= ?"
-        params += [int(hi), int(lo)]
+        sql = ("SELECT step0, n FROM sample_chunks WHERE run_id = ? AND step0 <= ? AND step0 >= "
+               "coalesce((SELECT max(step0) FROM sample_chunks "
+               "WHERE run_id = ? AND step0 <= ?), ?)")
+        params: list[Any] = [run_id, int(hi), run_id, int(lo), int(lo)]
+    else:
+        sql, params = "SELECT step0, n FROM sample_chunks WHERE run_id = ?", [run_id]
     ranges = db.execute(sql, params).fetchall()
     if not ranges:
         return np.empty(0, np.int64)
-    out = np.unique(np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in ranges]))
+    if len(ranges) == 1:
+        a, n = ranges[0]
+        out = np.arange(a, a + n, dtype=np.int64)
+    else:
+        out = np.unique(np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in ranges]))
     if lo is not None and hi is not None:
         out = out[(out >= lo) & (out <= hi)]
     return out
@@ -432,6 +451,53 @@ def merge_samples(db: sqlite_utils.Database, run_id: int, columns: Sequence[str]
     if not new.any():
         return 0
     return append_samples(db, run_id, cols, data[new])
+
+
+def compact_samples(db: sqlite_utils.Database, run_id: int, *,
+                    chunk_rows: int = SAMPLE_CHUNK_ROWS) -> int:
+    """Rewrite runs of small consecutive chunks as chunks of up to ``chunk_rows`` rows;
+    returns how many chunks were removed.
+
+    A real-time trial is stored as it runs, a telemetry batch (a few steps) per chunk;
+    reading such a run decodes thousands of tiny chunks (measured: 6000 rows in 2-row
+    chunks read ~6x slower than in 500-row chunks). Called when the run ends, in the same
+    transaction as its last write. Rows, their step order and the chunks' time ranges are
+    unchanged; only chunks whose steps follow on from each other are joined.
+    """
+    meta = db.execute("SELECT chunk, step0, n FROM sample_chunks WHERE run_id = ? "
+                      "ORDER BY step0, chunk", [run_id]).fetchall()
+    groups: list[list[int]] = []
+    cur: list[int] = []
+    end = rows = 0
+    for chunk, step0, n in meta:
+        if cur and step0 == end and rows + n <= chunk_rows:
+            cur.append(chunk)
+            rows += n
+        else:
+            if len(cur) > 1:
+                groups.append(cur)
+            cur, rows = [chunk], n
+        end = step0 + n
+    if len(cur) > 1:
+        groups.append(cur)
+    removed = 0
+    for group in groups:
+        marks = ",".join("?" * len(group))
+        got = db.execute(
+            f"SELECT step0, t0, t1, columns, data FROM sample_chunks "  # noqa: S608
+            f"WHERE run_id = ? AND chunk IN ({marks}) ORDER BY step0", [run_id, *group]
+        ).fetchall()
+        cols_json = got[0][3]
+        width = len(json.loads(cols_json))
+        data = np.vstack([decode_chunk(blob, width) for *_, blob in got])
+        db.execute(f"DELETE FROM sample_chunks WHERE run_id = ? AND chunk IN ({marks})",  # noqa: S608
+                   [run_id, *group])
+        db["sample_chunks"].insert({
+            "run_id": run_id, "chunk": min(group), "step0": got[0][0], "n": int(data.shape[0]),
+            "t0": got[0][1], "t1": got[-1][2], "columns": cols_json, "data": encode_chunk(data),
+        })
+        removed += len(group) - 1
+    return removed
 
 
 def sample_window(run_id: int, t0: float | None = None, t1: float | None = None

@@ -144,6 +144,7 @@ def import_recovery_files(storage: Storage, recovery_dir: Path, *,
                     raise LookupError(f"run {run_id} is not in the database")
                 had = crud.sample_step_count(db, run_id)
                 added = crud.merge_samples(db, run_id, columns, data)
+                crud.compact_samples(db, run_id)
                 if had == 0 and events:
                     crud.add_events(db, run_id, events)
                 crud.add_events(db, run_id, [{"kind": "recovered", "detail": {

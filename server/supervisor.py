@@ -123,6 +123,7 @@ class _RunSink:
         def store(db: Any) -> None:
             added = crud.merge_samples(db, rid, cols, arr) if arr is not None and arr.size \
                 else 0
+            crud.compact_samples(db, rid)
             why = reason
             if self.storage_errors:
                 missing = 0

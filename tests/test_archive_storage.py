@@ -99,6 +99,56 @@ def test_merge_is_idempotent_and_fills_gaps_in_step_order(tmp_path: Path) -> Non
             np.testing.assert_array_equal(crud.stored_steps(db, rid, 12, 17), np.arange(12, 18))
 
 
+def test_live_batches_with_gaps_and_late_fills_store_each_step_once(tmp_path: Path) -> None:
+    """Small live batches (as a real-time trial merges them), out-of-order late batches
+    and windows that start inside a chunk: the windowed look-up of stored steps (which
+    reads only the chunks that can overlap) agrees with the whole-run one."""
+    rng = np.random.default_rng(7)
+    steps = np.arange(600)
+    order = [steps[i:i + int(rng.integers(1, 5))] for i in range(0, 600, 4)]
+    late = [b for n, b in enumerate(order) if n % 7 == 3]  # dropped now, re-sent later
+    with Storage(tmp_path / "live.db") as st:
+        rid = _run(st)
+        for n, b in enumerate(order):
+            if n % 7 != 3:
+                cols, data = rows(b.tolist())
+                assert st.write(lambda db, c=cols, d=data: crud.merge_samples(db, rid, c, d)) \
+                    == len(b)
+        with st.reader() as db:
+            have = crud.stored_steps(db, rid)
+            for lo in (0, 1, 2, 13, 250, 597):
+                for hi in (lo, lo + 1, lo + 9, 700):
+                    want = have[(have >= lo) & (have <= hi)]
+                    np.testing.assert_array_equal(crud.stored_steps(db, rid, lo, hi), want)
+            assert not np.isin(np.concatenate(late), have).any()
+        # a hand-over of the whole record fills exactly the steps not stored yet
+        cols, full = rows(steps.tolist())
+        added = st.write(lambda db: crud.merge_samples(db, rid, cols, full))
+        assert added == 600 - have.size
+        assert st.write(lambda db: crud.merge_samples(db, rid, cols, full)) == 0
+        with st.reader() as db:
+            _, got = crud.read_samples(db, rid)
+            np.testing.assert_array_equal(got, full)
+            assert crud.get_run(db, rid)["n_samples"] == 600
+            assert crud.sample_step_count(db, rid) == 600
+            n_chunks = db.execute("SELECT count(*) FROM sample_chunks WHERE run_id = ?",
+                                  [rid]).fetchone()[0]
+        # the run's end joins the tiny live chunks; rows, order and windows are unchanged
+        removed = st.write(lambda db: crud.compact_samples(db, rid, chunk_rows=100))
+        assert removed > 0
+        with st.reader() as db:
+            meta = db.execute("SELECT step0, n, t0, t1 FROM sample_chunks WHERE run_id = ? "
+                              "ORDER BY step0", [rid]).fetchall()
+            assert len(meta) == n_chunks - removed and max(n for _, n, *_ in meta) <= 100
+            assert [a for a, *_ in meta] == sorted({a for a, *_ in meta})
+            _, again = crud.read_samples(db, rid)
+            np.testing.assert_array_equal(again, full)
+            _, window = crud.read_samples(db, rid, t0=1.234, t1=3.5)
+            np.testing.assert_array_equal(window, full[(full[:, 1] >= 1.234) & (full[:, 1] <= 3.5)])
+            np.testing.assert_array_equal(crud.stored_steps(db, rid, 95, 305), np.arange(95, 306))
+        assert st.write(lambda db: crud.compact_samples(db, rid, chunk_rows=100)) == 0
+
+
 @pytest.mark.parametrize(("status", "kinds", "metrics", "want"), [
     ("completed", [], {"missed_share": 0.0}, "completed"),
     ("completed", ["safe_hold"], {"missed_share": 0.0}, "completed_with_faults"),
