@@ -33,7 +33,7 @@ from server import crud
 from server.storage import Storage
 
 __all__ = ["ImportReport", "import_recovery_files", "read_recovery_file",
-           "write_recovery_npz"]
+           "read_recovery_final", "write_recovery_npz"]
 
 log = logging.getLogger("encbilat.server.recovery")
 _NAME = re.compile(r"^run-(\d+)(?:-[A-Za-z0-9_-]+)?\.(csv|npz)$")
@@ -54,15 +54,42 @@ class ImportReport:
 
 def write_recovery_npz(path: Path, columns: list[str], data: np.ndarray,
                        metrics: dict[str, Any] | None = None,
-                       events: list[dict[str, Any]] | None = None) -> Path:
-    """Write a recovery NPZ atomically (temp file + rename)."""
+                       events: list[dict[str, Any]] | None = None,
+                       final: dict[str, Any] | None = None) -> Path:
+    """Write a recovery NPZ atomically (temp file + rename).
+
+    ``final`` (``{"status": ..., "incomplete_reason": ...}``) is the end the server had
+    decided for a run whose last write failed while the server kept running; the import
+    stores it with the metrics instead of calling the run ``aborted`` (which is what a
+    file left by a server that died means).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
+    extra = {} if final is None else {"final": np.array(json.dumps(crud.clean_json(final)))}
     np.savez(tmp, columns=np.array(columns, dtype=str), data=np.asarray(data, np.float64),
              metrics=np.array(json.dumps(crud.clean_json(metrics or {}))),
-             events=np.array(json.dumps(crud.clean_json(events or []))))
+             events=np.array(json.dumps(crud.clean_json(events or []))), **extra)
     tmp.replace(path)
     return path
+
+
+def read_recovery_final(path: Path) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """``(final, metrics)`` of a recovery NPZ written with ``final`` (else ``(None, {})``).
+
+    Raises:
+        ValueError: ``final`` names a status that is not a final one.
+    """
+    if path.suffix != ".npz":
+        return None, {}
+    with np.load(path, allow_pickle=False) as z:
+        if "final" not in z.files:
+            return None, {}
+        final = json.loads(str(z["final"]))
+        metrics = json.loads(str(z["metrics"])) if "metrics" in z.files else {}
+    if not isinstance(final, dict) or final.get("status") not in crud.FINAL_STATUSES:
+        raise ValueError(f"{path.name}: 'final' must name a final status "
+                         f"{list(crud.FINAL_STATUSES)}, got {final!r}")
+    return final, metrics if isinstance(metrics, dict) else {}
 
 
 def read_recovery_file(path: Path) -> tuple[list[str], np.ndarray, list[dict[str, Any]]]:
@@ -135,23 +162,29 @@ def import_recovery_files(storage: Storage, recovery_dir: Path, *,
             continue
         try:
             columns, data, events = read_recovery_file(path)
+            final, final_metrics = read_recovery_final(path)
 
             def _store(db: Any, columns: list[str] = columns, data: np.ndarray = data,
                        events: list[dict[str, Any]] = events, run_id: int = run_id,
-                       fname: str = path.name) -> int:
+                       fname: str = path.name, final: dict[str, Any] | None = final,
+                       final_metrics: dict[str, Any] = final_metrics) -> int:
                 run = crud.get_run(db, run_id)
                 if run is None:
                     raise LookupError(f"run {run_id} is not in the database")
                 had = crud.sample_step_count(db, run_id)
                 added = crud.merge_samples(db, run_id, columns, data)
                 crud.compact_samples(db, run_id)
-                if had == 0 and events:
+                if (had == 0 or final is not None) and events:
                     crud.add_events(db, run_id, events)
                 crud.add_events(db, run_id, [{"kind": "recovered", "detail": {
                     "file": fname, "rows_in_file": int(data.shape[0]),
                     "rows_added": int(added)}}])
                 upd: dict[str, Any] = {}
-                if run["status"] in crud.ACTIVE_STATUSES:
+                if run["status"] in crud.ACTIVE_STATUSES and final is not None:
+                    upd.update(status=final["status"], metrics=final_metrics, progress=1.0,
+                               incomplete_reason=final.get("incomplete_reason"),
+                               ended=final.get("ended") or crud.utcnow())
+                elif run["status"] in crud.ACTIVE_STATUSES:
                     upd.update(status="aborted", incomplete_reason=reason,
                                ended=run.get("ended") or crud.utcnow())
                 elif added and run["status"] == "aborted":

@@ -149,10 +149,18 @@ class _RunSink:
         except Exception as exc:
             log.exception("run %d: storing the record failed", rid)
             if arr is not None and arr.size:
+                # the run ended as decided; only its storage waits for the database
+                note = (f"database writes failed during the trial and at its end; the record "
+                        f"(from the nodes' hand-over records) was kept in a recovery file and "
+                        f"stored from it when the database answered again: {exc}")
+                metrics["storage_errors"] = len(self.storage_errors) + 1
+                final = {"status": status, "ended": utcnow(),
+                         "incomplete_reason": f"{reason}; {note}" if reason else note}
                 path = write_recovery_npz(self.sup.recovery_dir / f"run-{rid}.npz", cols, arr,
                                           metrics, [{"kind": "storage_error",
-                                                     "detail": {"reason": str(exc)}}])
-                log.error("run %d: record kept in %s for the next start", rid, path)
+                                                     "detail": {"reason": str(exc)}}],
+                                          final=final)
+                log.error("run %d: record kept in %s until the database answers", rid, path)
         finally:
             with self.sup._cv:
                 self.sup._realtime_run = None

@@ -230,6 +230,49 @@ def test_write_failure_loses_no_row_and_never_answers_a_bare_500(
     assert c.get("/health").json()["storage_error"] is None
 
 
+def test_trial_ending_during_a_write_fault_keeps_its_status_and_every_row(
+        lab: InProcServer, c: httpx.Client) -> None:
+    """The final write fails (the database is still broken when the trial ends): the
+    record goes to a recovery file with the status the server decided, and the rescan
+    stores both once the database answers: ``completed``, not ``aborted``."""
+    st = lab.ctx.storage
+    broken = threading.Event()
+    real = type(st)._apply
+
+    def faulty(self: Any, job: Any, db: Any) -> Any:
+        if broken.is_set():
+            raise sqlite3.OperationalError("disk I/O error")
+        return real(self, job, db)
+
+    st._apply = types.MethodType(faulty, st)
+    old_retry, st.retry_s = st.retry_s, 1.0
+    path = lab.settings.recovery_dir / "run-{}.npz"
+    try:
+        rid = start_rt(c, duration_s=2)
+        wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 20, timeout=30)
+        broken.set()
+        assert lab.backend.wait_idle(60)  # the trial ended; its last write gave up
+        wait_for(lambda: Path(str(path).format(rid)).exists()
+                 or (lab.settings.recovery_dir / "imported" / f"run-{rid}.npz").exists(),
+                 timeout=30)
+        assert c.get(f"/runs/{rid}").json()["status"] == "running"  # not stored yet
+        broken.clear()
+        run = finished(c, lab, rid)
+    finally:
+        broken.clear()
+        st.retry_s = old_retry
+        del st._apply
+    recs = lab.node_records(rid)
+    assert run["status"] == "completed", run
+    assert run["outcome"] == "completed_with_faults"  # a storage error is a fault
+    assert run["n_samples"] == merged_len(recs)
+    assert "recovery file" in run["incomplete_reason"]
+    assert "disk I/O error" in run["incomplete_reason"]
+    assert "storage_error" in [e["kind"] for e in run["events"]]
+    assert run["metrics"]["storage_errors"] >= 1
+    assert (lab.settings.recovery_dir / "imported" / f"run-{rid}.npz").exists()
+
+
 def _pause(proc: Any, seconds: float) -> None:
     os.kill(proc.pid, signal.SIGSTOP)
     time.sleep(seconds)

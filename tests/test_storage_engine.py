@@ -173,6 +173,32 @@ def test_recovery_bad_file_is_reported(st: Storage, tmp_path: Path) -> None:
         read_recovery_file(tmp_path / "run-1.txt")
 
 
+def test_recovery_file_with_a_final_status_ends_the_run_as_decided(st: Storage,
+                                                                    tmp_path: Path) -> None:
+    rec = tmp_path / "r"
+    rec.mkdir()
+    good, bad = new_run(st), new_run(st)
+    for rid in (good, bad):
+        st.write(lambda db, rid=rid: crud.update_run(db, rid, status="running"))
+    data = rows(30)
+    st.write(lambda db: crud.append_samples(db, good, COLS, data[:10]))
+    write_recovery_npz(rec / f"run-{good}.npz", COLS, data, {"missed_share": 0.0},
+                       [{"kind": "storage_error", "detail": {"reason": "disk I/O error"}}],
+                       final={"status": "completed", "incomplete_reason": "kept in a file"})
+    write_recovery_npz(rec / f"run-{bad}.npz", COLS, data, final={"status": "running"})
+    reports = {r.run_id: r for r in import_recovery_files(st, rec)}
+    assert reports[good].rows_added == 20 and reports[good].error is None
+    assert "final status" in reports[bad].error  # refused; the file stays for a look
+    assert (rec / f"run-{bad}.npz").exists()
+    with st.reader() as db:
+        run = crud.get_run(db, good)
+        assert run["status"] == "completed" and run["incomplete_reason"] == "kept in a file"
+        assert run["outcome"] == "completed_with_faults"  # its storage_error event
+        assert run["metrics"] == {"missed_share": 0.0}
+        assert [e["kind"] for e in crud.list_events(db, good)] == ["storage_error", "recovered"]
+        assert crud.get_run(db, bad)["status"] == "running"
+
+
 def test_mark_interrupted(st: Storage) -> None:
     r1, r2, r3 = new_run(st), new_run(st), new_run(st)
     st.write(lambda db: crud.update_run(db, r2, status="running"))
