@@ -30,6 +30,7 @@ browser, lab = bh.browser, bh.lab  # fixtures: one browser per session, one serv
 login, shot = bh.login, bh.shot
 
 T = 20_000  # ms, generous wait for selectors and conditions
+START_T = 120_000  # ms, a real-time start: two node processes spawned and built
 STATE: dict[str, Any] = {}
 
 
@@ -150,7 +151,9 @@ def test_start_free_motion_trial_live_plot_and_scene(page: Any, lab: Any) -> Non
     assert page.locator("#group-warning").is_visible()  # insecure group is marked
     page.fill("#trial-form input[name=duration_s]", "60")
     page.click("#start")
-    page.wait_for_selector("#active-run a[href^='#/runs/']")
+    # the start answers once both node processes are built (they take commands then):
+    # seconds here, far longer while other suites load this shared machine
+    page.wait_for_selector("#active-run a[href^='#/runs/']", timeout=START_T)
     run_id = int(page.locator("#active-run a").first.get_attribute("href").rsplit("/", 1)[1])
     STATE["rt_run"] = run_id
     # live plots: the ring buffers fill from the WebSocket and the plots redraw
