@@ -68,9 +68,11 @@ __all__ = [
     "SEED_YAW_JOINT",
     "ArmParams",
     "Joint",
+    "JointKinematics",
     "JointMotion",
     "JointPhysics",
     "SimulatedArm",
+    "default_kinematics",
 ]
 
 ENCODER_COUNTS = 131072
@@ -155,6 +157,93 @@ class JointMotion:
     hand_damping: float = 0.005
 
 
+KINEMATIC_AXES = ("z", "pitch")
+"""Rotation axes a joint may have: ``"z"`` about the parent frame's z (a yaw, positive
+counter-clockwise seen from above) or ``"pitch"`` about the parent frame's −y (positive
+raises the frame's +x; with ``sign = -1`` positive lowers it)."""
+
+
+@dataclass(frozen=True, slots=True)
+class JointKinematics:
+    """Where a joint sits and how it turns (the 3D scene and the drag target use it).
+
+    A joint's frame is its parent's frame (the previous joint's, or the arm's base for
+    the first) translated by ``origin`` and then rotated by ``sign·θ`` about ``axis``;
+    its link is drawn from its origin to the next joint's origin (or the arm's tool tip).
+
+    Attributes:
+        axis: ``"z"`` (about the parent z, positive CCW seen from above) or ``"pitch"``
+            (about the parent −y, positive raises the +x link).
+        sign: +1 or −1, multiplies θ (−1: positive θ turns the other way).
+        origin: the joint frame's origin in the parent joint's frame, m.
+
+    Examples:
+        >>> JointKinematics("pitch", origin=(0.0, 0.0, 0.15)).origin
+        (0.0, 0.0, 0.15)
+    """
+
+    axis: str = "z"
+    sign: float = 1.0
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.axis not in KINEMATIC_AXES:
+            raise ConfigError(f"kinematics.axis: expected one of {list(KINEMATIC_AXES)}, "
+                              f"got {self.axis!r}")  # fmt: skip
+        if isinstance(self.sign, bool) or self.sign not in (1, -1, 1.0, -1.0):
+            raise ConfigError(f"kinematics.sign: expected +1 or -1, got {self.sign!r}")
+        object.__setattr__(self, "sign", float(self.sign))
+        object.__setattr__(self, "origin", _vec3("kinematics.origin", self.origin))
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able form (inverse of :meth:`from_dict`)."""
+        return {"axis": self.axis, "sign": self.sign, "origin": list(self.origin)}
+
+    @classmethod
+    def from_dict(cls, data: Any) -> JointKinematics:
+        """From :meth:`to_dict`'s form.
+
+        Raises:
+            ConfigError: not an object, an unknown key or a bad value (named).
+        """
+        if not isinstance(data, dict):
+            raise ConfigError(f"kinematics: expected an object, got {type(data).__name__}")
+        unknown = set(data) - {"axis", "sign", "origin"}
+        if unknown:
+            raise ConfigError(f"kinematics: unknown field(s) {sorted(unknown)}")
+        return cls(**data)
+
+
+def _vec3(name: str, value: Any) -> tuple[float, float, float]:
+    try:
+        v = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: expected three numbers [x, y, z] in m, got {value!r}"
+                          ) from None  # fmt: skip
+    if len(v) != 3 or not all(math.isfinite(x) for x in v) or any(
+            isinstance(x, bool) for x in value):  # fmt: skip
+        raise ConfigError(f"{name}: expected three finite numbers [x, y, z] in m, got {value!r}")
+    return (v[0], v[1], v[2])
+
+
+#: The seed's geometry (DESIGN §3): a 0.15 m yaw column, a 0.3 m pitch link.
+SEED_COLUMN_M = 0.15
+SEED_LINK_M = 0.3
+SEED_YAW_KINEMATICS = JointKinematics("z")
+SEED_PITCH_KINEMATICS = JointKinematics("pitch", origin=(0.0, 0.0, SEED_COLUMN_M))
+
+
+def default_kinematics(index: int) -> JointKinematics:
+    """The geometry of a joint that names none, by its place in the arm: the first turns
+    about z at the base, the second pitches at the top of the seed's column, later ones
+    pitch at the end of the previous (seed-length) link."""
+    if index == 0:
+        return SEED_YAW_KINEMATICS
+    if index == 1:
+        return SEED_PITCH_KINEMATICS
+    return JointKinematics("pitch", origin=(SEED_LINK_M, 0.0, 0.0))
+
+
 @dataclass(frozen=True, slots=True)
 class Joint:
     """One joint of an arm, as data: its name, true physics (which include its limits),
@@ -169,6 +258,8 @@ class Joint:
         f_hat: the f̂(θ, ω) the controller compensates when no identified model names
             this joint (None: no compensation).
         motion: the operator's default motion of this joint (:class:`JointMotion`).
+        kinematics: where the joint sits and how it turns (:class:`JointKinematics`);
+            None: by its place in the arm (:func:`default_kinematics`).
     """
 
     name: str
@@ -176,6 +267,7 @@ class Joint:
     controller: ControllerParams
     f_hat: FModel | None = None
     motion: JointMotion = field(default_factory=JointMotion)
+    kinematics: JointKinematics | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.name, str) and self.name.isidentifier()
@@ -189,6 +281,9 @@ class Joint:
         if not isinstance(self.controller, ControllerParams):
             raise ConfigError(f"Joint {self.name}.controller: expected ControllerParams, "
                               f"got {type(self.controller).__name__}")  # fmt: skip
+        if self.kinematics is not None and not isinstance(self.kinematics, JointKinematics):
+            raise ConfigError(f"Joint {self.name}.kinematics: expected JointKinematics, "
+                              f"got {type(self.kinematics).__name__}")  # fmt: skip
 
     @property
     def limits(self) -> JointLimits:
@@ -201,7 +296,8 @@ class ArmParams:
     """An arm: its joints (in order) plus integration settings.
 
     ``arm.joint("pitch")`` (or ``arm.pitch``) is a joint's :class:`JointPhysics`;
-    ``arm.spec("pitch")`` is the whole :class:`Joint`.
+    ``arm.spec("pitch")`` is the whole :class:`Joint`. ``tool`` is the tool tip (end
+    effector) in the last joint's frame, m (default: the end of the seed's 0.3 m link).
     """
 
     joints: tuple[Joint, ...]
@@ -209,6 +305,7 @@ class ArmParams:
     substeps_min: int = 20
     max_substep_s: float = 2.5e-4
     name: str = "arm"
+    tool: tuple[float, float, float] = (SEED_LINK_M, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joints", tuple(self.joints))
@@ -227,6 +324,13 @@ class ArmParams:
             )
         if not (math.isfinite(self.max_substep_s) and self.max_substep_s > 0):
             raise ConfigError(f"ArmParams.max_substep_s: expected > 0, got {self.max_substep_s!r}")
+        object.__setattr__(self, "tool", _vec3("ArmParams.tool", self.tool))
+
+    @property
+    def kinematics(self) -> tuple[JointKinematics, ...]:
+        """Each joint's :class:`JointKinematics` (defaults filled in by position)."""
+        return tuple(j.kinematics if j.kinematics is not None else default_kinematics(n)
+                     for n, j in enumerate(self.joints))  # fmt: skip
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -249,7 +353,7 @@ class ArmParams:
 
     def __getattr__(self, name: str) -> JointPhysics:
         # arm.yaw / arm.pitch: a joint's physics by name
-        if name.startswith("_") or name in ("joints", "name"):
+        if name.startswith("_") or name in ("joints", "name", "tool"):
             raise AttributeError(name)
         try:
             return self.joint(name)
@@ -286,7 +390,7 @@ SEED_YAW_JOINT = Joint(
         theta_min=math.radians(-120.0), theta_max=math.radians(120.0), theta0=0.0,
     ),
     SEED_YAW, f_hat=TRUE_F_YAW,
-    motion=JointMotion(0.0, 30.0, 0.25, 0.08, 0.008),
+    motion=JointMotion(0.0, 30.0, 0.25, 0.08, 0.008), kinematics=SEED_YAW_KINEMATICS,
 )  # fmt: skip
 #: The seed's pitch joint.
 SEED_PITCH_JOINT = Joint(
@@ -296,7 +400,7 @@ SEED_PITCH_JOINT = Joint(
         theta_min=math.radians(10.0), theta_max=math.radians(80.0), theta0=math.radians(45.0),
     ),
     SEED_PITCH, f_hat=TRUE_F_PITCH,
-    motion=JointMotion(45.0, 20.0, 0.2, 0.03, 0.005),
+    motion=JointMotion(45.0, 20.0, 0.2, 0.03, 0.005), kinematics=SEED_PITCH_KINEMATICS,
 )  # fmt: skip
 #: The default simulated arm: the seed's two joints (yaw, pitch).
 DEFAULT_ARM = ArmParams((SEED_YAW_JOINT, SEED_PITCH_JOINT), name="seed")

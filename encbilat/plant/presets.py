@@ -32,23 +32,34 @@ from encbilat.control.params import ControllerParams
 from encbilat.errors import ConfigError
 from encbilat.plant.arm import (
     DEFAULT_ARM,
+    SEED_LINK_M,
     SEED_PITCH_JOINT,
     SEED_YAW_JOINT,
     ArmParams,
     Joint,
+    JointKinematics,
     JointMotion,
     JointPhysics,
 )
 from encbilat.plant.nonlinear import GravityFrictionModel, model_from_dict
 
-__all__ = ["ARMS", "ELBOW_JOINT", "THREE_JOINT_ARM", "arm_from_dict", "arm_names", "arm_to_dict",
-           "get_arm", "resolve_arm"]
+__all__ = ["ARMS", "ELBOW_JOINT", "ELBOW_KINEMATICS", "FOREARM_M", "THREE_JOINT_ARM",
+           "arm_from_dict", "arm_names", "arm_to_dict", "get_arm", "resolve_arm"]
 
 #: The elbow's true terms: a lighter link hanging below the horizontal (gravity
 #: 0.03·sin(θ − 90°), i.e. −0.03 cos θ Nm, pulling it toward 90°) and friction.
 TRUE_F_ELBOW = GravityFrictionModel(
     a_g=0.03, b_g=1.0, c_g=-math.pi / 2, a_f=0.004, b_f=50.0, c_f=0.0, d_f=0.008, e_f=0.0
 )
+
+#: The forearm (elbow axis → tool tip), m.
+FOREARM_M = 0.25
+
+#: The elbow sits at the end of the upper arm (the seed's 0.3 m pitch link) and turns
+#: about the upper arm's +y: its angle is the forearm's bend **below** the upper arm's
+#: direction (``axis="pitch", sign=-1``): 0 = straight along the upper arm, 90° = at a
+#: right angle below it (where its gravity term pulls it); its range is 20–110°.
+ELBOW_KINEMATICS = JointKinematics("pitch", sign=-1.0, origin=(SEED_LINK_M, 0.0, 0.0))
 
 #: An elbow pitch joint: reflected inertia ≈ 10× the controller's nominal one, as on the
 #: seed's joints, so the same gains keep the loop stable at the seed's periods.
@@ -63,13 +74,15 @@ ELBOW_JOINT = Joint(
     f_hat=TRUE_F_ELBOW,
     motion=JointMotion(center_deg=60.0, amplitude_deg=15.0, freq_hz=0.3,
                        hand_stiffness=0.02, hand_damping=0.004),
+    kinematics=ELBOW_KINEMATICS,
 )  # fmt: skip
 
 #: yaw, shoulder pitch (the seed's pitch joint, renamed) and elbow pitch.
 THREE_JOINT_ARM = ArmParams(
     (SEED_YAW_JOINT, Joint("shoulder", SEED_PITCH_JOINT.physics, SEED_PITCH_JOINT.controller,
-                           SEED_PITCH_JOINT.f_hat, SEED_PITCH_JOINT.motion), ELBOW_JOINT),
-    name="three-joint",
+                           SEED_PITCH_JOINT.f_hat, SEED_PITCH_JOINT.motion,
+                           SEED_PITCH_JOINT.kinematics), ELBOW_JOINT),
+    name="three-joint", tool=(FOREARM_M, 0.0, 0.0),
 )  # fmt: skip
 
 #: Preset name → arm.
@@ -102,13 +115,30 @@ def arm_to_dict(arm: ArmParams) -> dict[str, Any]:
         phys["f"] = j.physics.f.to_dict()
         joints.append({"name": j.name, "physics": phys, "controller": j.controller.to_dict(),
                        "f_hat": None if j.f_hat is None else j.f_hat.to_dict(),
-                       "motion": asdict(j.motion)})  # fmt: skip
+                       "motion": asdict(j.motion),
+                       "kinematics": None if j.kinematics is None else j.kinematics.to_dict()})
     return {"name": arm.name, "joints": joints, "encoder_counts": arm.encoder_counts,
-            "substeps_min": arm.substeps_min, "max_substep_s": arm.max_substep_s}
+            "substeps_min": arm.substeps_min, "max_substep_s": arm.max_substep_s,
+            "tool": list(arm.tool)}
+
+
+def _preset_kinematics(name: str) -> JointKinematics | None:
+    # Dicts written before joints had kinematics: a preset joint of that name keeps its
+    # geometry; any other joint gets the default by its place (None).
+    for arm in ARMS.values():
+        for j in arm.joints:
+            if j.name == name and j.kinematics is not None:
+                return j.kinematics
+    return None
 
 
 def arm_from_dict(data: Any) -> ArmParams:
     """An arm from :func:`arm_to_dict`'s form (validated; errors name the field).
+
+    A dict without ``kinematics`` (written before joints had them) still loads: a joint
+    named like a preset's keeps that geometry, others get :func:`default_kinematics
+    <encbilat.plant.arm.default_kinematics>`; without ``tool`` the tool tip is the end
+    of the seed's link (the three-joint preset's forearm for an arm named like it).
 
     Raises:
         ConfigError: a missing or invalid field.
@@ -124,20 +154,31 @@ def arm_from_dict(data: Any) -> ArmParams:
             phys = dict(jd["physics"])
             phys["f"] = model_from_dict(dict(phys["f"]))
             fh = jd.get("f_hat")
+            if "kinematics" in jd:
+                kd = jd["kinematics"]
+                kin = None if kd is None else JointKinematics.from_dict(kd)
+            else:
+                kin = _preset_kinematics(str(jd["name"]))
             joints.append(Joint(
                 str(jd["name"]), JointPhysics(**phys),
                 ControllerParams.from_dict(dict(jd["controller"])),
                 None if fh is None else model_from_dict(dict(fh)),
-                JointMotion(**dict(jd.get("motion") or {})),
+                JointMotion(**dict(jd.get("motion") or {})), kin,
             ))  # fmt: skip
         except KeyError as exc:
             raise ConfigError(f"{where}: missing field {exc}") from None
+        except ConfigError as exc:
+            raise ConfigError(f"{where}.{exc}" if str(exc).startswith("kinematics")
+                              else f"{where}: {exc}") from None  # fmt: skip
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{where}: {exc}") from None
-    extra = {k: data[k] for k in ("encoder_counts", "substeps_min", "max_substep_s")
+    extra = {k: data[k] for k in ("encoder_counts", "substeps_min", "max_substep_s", "tool")
              if k in data}  # fmt: skip
+    name = str(data.get("name", "custom"))
+    if "tool" not in data and name in ARMS:
+        extra["tool"] = ARMS[name].tool
     try:
-        return ArmParams(tuple(joints), name=str(data.get("name", "custom")), **extra)
+        return ArmParams(tuple(joints), name=name, **extra)
     except TypeError as exc:
         raise ConfigError(f"arm: {exc}") from None
 
