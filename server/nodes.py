@@ -42,6 +42,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +51,10 @@ import numpy as np
 from encbilat.crypto import generate_group
 from encbilat.link import new_link_secret, new_session_id
 from encbilat.link.ports import free_udp_port
+from encbilat.node.channel import target_vector
 from encbilat.node.process import NodeProcess, describe_exit
 from encbilat.node.safety import SafetyState
+from encbilat.plant.presets import resolve_arm
 from encbilat.record import NodeRecord, TrialRecord
 from encbilat.trial import TrialConfig
 from encbilat.trial.metrics import compute_metrics
@@ -397,13 +400,15 @@ class NodeBackend:
         # clients measure the live feed's end-to-end latency against it.
         walls = [n.telemetry_wall for n in self._nodes.values() if n.telemetry_wall]
         state["telemetry_wall_time"] = min(walls) if walls else None
+        # the joints are the record's: theta_<joint> per joint of the run's arm
+        joints = [c[len("theta_"):] for c in cols if c.startswith("theta_")]
         for side, row in (("l", lrow), ("f", frow)):
-            for ax in ("yaw", "pitch"):
+            for ax in joints:
                 state[f"theta_{side}_{ax}"] = get(row, f"theta_{ax}")
                 state[f"tau_{side}_{ax}"] = get(row, f"tau_e_{ax}")
                 state[f"i_{side}_{ax}"] = get(row, f"i_{ax}")
             state[f"compute_ms_{side}"] = get(row, "compute_ms")
-        for ax in ("yaw", "pitch"):
+        for ax in joints:
             tl, tf = state[f"theta_l_{ax}"], state[f"theta_f_{ax}"]
             state[f"error_{ax}"] = None if tl is None or tf is None else tl - tf
 
@@ -596,12 +601,17 @@ class NodeBackend:
         self._broadcast({"cmd": "rotate"}, roles)
         return [{**self._keys.get(r, {"node": r}), "rotation": "requested"} for r in roles]
 
-    def set_target(self, yaw: float, pitch: float) -> None:
-        """Interactive operator: move the leader's hand target (rad)."""
+    def set_target(self, theta: Sequence[float]) -> None:
+        """Interactive operator: move the leader's hand targets (rad, one per joint of
+        the run's arm).
+
+        Raises:
+            ConfigError: not one finite angle per joint (nothing is sent).
+        """
         if self._run_id is None:
             return
-        self._broadcast({"cmd": "target", "yaw": float(yaw), "pitch": float(pitch)},
-                        ("leader",))
+        names = resolve_arm(self._config.get("arm", "seed")).names
+        self._broadcast({"cmd": "target", "theta": target_vector(theta, names)}, ("leader",))
 
     def key_status(self) -> list[dict[str, Any]]:
         """Per node: group, epoch, public-key fingerprint, creation time."""

@@ -13,6 +13,7 @@ trial.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -92,8 +93,9 @@ class RealtimeBackend(Protocol):
         """The run id of the active real-time trial, if any."""
         ...
 
-    def set_target(self, yaw: float, pitch: float) -> None:
-        """Interactive operator: move the leader's hand target (rad); no-op when idle."""
+    def set_target(self, theta: Sequence[float]) -> None:
+        """Interactive operator: move the leader's hand targets (rad, one per joint of
+        the run's arm); no-op when idle; ``ConfigError`` (nothing sent) for a bad one."""
         ...
 
     def shutdown(self, timeout: float = 10.0, reason: str = "server shut down") -> None:
@@ -131,7 +133,7 @@ class NoRealtimeBackend:
     def active_run(self) -> int | None:
         return None
 
-    def set_target(self, yaw: float, pitch: float) -> None:
+    def set_target(self, theta: Sequence[float]) -> None:
         """No arms, no operator target: nothing to move."""
 
     def shutdown(self, timeout: float = 10.0, reason: str = "server shut down") -> None:

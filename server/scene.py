@@ -7,8 +7,10 @@ access key (:meth:`Scene.relay_headers`, checked before the handshake); only the
 server's relay under ``/viser/`` (behind the console login, see
 :mod:`server.viser_proxy`) has the key. It shows:
 
-* both two-axis arms side by side (base, yaw column, pitch link, end effector),
-  labelled, posed from live telemetry at ≤ 60 Hz (:meth:`Scene.update` drops faster
+* both arms side by side, built from the arm's joint list (base, one frame, link and
+  torque ring per joint, end effector at the tool tip; :meth:`Scene.set_arm` rebuilds
+  them for another arm), labelled, posed from live telemetry at ≤ 60 Hz
+  (:meth:`Scene.update` drops faster
   frames; the control loop never talks to the scene directly);
 * reaction torques τ̂_e per joint as coloured rings (size ∝ |τ̂_e|, red = positive,
   blue = negative) and as a label; contact highlights the follower's end effector;
@@ -16,23 +18,26 @@ server's relay under ``/viser/`` (behind the console login, see
   the sink depth);
 * safety state, key epochs and public-key fingerprints (panel and 3D label);
 * a drag gizmo at the leader's end effector — its position goes through inverse
-  kinematics (:func:`encbilat.plant.kinematics.inverse`, clamped to the joint range)
-  to :meth:`Scene.on_target` callbacks — and an **E-STOP** button
+  kinematics (:func:`encbilat.plant.kinematics.chain_inverse`, clamped to each joint's
+  range) to :meth:`Scene.on_target` callbacks — and an **E-STOP** button
   (:meth:`Scene.on_estop`).
 
 Handles follow viser's style: :meth:`Scene.add_arm` returns an :class:`ArmHandle`
 whose ``joint_angles``/``tau_e``/``contact``/``visible`` setters push updates.
 
-Frame names (viser scene tree, all ``T_parent_local``)::
+Frame names (viser scene tree, all ``T_parent_local``), one frame per joint at its
+:class:`~encbilat.plant.arm.JointKinematics` origin; for the seed arm::
 
     /arms/<name>                     T_world_base
     /arms/<name>/yaw                 rotation about base z by θ_yaw
     /arms/<name>/yaw/pitch           at the column top, rotation about −y by θ_pitch
-    /arms/<name>/yaw/pitch/ee        end effector at (L, 0, 0)
+    /arms/<name>/yaw/pitch/ee        end effector at the tool tip (L, 0, 0)
+
+and for the three-joint preset ``/arms/<name>/yaw/shoulder/elbow/ee``.
 
 Examples:
     >>> scene = Scene(port=0)                        # doctest: +SKIP
-    >>> scene.on_target(lambda yaw, pitch: print(yaw, pitch))   # doctest: +SKIP
+    >>> scene.on_target(lambda *thetas: print(thetas))   # doctest: +SKIP
     >>> scene.update({"theta_l_yaw": 0.2, "theta_f_yaw": 0.19})  # doctest: +SKIP
     >>> scene.close()                                # doctest: +SKIP
 """
@@ -57,7 +62,8 @@ import viser
 import viser.transforms as vtf
 
 from encbilat.errors import ConfigError
-from encbilat.plant.kinematics import ArmGeometry, clamp_joints, forward, inverse
+from encbilat.plant.arm import DEFAULT_ARM, ArmParams, JointKinematics
+from encbilat.plant.kinematics import chain_forward, chain_inverse
 
 __all__ = [
     "ENV_KINDS",
@@ -65,7 +71,10 @@ __all__ = [
     "TELEMETRY_KEYS",
     "ArmHandle",
     "Scene",
+    "arm_extent",
     "default_T_world_base",
+    "joint_keys",
+    "telemetry_keys",
 ]
 
 _log = logging.getLogger(__name__)
@@ -73,24 +82,29 @@ _log = logging.getLogger(__name__)
 EnvKind = Literal["free", "hard", "soft"]
 ENV_KINDS: tuple[str, ...] = ("free", "hard", "soft")
 
-TELEMETRY_KEYS: tuple[str, ...] = (
-    "theta_l_yaw",
-    "theta_l_pitch",
-    "theta_f_yaw",
-    "theta_f_pitch",
-    "tau_l_yaw",
-    "tau_l_pitch",
-    "tau_f_yaw",
-    "tau_f_pitch",
-    "contact",
-    "sink_deg",
-    "safety",
-    "epoch_l",
-    "epoch_f",
-    "fingerprint_l",
-    "fingerprint_f",
-)
-"""Keys :meth:`Scene.update` understands (angles rad, torques Nm, sink in degrees)."""
+_STATUS_KEYS = ("contact", "sink_deg", "safety", "epoch_l", "epoch_f", "fingerprint_l",
+                "fingerprint_f")  # fmt: skip
+
+
+def joint_keys(joints: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The per-joint telemetry keys of an arm's joints: ``theta_l_<j>``, ``theta_f_<j>``,
+    ``tau_l_<j>``, ``tau_f_<j>`` (angles rad, τ̂e Nm).
+
+    Example:
+        >>> joint_keys(("yaw",))
+        ('theta_l_yaw', 'theta_f_yaw', 'tau_l_yaw', 'tau_f_yaw')
+    """
+    return tuple(f"{q}_{s}_{j}" for q in ("theta", "tau") for j in joints for s in ("l", "f"))
+
+
+def telemetry_keys(joints: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Keys :meth:`Scene.update` understands for an arm with these joints."""
+    return (*joint_keys(joints), *_STATUS_KEYS)
+
+
+TELEMETRY_KEYS: tuple[str, ...] = telemetry_keys(DEFAULT_ARM.names)
+"""Keys :meth:`Scene.update` understands for the seed arm (angles rad, torques Nm, sink
+in degrees); an arm's are :func:`telemetry_keys` of its joint names."""
 
 SCENE_KEY_HEADER = "X-Encbilat-Scene-Key"
 """Header carrying the scene's per-process access key (only the in-process relay has it)."""
@@ -209,16 +223,58 @@ def _gated_viser_serve(key: bytes, used: list[bool]) -> Iterator[None]:
             ws_server.serve = original  # type: ignore[misc]
 
 
+def _wxyz_of(kin: JointKinematics, theta: float) -> tuple[float, float, float, float]:
+    """The quaternion of a joint at ``theta`` in its parent's frame (see
+    :func:`encbilat.plant.kinematics.joint_rotation`)."""
+    if kin.axis == "z":
+        return _wxyz_about("z", kin.sign * theta)
+    return _wxyz_about("y", -kin.sign * theta)  # "pitch" turns about −y
+
+
+def _wxyz_z_to(d: npt.NDArray[np.float64]) -> tuple[float, float, float, float]:
+    """The quaternion turning +z onto the direction ``d`` (a cylinder's axis)."""
+    n = float(np.linalg.norm(d))
+    if n < 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    u = d / n
+    c = float(u[2])
+    if c > 1.0 - 1e-12:
+        return (1.0, 0.0, 0.0, 0.0)
+    if c < -1.0 + 1e-12:
+        return (0.0, 1.0, 0.0, 0.0)
+    axis = np.cross([0.0, 0.0, 1.0], u)
+    axis /= np.linalg.norm(axis)
+    half = 0.5 * math.acos(c)
+    w, sn = math.cos(half), math.sin(half)
+    return (w, float(axis[0] * sn), float(axis[1] * sn), float(axis[2] * sn))
+
+
+def arm_extent(arm: ArmParams) -> tuple[float, float]:
+    """(base → second joint height, length of the chain after it), in m: for the seed
+    the column (0.15 m) and the link (0.3 m); the scene places labels and blocks by it."""
+    kins = arm.kinematics
+    h = float(kins[1].origin[2]) if len(kins) > 1 else 0.0
+    reach = sum(float(np.linalg.norm(k.origin)) for k in kins[2:])
+    return h, reach + float(np.linalg.norm(arm.tool))
+
+
 class ArmHandle:
     """Handle of one arm in the scene (created by :meth:`Scene.add_arm`).
 
-    Setting a property pushes the change to every connected viewer.
+    Built from the arm's joint list: one nested frame per joint (``/arms/<name>/<j1>/
+    <j2>/…``, each at its :class:`~encbilat.plant.arm.JointKinematics` origin), one
+    link per joint (to the next joint's origin or the tool tip), the end effector
+    ``…/ee`` at the tool tip and one torque ring per joint (in the parent's frame, about
+    the joint's axis, ``tau_<joint>_ring``). Setting a property pushes the change to
+    every connected viewer.
 
     Attributes:
         name: scene name (``/arms/<name>``).
         label: text shown above the arm.
         T_world_base: 4×4 base pose in the world frame (read-only copy).
-        geometry: arm dimensions.
+        arm: the arm drawn (joints, kinematics, tool tip).
+        joint_names: the joint names, in order.
+        frame_names: scene names of the joint frames, in order.
     """
 
     def __init__(
@@ -227,76 +283,68 @@ class ArmHandle:
         name: str,
         T_world_base: npt.NDArray[np.float64],
         label: str,
-        geometry: ArmGeometry,
+        arm: ArmParams,
         link_color: tuple[int, int, int],
     ) -> None:
         self.name = name
         self.label = label
-        self.geometry = geometry
+        self.arm = arm
+        self.joint_names: tuple[str, ...] = arm.names
+        n = len(arm)
+        self._kins = arm.kinematics
         self._T = T_world_base.copy()
-        self._joint_angles = (0.0, geometry.pitch_range[0])
-        self._tau_e = (0.0, 0.0)
+        self._joint_angles: tuple[float, ...] = tuple(
+            min(max(0.0, j.physics.theta_min), j.physics.theta_max) for j in arm.joints)
+        self._tau_e: tuple[float, ...] = (0.0,) * n
         self._contact = False
         self._visible = True
         self._angles_sent = self._tau_sent = False
-        self._ring_sent: list[tuple[float, bool] | None] = [None, None]
-        g = geometry
-        h, L = g.column_height, g.link_length
+        self._ring_sent: list[tuple[float, bool] | None] = [None] * n
         root = f"/arms/{name}"
         self.root_name = root
-        self.yaw_name = f"{root}/yaw"
-        self.pitch_name = f"{root}/yaw/pitch"
-        self.ee_name = f"{root}/yaw/pitch/ee"
         wxyz = vtf.SO3.from_matrix(T_world_base[:3, :3]).wxyz
         s = server.scene
+        self._nodes: list[Any] = []
         self._root = s.add_frame(root, show_axes=False, wxyz=wxyz, position=T_world_base[:3, 3])
-        s.add_cylinder(
+        self._nodes.append(s.add_cylinder(
             f"{root}/base", radius=0.06, height=0.02, color=_DARK, position=(0.0, 0.0, 0.01)
-        )
-        self._yaw = s.add_frame(self.yaw_name, show_axes=False)
-        s.add_cylinder(
-            f"{self.yaw_name}/column",
-            radius=0.02,
-            height=h,
-            color=_GREY,
-            position=(0.0, 0.0, 0.5 * h),
-        )
-        self._pitch = s.add_frame(self.pitch_name, show_axes=False, position=(0.0, 0.0, h))
-        # Link along the pitch frame's +x: a z-aligned cylinder turned by +90° about y.
-        s.add_cylinder(
-            f"{self.pitch_name}/link",
-            radius=0.012,
-            height=L,
-            color=link_color,
-            wxyz=_wxyz_about("y", 0.5 * math.pi),
-            position=(0.5 * L, 0.0, 0.0),
-        )
-        self._ee = s.add_icosphere(
-            self.ee_name, radius=0.022, color=_EE_IDLE, position=(L, 0.0, 0.0)
-        )
-        # Torque rings: yaw ring around the base z axis (fixed to the base), pitch ring
-        # around the pitch axis (y of the yaw frame, at the column top).
-        self._ring_yaw = s.add_cylinder(
-            f"{root}/tau_yaw_ring",
-            radius=1.0,
-            height=1.0,
-            color=_TAU_POS,
-            opacity=0.55,
-            scale=(_RING_BASE_SCALE, _RING_BASE_SCALE, 0.006),
-            position=(0.0, 0.0, 0.03),
-        )
-        self._ring_pitch = s.add_cylinder(
-            f"{self.yaw_name}/tau_pitch_ring",
-            radius=1.0,
-            height=1.0,
-            color=_TAU_POS,
-            opacity=0.55,
-            scale=(_RING_BASE_SCALE, _RING_BASE_SCALE, 0.006),
-            wxyz=_wxyz_about("x", 0.5 * math.pi),
-            position=(0.0, 0.0, h),
-        )
+        ))
+        self._frames: list[Any] = []
+        self._rings: list[Any] = []
+        self.frame_names: list[str] = []
+        parent = root
+        for k, (jname, kin) in enumerate(zip(self.joint_names, self._kins)):
+            path = f"{parent}/{jname}"
+            # the joint's torque ring sits in the parent frame, around the joint's axis
+            ring_pos = np.asarray(kin.origin) + (np.array([0.0, 0.0, 0.03]) if kin.axis == "z"
+                                                 else 0.0)  # fmt: skip
+            self._rings.append(s.add_cylinder(
+                f"{parent}/tau_{jname}_ring", radius=1.0, height=1.0, color=_TAU_POS,
+                opacity=0.55, scale=(_RING_BASE_SCALE, _RING_BASE_SCALE, 0.006),
+                wxyz=(1.0, 0.0, 0.0, 0.0) if kin.axis == "z" else _wxyz_about("x", 0.5 * math.pi),
+                position=tuple(float(v) for v in ring_pos),
+            ))  # fmt: skip
+            frame = s.add_frame(path, show_axes=False, position=kin.origin)
+            self._frames.append(frame)
+            self.frame_names.append(path)
+            # the link: from this joint to the next one's origin (or the tool tip)
+            d = np.asarray(self._kins[k + 1].origin if k + 1 < n else arm.tool)
+            length = float(np.linalg.norm(d))
+            if length > 1e-9:
+                column = kin.axis == "z"
+                self._nodes.append(s.add_cylinder(
+                    f"{path}/link", radius=0.02 if column else 0.012, height=length,
+                    color=_GREY if column else link_color, wxyz=_wxyz_z_to(d),
+                    position=tuple(float(v) for v in 0.5 * d),
+                ))  # fmt: skip
+            parent = path
+        self.ee_name = f"{parent}/ee"
+        self._ee = s.add_icosphere(self.ee_name, radius=0.022, color=_EE_IDLE,
+                                   position=arm.tool)  # fmt: skip
+        h, length = arm_extent(arm)
         self._name_label = s.add_label(
-            f"{root}/label", label, position=(0.0, 0.0, h + L + 0.08), anchor="bottom-center"
+            f"{root}/label", label, position=(0.0, 0.0, h + length + 0.08),
+            anchor="bottom-center",
         )
         self._tau_label = s.add_label(
             f"{root}/tau_label",
@@ -315,34 +363,41 @@ class ArmHandle:
         return self._T.copy()
 
     @property
-    def joint_angles(self) -> tuple[float, float]:
-        """(yaw, pitch) in rad as last set; setting it re-poses the arm's frames."""
+    def joint_angles(self) -> tuple[float, ...]:
+        """The joint angles in rad (joint order) as last set; setting them re-poses the
+        arm's frames."""
         return self._joint_angles
 
     @joint_angles.setter
-    def joint_angles(self, value: tuple[float, float]) -> None:
-        yaw, pitch = (float(v) for v in value)
-        if not (math.isfinite(yaw) and math.isfinite(pitch)):
-            raise ConfigError(f"joint_angles must be finite (yaw, pitch) in rad; got {value!r}")
-        if (yaw, pitch) == self._joint_angles and self._angles_sent:
+    def joint_angles(self, value: tuple[float, ...]) -> None:
+        angles = self._vector(value, "joint_angles", "rad")
+        if angles == self._joint_angles and self._angles_sent:
             return  # unchanged: no message (the browser re-renders on every one)
-        self._joint_angles = (yaw, pitch)
+        self._joint_angles = angles
         self._apply_angles()
 
     @property
-    def tau_e(self) -> tuple[float, float]:
-        """(yaw, pitch) reaction-torque estimates τ̂_e in Nm; sets rings and label."""
+    def tau_e(self) -> tuple[float, ...]:
+        """Reaction-torque estimates τ̂_e in Nm (joint order); sets rings and label."""
         return self._tau_e
 
     @tau_e.setter
-    def tau_e(self, value: tuple[float, float]) -> None:
-        ty, tp = (float(v) for v in value)
-        if not (math.isfinite(ty) and math.isfinite(tp)):
-            raise ConfigError(f"tau_e must be finite (yaw, pitch) in Nm; got {value!r}")
-        if (ty, tp) == self._tau_e and self._tau_sent:
+    def tau_e(self, value: tuple[float, ...]) -> None:
+        taus = self._vector(value, "tau_e", "Nm")
+        if taus == self._tau_e and self._tau_sent:
             return
-        self._tau_e = (ty, tp)
+        self._tau_e = taus
         self._apply_tau()
+
+    def _vector(self, value: Any, what: str, unit: str) -> tuple[float, ...]:
+        try:
+            out = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            out = ()
+        if len(out) != len(self.joint_names) or not all(math.isfinite(v) for v in out):
+            raise ConfigError(f"{what} must be {len(self.joint_names)} finite values in {unit} "
+                              f"({', '.join(self.joint_names)}); got {value!r}")  # fmt: skip
+        return out
 
     @property
     def contact(self) -> bool:
@@ -368,7 +423,7 @@ class ArmHandle:
 
     def end_effector_world(self) -> npt.NDArray[np.float64]:
         """End-effector position (m, world frame) at the current joint angles."""
-        p = forward(*self._joint_angles, geometry=self.geometry)
+        p = chain_forward(self.arm, self._joint_angles).tip
         return self._T[:3, :3] @ p + self._T[:3, 3]
 
     def world_to_base(self, xyz_world: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -376,22 +431,25 @@ class ArmHandle:
         p = np.asarray(xyz_world, dtype=np.float64)
         return self._T[:3, :3].T @ (p - self._T[:3, 3])
 
+    def remove(self) -> None:
+        """Take the arm out of the scene (every node it added)."""
+        for node in [self._name_label, self._tau_label, self._ee, *self._nodes, *self._rings,
+                     *reversed(self._frames), self._root]:  # fmt: skip
+            with contextlib.suppress(Exception):
+                node.remove()
+
     # -- internals ------------------------------------------------------------------
     def _apply_angles(self) -> None:
-        yaw, pitch = self._joint_angles
-        self._yaw.wxyz = _wxyz_about("z", yaw)
-        # Pitch raises the +x link from horizontal: rotation about −y.
-        self._pitch.wxyz = _wxyz_about("y", -pitch)
+        for frame, kin, theta in zip(self._frames, self._kins, self._joint_angles):
+            frame.wxyz = _wxyz_of(kin, theta)
         self._angles_sent = True
 
     def _tau_text(self) -> str:
-        ty, tp = self._tau_e
-        return f"τ̂e yaw {ty:+.3f} Nm\nτ̂e pitch {tp:+.3f} Nm"
+        return "\n".join(f"τ̂e {j} {t:+.3f} Nm" for j, t in zip(self.joint_names, self._tau_e))
 
     def _apply_tau(self) -> None:
         # Only what changed is sent: every message costs the viewer's main thread.
-        rings = ((self._ring_yaw, self._tau_e[0]), (self._ring_pitch, self._tau_e[1]))
-        for j, (ring, tau) in enumerate(rings):
+        for j, (ring, tau) in enumerate(zip(self._rings, self._tau_e)):
             r = min(_RING_BASE_SCALE + _RING_M_PER_NM * abs(tau), _RING_MAX)
             last = self._ring_sent[j]
             if last is None or last[0] != r:
@@ -414,7 +472,8 @@ class Scene:
         label: title of the viewer's control panel.
         max_rate_hz: :meth:`update` pushes at most this often; faster calls only
             update the cached state.
-        geometry: arm dimensions and joint range (both arms).
+        arm: the arm both sides draw (joints, kinematics, limits; default the seed's);
+            :meth:`set_arm` rebuilds them for another arm.
         default_arms: add the ``leader`` (with the drag gizmo) and ``follower`` arms.
         verbose: let viser print its connection log.
         controls: build the E-STOP button and the leader's drag gizmo. False for a
@@ -432,7 +491,7 @@ class Scene:
         *,
         label: str = "encbilat",
         max_rate_hz: float = 60.0,
-        geometry: ArmGeometry | None = None,
+        arm: ArmParams | None = None,
         default_arms: bool = True,
         verbose: bool = False,
         controls: bool = True,
@@ -447,14 +506,16 @@ class Scene:
             raise ConfigError(f"port must be an int in 0..65535; got {port!r}")
         if not (math.isfinite(max_rate_hz) and max_rate_hz > 0.0):
             raise ConfigError(f"max_rate_hz must be > 0; got {max_rate_hz!r}")
-        self.geometry = geometry if geometry is not None else ArmGeometry()
+        self.arm: ArmParams = DEFAULT_ARM if arm is None else arm
+        if not isinstance(self.arm, ArmParams):
+            raise ConfigError(f"arm must be an ArmParams; got {type(self.arm).__name__}")
         self._min_interval = 1.0 / float(max_rate_hz)
         self._controls = bool(controls)
         self._feed_period = 1.0 / 30.0
         self._lock = threading.RLock()
         self._last_push = -math.inf
         self._closed = False
-        self._target_cbs: list[Callable[[float, float], None]] = []
+        self._target_cbs: list[Callable[..., None]] = []
         self._estop_cbs: list[Callable[[], None]] = []
         self._arms: dict[str, ArmHandle] = {}
         self._state: dict[str, Any] = {
@@ -472,8 +533,8 @@ class Scene:
         self._env_sent: tuple[Any, ...] | None = None
         self._feed_stop = threading.Event()
         self._feed_thread: threading.Thread | None = None
-        self.last_target: tuple[float, float] | None = None
-        """Last (yaw, pitch) in rad sent to :meth:`on_target` callbacks."""
+        self.last_target: tuple[float, ...] | None = None
+        """Last joint angles (rad, joint order) sent to :meth:`on_target` callbacks."""
 
         # Per-process key the relay presents; any other local client gets 403 (loopback
         # is not a trust boundary: every local user can reach 127.0.0.1 ports).
@@ -498,10 +559,50 @@ class Scene:
         self._gizmo: Any = None
         self._gizmo_arm: ArmHandle | None = None
         if default_arms:
-            self.add_arm("leader", default_T_world_base("leader"), "Leader",
-                         target_gizmo=self._controls)
-            self.add_arm("follower", default_T_world_base("follower"), "Follower")
-            self._place_environment()
+            self._add_default_arms()
+
+    def _add_default_arms(self) -> None:
+        self.add_arm("leader", default_T_world_base("leader"), "Leader",
+                     target_gizmo=self._controls)
+        self.add_arm("follower", default_T_world_base("follower"), "Follower")
+        self._place_environment()
+
+    def set_arm(self, arm: ArmParams) -> bool:
+        """Draw ``arm`` from now on: the arms are rebuilt from its joint list (frames,
+        links, rings, labels) at their base poses, the posture starts at rest and the
+        telemetry keys become its joints'. A no-op for the arm already shown.
+
+        Returns:
+            True if the arms were rebuilt.
+
+        Raises:
+            ConfigError: ``arm`` is not an ``ArmParams``.
+        """
+        if not isinstance(arm, ArmParams):
+            raise ConfigError(f"arm must be an ArmParams; got {type(arm).__name__}")
+        with self._lock:
+            if arm == self.arm:
+                return False
+            self.arm = arm
+            self.last_target = None
+            old = dict(self._arms)
+            had_gizmo = self._gizmo_arm is not None
+            with self._server.atomic():
+                if self._gizmo is not None:
+                    self._gizmo.remove()
+                    self._gizmo, self._gizmo_arm = None, None
+                for handle in old.values():
+                    handle.remove()
+                self._arms.clear()
+                # the old arm's joint values must not pose the new one
+                for k in [k for k in self._state if k.startswith(("theta_", "tau_"))]:
+                    del self._state[k]
+                for name, handle in old.items():
+                    gizmo = had_gizmo and name == "leader"
+                    self.add_arm(name, handle._T, handle.label, target_gizmo=gizmo)
+                self._place_environment()
+                self._apply_status()
+            return True
 
     # -- lifecycle ------------------------------------------------------------------
     @property
@@ -609,7 +710,7 @@ class Scene:
         *,
         target_gizmo: bool = False,
     ) -> ArmHandle:
-        """Add a two-axis arm.
+        """Add an arm drawn from :attr:`arm`'s joint list.
 
         Args:
             name: unique scene name (``"leader"``/``"follower"`` are fed by :meth:`update`).
@@ -631,7 +732,7 @@ class Scene:
                 raise ConfigError(f"an arm named {name!r} already exists; choose another name")
             T = _check_T(T_world_base)
             color = _LINK_FOLLOWER if name == "follower" else _LINK_LEADER
-            arm = ArmHandle(self._server, name, T, label, self.geometry, color)
+            arm = ArmHandle(self._server, name, T, label, self.arm, color)
             self._arms[name] = arm
             if target_gizmo:
                 self._attach_gizmo(arm)
@@ -684,12 +785,14 @@ class Scene:
         )
 
     # -- callbacks --------------------------------------------------------------------
-    def on_target(self, callback: Callable[[float, float], None]) -> Callable[[float, float], None]:
-        """Register ``callback(yaw_rad, pitch_rad)`` fired on every gizmo drag update.
+    def on_target(self, callback: Callable[..., None]) -> Callable[..., None]:
+        """Register ``callback(θ_1, …, θ_N)`` (rad, joint order; for the seed
+        ``(yaw, pitch)``) fired on every gizmo drag update.
 
         The angles come from inverse kinematics of the dragged point in the leader's
-        base frame, clamped to the joint range (yaw ±120°, pitch 10–80°). Callbacks
-        run on viser's event loop: they must not block (put into a queue).
+        base frame (:func:`~encbilat.plant.kinematics.chain_inverse` from the leader's
+        current pose), clamped to each joint's range. Callbacks run on viser's event
+        loop: they must not block (put into a queue).
 
         Returns:
             ``callback`` (usable as a decorator).
@@ -712,17 +815,20 @@ class Scene:
         arm = self._gizmo_arm
         if arm is None:
             return
-        yaw, pitch = inverse(arm.world_to_base(position_world), geometry=self.geometry)
-        yaw, pitch = clamp_joints(yaw, pitch, geometry=self.geometry)
-        self.last_target = (yaw, pitch)
+        start = self.last_target if self.last_target is not None else arm.joint_angles
+        if len(start) != len(arm.arm):
+            start = arm.joint_angles
+        thetas = tuple(float(v) for v in chain_inverse(
+            arm.arm, arm.world_to_base(position_world), start))  # fmt: skip
+        self.last_target = thetas
         for cb in list(self._target_cbs):
             try:
-                cb(yaw, pitch)
+                cb(*thetas)
             except Exception:  # a faulty consumer must not kill viser's loop
                 _log.exception("scene target callback failed")
         if phase == "end" and self._gizmo is not None:
             # Snap the gizmo onto the reachable point the target actually is.
-            p = forward(yaw, pitch, geometry=self.geometry)
+            p = chain_forward(arm.arm, thetas).tip
             self._gizmo.position = arm._T[:3, :3] @ p + arm._T[:3, 3]
 
     def _fire_estop(self) -> None:
@@ -772,11 +878,11 @@ class Scene:
             self._env_frame.wxyz = vtf.SO3.from_matrix(T[:3, :3]).wxyz
             self._env_frame.position = T[:3, 3]
         self._env_rot.wxyz = _wxyz_about("z", self._env_angle)
-        g = self.geometry
-        L, h = g.link_length, g.column_height
+        h, L = arm_extent(self.arm)
         x0, x1 = 0.35 * L, 1.15 * L  # radial extent of the block
         r_mid = 0.5 * (x0 + x1)
-        z_dims = (h - 0.05, h + L * math.sin(g.pitch_range[1]) + 0.02)
+        top = self.arm.joints[1].physics.theta_max if len(self.arm) > 1 else 0.5 * math.pi
+        z_dims = (h - 0.05, h + L * math.sin(min(top, 0.5 * math.pi)) + 0.02)
         zc, dz = 0.5 * (z_dims[0] + z_dims[1]), z_dims[1] - z_dims[0]
         thick = 0.08
         self._hard.scale = (x1 - x0, thick, dz)
@@ -818,7 +924,8 @@ class Scene:
         st = self._state
         return (
             f"safety: {st['safety']}   contact: {'YES' if st['contact'] else 'no'}\n"
-            f"key epoch L {self._ep(st['epoch_l'])} / F {self._ep(st['epoch_f'])}"
+            f"key epoch L {self._ep(st['epoch_l'])} / F {self._ep(st['epoch_f'])}\n"
+            f"arm {self.arm.name}: {', '.join(self.arm.names)}"
         )
 
     @staticmethod
@@ -840,7 +947,8 @@ class Scene:
             f"**Leader key:** epoch {self._ep(st['epoch_l'])}, "
             f"`{self._fp(st['fingerprint_l'])}`  \n"
             f"**Follower key:** epoch {self._ep(st['epoch_f'])}, "
-            f"`{self._fp(st['fingerprint_f'])}`"
+            f"`{self._fp(st['fingerprint_f'])}`  \n"
+            f"**Arm:** {self.arm.name} ({len(self.arm)} joints: {', '.join(self.arm.names)})"
         )
 
     def _apply_status(self) -> None:
@@ -852,7 +960,8 @@ class Scene:
 
     # -- telemetry ----------------------------------------------------------------------
     def update(self, telemetry: Mapping[str, Any], *, force: bool = False) -> bool:
-        """Apply one telemetry frame (keys in :data:`TELEMETRY_KEYS`; missing keep previous).
+        """Apply one telemetry frame (keys of :func:`telemetry_keys` of the arm's joints;
+        missing keep previous).
 
         Call at 30–60 Hz from the supervisor, never at the control rate. Frames closer
         than ``1/max_rate_hz`` to the last pushed one only update the cached state and
@@ -870,17 +979,7 @@ class Scene:
             ConfigError: a numeric field is not a finite number.
         """
         vals: dict[str, Any] = {}
-        for k in (
-            "theta_l_yaw",
-            "theta_l_pitch",
-            "theta_f_yaw",
-            "theta_f_pitch",
-            "tau_l_yaw",
-            "tau_l_pitch",
-            "tau_f_yaw",
-            "tau_f_pitch",
-            "sink_deg",
-        ):
+        for k in (*joint_keys(self.arm.names), "sink_deg"):
             if k in telemetry and telemetry[k] is not None:
                 v = float(telemetry[k])
                 if not math.isfinite(v):
@@ -910,13 +1009,10 @@ class Scene:
                 arm = self._arms.get(name)
                 if arm is None:
                     continue
-                yaw0, pitch0 = arm.joint_angles
-                arm.joint_angles = (
-                    st.get(f"theta_{key}_yaw", yaw0),
-                    st.get(f"theta_{key}_pitch", pitch0),
-                )
-                t0 = arm.tau_e
-                arm.tau_e = (st.get(f"tau_{key}_yaw", t0[0]), st.get(f"tau_{key}_pitch", t0[1]))
+                names = arm.joint_names
+                th0, t0 = arm.joint_angles, arm.tau_e
+                arm.joint_angles = tuple(st.get(f"theta_{key}_{j}", v) for j, v in zip(names, th0))
+                arm.tau_e = tuple(st.get(f"tau_{key}_{j}", v) for j, v in zip(names, t0))
                 if name == "follower":
                     arm.contact = bool(st["contact"])
             if self._env_kind == "soft" and st["sink_deg"] != self._env_sink_deg:

@@ -1,11 +1,12 @@
 """Glue between the lab server and its Viser scene (:mod:`server.scene`).
 
 * :func:`scene_telemetry` maps a :class:`~server.live.LiveHub` snapshot (the active
-  real-time trial's live state, keys like ``theta_l_yaw``, ``tau_f_pitch``,
-  ``safety_l``, ``epoch_l``, ``fingerprint_l``) to the scene's
-  :data:`~server.scene.TELEMETRY_KEYS`.
+  real-time trial's live state, keys like ``theta_l_yaw``, ``tau_f_elbow``,
+  ``safety_l``, ``epoch_l``, ``fingerprint_l``) to the scene's telemetry
+  (:func:`~server.scene.telemetry_keys` of the run's joints).
 * :class:`SceneBridge` owns the scene for the app: it starts it on loopback, feeds it
-  from the hub at ``rate_hz``, turns the scene's E-STOP into a supervisor e-stop (on
+  from the hub at ``rate_hz``, rebuilds its arms when a run with another arm starts
+  (:func:`arm_of` its config), turns the scene's E-STOP into a supervisor e-stop (on
   a thread of its own: viser's event loop must never block) and its drag target into
   the interactive operator's hand target of the running trial.
 
@@ -21,13 +22,16 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import threading
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
+from encbilat.plant.arm import DEFAULT_ARM, ArmParams
+from encbilat.plant.presets import resolve_arm
 from encbilat.trial import TrialConfig
 from server import crud
-from server.scene import TELEMETRY_KEYS, Scene
+from server.scene import Scene
 from server.scene_rate import SceneRate
 
 if TYPE_CHECKING:
@@ -35,12 +39,12 @@ if TYPE_CHECKING:
     from server.scene import Scene
     from server.supervisor import Supervisor
 
-__all__ = ["SceneBridge", "contact_of", "environment_of", "scene_telemetry"]
+__all__ = ["SceneBridge", "arm_of", "contact_of", "environment_of", "scene_telemetry"]
 
 log = logging.getLogger("encbilat.server.scene")
 
-_NUMERIC = ("theta_l_yaw", "theta_l_pitch", "theta_f_yaw", "theta_f_pitch",
-            "tau_l_yaw", "tau_l_pitch", "tau_f_yaw", "tau_f_pitch", "sink_deg")
+# per-joint scene keys (theta_l_<joint>, tau_f_<joint>, …): whatever joints the run has
+_JOINT_KEY = re.compile(r"^(theta|tau)_[lf]_[a-z][a-z0-9_]*$")
 _PASS = ("epoch_l", "epoch_f", "fingerprint_l", "fingerprint_f", "contact")
 
 
@@ -64,7 +68,7 @@ def scene_telemetry(snapshot: Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(active, Mapping) or active.get("kind") not in (None, "realtime"):
         active = {}
     out: dict[str, Any] = {}
-    for key in _NUMERIC:
+    for key in [k for k in active if _JOINT_KEY.match(str(k))] + ["sink_deg"]:
         v = _finite(active.get(key))
         if v is not None:
             out[key] = v
@@ -82,8 +86,22 @@ def scene_telemetry(snapshot: Mapping[str, Any]) -> dict[str, Any]:
     else:
         safety = "IDLE"
     out["safety"] = safety
-    assert set(out) <= set(TELEMETRY_KEYS)
     return out
+
+
+def arm_of(config: Mapping[str, Any]) -> ArmParams:
+    """The arm of a run config (its ``arm``: a preset name or an arm dict; the seed's
+    when it names none).
+
+    Raises:
+        ConfigError: the config's ``arm`` is invalid.
+
+    Example:
+        >>> arm_of({"arm": "three-joint"}).names
+        ('yaw', 'shoulder', 'elbow')
+    """
+    arm = config.get("arm")
+    return DEFAULT_ARM if arm is None else resolve_arm(arm)
 
 
 def environment_of(config: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -218,17 +236,27 @@ class SceneBridge:
         if rid == self._env_run:
             return
         self._env_run, self._env = rid, None
+        arm: ArmParams | None = None
         if rid is not None:
             try:
 
                 with self.supervisor.storage.reader() as db:
                     run = crud.get_run(db, int(rid))
-                self._env = environment_of((run or {}).get("config") or {})
+                config = (run or {}).get("config") or {}
+                self._env = environment_of(config)
+                arm = arm_of(config)
             except Exception:
                 log.exception("scene: the environment of run %s could not be read", rid)
         scene = self.scene
         if scene is None:
             return
+        if arm is not None:
+            # a run with another arm: the scene's arms are rebuilt from its joint list
+            try:
+                if scene.set_arm(arm):
+                    log.info("scene: showing arm %s (%s)", arm.name, ", ".join(arm.names))
+            except Exception:
+                log.exception("scene: could not show the arm of run %s", rid)
         env = self._env
         try:
             # the scene draws blocks in the yaw plane; other axes are not drawn as one
@@ -251,9 +279,9 @@ class SceneBridge:
 
         threading.Thread(target=run, name="encbilat-scene-estop", daemon=True).start()
 
-    def _on_target(self, yaw: float, pitch: float) -> None:
+    def _on_target(self, *theta: float) -> None:
         try:
-            if self.supervisor.set_target(yaw, pitch):
+            if self.supervisor.set_target(theta):
                 self.targets_sent += 1
         except Exception:
             log.exception("scene drag target could not be forwarded")

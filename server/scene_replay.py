@@ -40,24 +40,30 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from encbilat.plant.arm import DEFAULT_ARM, ArmParams
 from server import crud
-from server.scene import Scene
-from server.scene_feed import contact_of, environment_of
+from server.scene import Scene, joint_keys
+from server.scene_feed import arm_of, contact_of, environment_of
 
 if TYPE_CHECKING:
     import sqlite_utils
 
     from server.scene import Scene
 
-__all__ = ["REPLAY_COLUMNS", "ReplayLimit", "ReplayManager", "ReplaySession", "ReplayTrack"]
+__all__ = ["REPLAY_COLUMNS", "ReplayLimit", "ReplayManager", "ReplaySession", "ReplayTrack",
+           "replay_columns"]
 
 log = logging.getLogger("encbilat.server.replay")
 
-REPLAY_COLUMNS: tuple[str, ...] = (
-    "theta_l_yaw", "theta_l_pitch", "theta_f_yaw", "theta_f_pitch",
-    "tau_l_yaw", "tau_l_pitch", "tau_f_yaw", "tau_f_pitch", "contact", "sink_deg",
-)
-"""Stored columns a replay draws (angles rad, τ̂e Nm, contact 0/1, sink deg); plus ``t``."""
+def replay_columns(joints: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Stored columns a replay of an arm with these joints draws: ``theta_l_<j>``,
+    ``theta_f_<j>``, ``tau_l_<j>``, ``tau_f_<j>`` per joint (rad, Nm), ``contact`` (0/1)
+    and ``sink_deg``; plus ``t``."""
+    return (*joint_keys(joints), "contact", "sink_deg")
+
+
+REPLAY_COLUMNS: tuple[str, ...] = replay_columns(DEFAULT_ARM.names)
+"""The replay's columns for the seed arm (:func:`replay_columns` of yaw, pitch)."""
 
 
 class ReplayLimit(Exception):
@@ -69,18 +75,23 @@ def _f(v: float) -> float | None:
 
 
 class ReplayTrack:
-    """A run's stored samples for the scene: ``t`` (s) and :data:`REPLAY_COLUMNS`.
+    """A run's stored samples for the scene: ``t`` (s) and :func:`replay_columns` of
+    its joints.
 
     Args:
         t: sample times (s), non-decreasing.
         cols: column → values (same length as ``t``); missing columns are NaN.
+        joints: the run's joint names (default the seed's yaw, pitch).
     """
 
-    def __init__(self, t: npt.ArrayLike, cols: Mapping[str, npt.ArrayLike]) -> None:
+    def __init__(self, t: npt.ArrayLike, cols: Mapping[str, npt.ArrayLike],
+                 joints: tuple[str, ...] = DEFAULT_ARM.names) -> None:
         self.t = np.asarray(t, dtype=np.float64).reshape(-1)
+        self.joints = tuple(joints)
+        self.columns = replay_columns(self.joints)
         n = self.t.shape[0]
         self.cols: dict[str, np.ndarray] = {}
-        for c in REPLAY_COLUMNS:
+        for c in self.columns:
             v = cols.get(c)
             arr = np.full(n, np.nan) if v is None else np.asarray(v, dtype=np.float64)
             if arr.shape != (n,):
@@ -89,15 +100,18 @@ class ReplayTrack:
 
     @classmethod
     def from_archive(cls, db: sqlite_utils.Database, run_id: int, *,
-                     max_rows: int = 2_000_000) -> ReplayTrack:
-        """Read the run's samples (only the replay's columns) from the archive.
+                     max_rows: int = 2_000_000,
+                     joints: tuple[str, ...] = DEFAULT_ARM.names) -> ReplayTrack:
+        """Read the run's samples (only the replay's columns of ``joints``) from the
+        archive.
 
         Raises:
             ReplayLimit: the run has more than ``max_rows`` samples.
         """
 
         ts: list[np.ndarray] = []
-        parts: dict[str, list[np.ndarray]] = {c: [] for c in REPLAY_COLUMNS}
+        wanted = replay_columns(joints)
+        parts: dict[str, list[np.ndarray]] = {c: [] for c in wanted}
         rows = 0
         for columns, arr in crud.iter_sample_chunks(db, run_id):
             rows += arr.shape[0]
@@ -106,12 +120,13 @@ class ReplayTrack:
                                   "replay holds at most that many (replay_max_rows)")
             idx = {c: i for i, c in enumerate(columns)}
             ts.append(np.asarray(arr[:, idx["t"]], dtype=np.float64))
-            for c in REPLAY_COLUMNS:
+            for c in wanted:
                 parts[c].append(np.asarray(arr[:, idx[c]], dtype=np.float64) if c in idx
                                 else np.full(arr.shape[0], np.nan))
         if not ts:
-            return cls(np.zeros(0), {})
-        return cls(np.concatenate(ts), {c: np.concatenate(v) for c, v in parts.items()})
+            return cls(np.zeros(0), {}, joints)
+        return cls(np.concatenate(ts), {c: np.concatenate(v) for c, v in parts.items()},
+                   joints)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -131,7 +146,7 @@ class ReplayTrack:
     def frame(self, i: int) -> dict[str, Any]:
         """Sample ``i`` as scene telemetry (non-finite values left out) plus ``t``."""
         out: dict[str, Any] = {"t": float(self.t[i])}
-        for c in REPLAY_COLUMNS:
+        for c in self.columns:
             v = float(self.cols[c][i])
             if math.isfinite(v):
                 out[c] = bool(v >= 0.5) if c == "contact" else v
@@ -162,12 +177,17 @@ class ReplaySession:
         self.index = 0
         self._env = environment_of(run.get("config") or {})
         self._contact_of = contact_of
+        self.arm: ArmParams = arm_of(run.get("config") or {})
+        if self.arm.names != track.joints:
+            raise ValueError(f"run {self.run_id}: the track's joints {list(track.joints)} are "
+                             f"not its arm's {list(self.arm.names)}")
         if scene_factory is None:
             scene_factory = Scene
         self.scene = scene_factory(host="127.0.0.1", port=0,
                                    label=f"encbilat replay · run {self.run_id}",
                                    controls=False, max_rate_hz=60.0)
         try:
+            self.scene.set_arm(self.arm)  # the archived run's arm, from its config
             env = self._env
             if env and env["kind"] != "free" and env["axis"] == "yaw":
                 self.scene.set_environment(env["kind"], env["angle_rad"])
@@ -222,10 +242,10 @@ class ReplaySession:
         arms = self.scene.arms
         pose: dict[str, Any] = {}
         for name, arm in arms.items():
-            yaw, pitch = arm.joint_angles
-            ty, tp = arm.tau_e
-            pose[name] = {"yaw": yaw, "pitch": pitch, "tau_e_yaw": ty, "tau_e_pitch": tp,
-                          "contact": arm.contact}
+            p: dict[str, Any] = dict(zip(arm.joint_names, arm.joint_angles))
+            p.update({f"tau_e_{j}": v for j, v in zip(arm.joint_names, arm.tau_e)})
+            p["contact"] = arm.contact
+            pose[name] = p
         tr = self.track
         return {
             "id": self.id, "run_id": self.run_id, "url": self.url,
@@ -233,6 +253,7 @@ class ReplaySession:
             "t0": float(tr.t[0]), "t1": float(tr.t[-1]),
             "period_s": _f(float(np.median(np.diff(tr.t)))) if len(tr) > 1 else None,
             "pose": pose,
+            "joints": list(self.arm.names),
             "environment": self._env,
             "scene_environment": self.scene.environment,
             "sample": tr.frame(self.index),
@@ -279,7 +300,9 @@ class ReplayManager:
                     f"{len(self._sessions)} 3D replays are open (replay_max_sessions = "
                     f"{self.max_sessions}); close one (leave its run page) or wait "
                     f"{self.idle_s:.0f} s for an idle one to close")
-        track = ReplayTrack.from_archive(db, int(run["id"]), max_rows=self.max_rows)
+        arm = arm_of(run.get("config") or {})
+        track = ReplayTrack.from_archive(db, int(run["id"]), max_rows=self.max_rows,
+                                         joints=arm.names)
         session = ReplaySession(run, owner, track, scene_factory=self._factory)
         with self._lock:
             if self._closed or len(self._sessions) >= self.max_sessions:

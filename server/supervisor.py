@@ -21,6 +21,7 @@ import multiprocessing as mp
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
@@ -354,16 +355,20 @@ class Supervisor:
         self.hub.publish({"safety": SafetyState.NORMAL.value})
         return {"safety": SafetyState.NORMAL.value}
 
-    def set_target(self, yaw: float, pitch: float) -> bool:
-        """Move the interactive operator's hand target of the active real-time trial.
+    def set_target(self, theta: Sequence[float]) -> bool:
+        """Move the interactive operator's hand targets of the active real-time trial
+        (rad, one per joint of its arm, in order).
 
         Ignored (returns False) when no real-time trial runs or the safety state is not
         normal.
+
+        Raises:
+            ConfigError: not one finite angle per joint of the run's arm (nothing sent).
         """
         with self._cv:
             if self._realtime_run is None or self._safety != SafetyState.NORMAL:
                 return False
-        self.realtime.set_target(float(yaw), float(pitch))
+        self.realtime.set_target(list(theta))
         return True
 
     def rotate_keys(self, node: str, *, actor: str) -> list[dict[str, Any]]:

@@ -115,6 +115,9 @@ class _FakeScene:
     def set_environment(self, kind: str, block_angle_rad: float = 0.0) -> None:
         self.envs.append((kind, block_angle_rad))
 
+    def set_arm(self, arm: Any) -> bool:
+        return False
+
 
 def test_scene_shows_the_runs_block_and_live_contact(tmp_path: Any) -> None:
     import math

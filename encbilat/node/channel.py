@@ -7,7 +7,8 @@ Commands (supervisor → node)::
 
     {"cmd": "link_secret", "hex": "<64 hex digits>"}   first line when the secret comes by pipe
     {"cmd": "estop"} | {"cmd": "resume"} | {"cmd": "stop"} | {"cmd": "rotate"}
-    {"cmd": "target", "yaw": <rad>, "pitch": <rad>}    interactive operator (leader)
+    {"cmd": "target", "theta": [<rad>, ...]}           interactive operator (leader): one
+                                                       angle per joint of the arm, in order
 
 Messages (node → supervisor)::
 
@@ -28,12 +29,58 @@ complete in-memory record still reaches the supervisor at the end). A closed pip
 from __future__ import annotations
 
 import json
+import math
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import IO, Any
 
-__all__ = ["SupervisorChannel"]
+from encbilat.errors import ConfigError
+
+__all__ = ["SupervisorChannel", "parse_target", "target_vector"]
+
+
+def target_vector(theta: Any, joints: Sequence[str]) -> list[float]:
+    """The interactive target ``theta`` checked against an arm's joints: one finite
+    angle (rad) per joint, in order.
+
+    Raises:
+        ConfigError: not a list of ``len(joints)`` finite numbers (the message says
+            what was expected).
+
+    Examples:
+        >>> target_vector([0.1, 0.7], ("yaw", "pitch"))
+        [0.1, 0.7]
+        >>> try:
+        ...     target_vector([0.1], ("yaw", "pitch"))
+        ... except ConfigError as exc:
+        ...     print(exc)
+        target theta: expected 2 finite angles in rad (yaw, pitch), got [0.1]
+    """
+    want = f"{len(joints)} finite angles in rad ({', '.join(joints)})"
+    if isinstance(theta, str | bytes | dict) or not isinstance(theta, Sequence):
+        raise ConfigError(f"target theta: expected {want}, got {theta!r}")
+    out: list[float] = []
+    for v in theta:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"target theta: expected {want}, got {list(theta)!r}")
+        out.append(float(v))
+    if len(out) != len(joints):
+        raise ConfigError(f"target theta: expected {want}, got {out!r}")
+    return out
+
+
+def parse_target(cmd: Any, joints: Sequence[str]) -> list[float]:
+    """The angles of a ``{"cmd": "target", "theta": [...]}`` command (validated by
+    :func:`target_vector`).
+
+    Raises:
+        ConfigError: no ``theta`` list, or not one finite angle per joint.
+    """
+    if not isinstance(cmd, dict) or "theta" not in cmd:
+        raise ConfigError(f"target command: expected {{\"cmd\": \"target\", \"theta\": "
+                          f"[one angle per joint: {', '.join(joints)}]}}, got {cmd!r}")
+    return target_vector(cmd["theta"], joints)
 
 _MAX_LINE = 1 << 16
 

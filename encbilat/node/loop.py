@@ -55,8 +55,15 @@ from encbilat.control.factory import SideKeys, build_side_controllers
 from encbilat.control.interface import JointController, PeerMessage
 from encbilat.control.plain import PlainJointController
 from encbilat.crypto import KeyPair
-from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
+from encbilat.errors import (
+    ConfigError,
+    DecodeBoundError,
+    EncbilatError,
+    KeyEpochError,
+    SafetyFault,
+)
 from encbilat.link import LinkConfig, LinkReceiver, LinkSender, PacketType
+from encbilat.node.channel import parse_target
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
 from encbilat.node.rotation import KeyRotation, RotationState
@@ -536,15 +543,23 @@ class RealtimeNode:
             elif name == "stop":
                 stop = True
             elif name == "target":
-                setter = getattr(self.arm, "set_operator_target", None)
-                if setter is not None:
-                    try:
-                        setter(float(cmd["yaw"]), float(cmd["pitch"]))
-                    except (KeyError, TypeError, ValueError):
-                        self.counters["bad_commands"] += 1
+                self._apply_target(cmd)
             else:
                 self.counters["bad_commands"] += 1
         return stop
+
+    def _apply_target(self, cmd: dict) -> None:
+        # Validated against this node's joints; a bad one is refused whole (no joint
+        # moves), counted and reported so the supervisor's log says why.
+        try:
+            theta = parse_target(cmd, self.joints)
+        except ConfigError as exc:
+            self.counters["bad_commands"] += 1
+            self._event("bad_command", str(exc))
+            return
+        setter = getattr(self.arm, "set_operator_target", None)
+        if setter is not None:
+            setter(theta)
 
     def _build_controllers_keep_keys(self) -> None:
         # After a hold the controller states are stale; restart them from zero under

@@ -9,7 +9,7 @@ trial/): the caller passes them in as a :class:`SceneSource`
 
 from __future__ import annotations
 
-import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -18,7 +18,7 @@ import numpy as np
 from encbilat.control.bilateral import controller_matrix
 from encbilat.control.preflight import check_overflow_preflight, xi_bounds
 from encbilat.crypto.group import Group, get_group
-from encbilat.errors import ConfigError
+from encbilat.node.channel import target_vector
 from encbilat.node.config import parse_address
 from encbilat.plant.arm import DEFAULT_ARM, ArmParams
 from encbilat.plant.driver import PREROLL_S
@@ -150,14 +150,19 @@ class SimArm:
         if not engaged:
             self._arm.t = 0.0
 
-    def set_operator_target(self, yaw: float, pitch: float) -> None:
-        """Move the hand targets (rad) if the scenario's trajectory is interactive."""
+    def set_operator_target(self, theta: Sequence[float] | float, *more: float) -> None:
+        """Move the hand targets (rad, one per joint in the arm's order; a sequence or
+        one float per joint) if the scenario's trajectory is interactive.
 
-        for axis, value in (("yaw", yaw), ("pitch", pitch)):
+        Raises:
+            ConfigError: not one finite angle per joint (no target moves).
+        """
+        values = [theta, *more] if not isinstance(theta, Sequence) else list(theta)
+        names = tuple(self._arm.names)
+        targets = target_vector(values, names)
+        for axis, value in zip(names, targets):
             hand = self._hands.get(axis)
             if hand is not None and isinstance(hand.trajectory, InteractiveTarget):
-                if not math.isfinite(value):
-                    raise ConfigError(f"target {axis} must be finite")
                 hand.trajectory.set(value)
 
 

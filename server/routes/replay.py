@@ -142,10 +142,10 @@ def live_scene(_: ViewerDep, ctx: CtxDep) -> dict[str, Any]:
         raise HTTPException(status.HTTP_409_CONFLICT,
                             detail="the 3D scene is off on this server (viser_enabled)")
     scene = bridge.scene
-    pose = {name: {"yaw": a.joint_angles[0], "pitch": a.joint_angles[1]}
-            for name, a in scene.arms.items()}
+    pose = {name: dict(zip(a.joint_names, a.joint_angles)) for name, a in scene.arms.items()}
     m = ctx.extra.get("replays")
     return {"rate": bridge.rate.state(), "feed_rate_hz": scene.feed_rate_hz, "pose": pose,
+            "arm": scene.arm.name, "joints": list(scene.arm.names),
             "last_target": scene.last_target, "replays_open": len(m) if m is not None else 0}
 
 
