@@ -189,3 +189,45 @@ def test_tick_labels_are_distinct_for_tiny_values(page: Any) -> None:
     assert normal == ["-0.5", "0", "0.5", "1.0"] or normal == ["-0.5", "0", "0.5", "1"]
     assert len(set(small)) == 4 and "-0" not in small
     assert out[3] == "1.234e-14" and out[4] == "0" and out[5] == "12.35"
+
+
+def test_fhat_curves_by_form_and_references_by_joint(page: Any) -> None:
+    # an elbow with the pitch's form: its curves come from the dict's form, not its name
+    elbow = GravityFrictionModel(a_g=0.03, b_g=1.0, c_g=-1.5707963, a_f=0.004, b_f=50.0,
+                                 c_f=0.0, d_f=0.008, e_f=0.0)
+    th = np.linspace(0.4, 1.9, 7)
+    w = np.linspace(-1.0, 1.0, 7)
+    out = page.evaluate("""async ([ce, th, w]) => {
+      const m = await import('/app/models.js');
+      const ch = await import('/app/channels.js');
+      const runs = await import('/app/runs.js');
+      const fc = m.fitCurves('elbow', ce);
+      const lim = new Map([['elbow', { theta_min: 0.35, theta_max: 1.92, theta0: 1.05 }]]);
+      const refs = ch.references({ tracking_error_max_deg: { yaw: 0.3, shoulder: 0.5, elbow: 1 } });
+      return {
+        form: m.formOf(ce), formOld: m.formOf({ a_c: 1, b_c: 0, a_f: 0, b_f: 1, c_f: 0, d_f: 0 }),
+        f: th.map((x, i) => m.fOf(ce)(x, w[i])),
+        stat: th.map((x) => fc.theta.stat(x)), fric: w.map((x) => fc.omega.fric(x)),
+        range: m.thetaRange(lim, 'elbow'), fallback: m.thetaRange(lim, 'wrist'),
+        refs: refs.slice(0, 3).map((r) => [r.key, r.ref, r.ok ? r.ok(0.5) : null]),
+        seedRefs: ch.REFERENCES.slice(0, 2).map((r) => r.key),
+        cols: runs.errorColumns([
+          { metrics: { tracking_error_max_deg: { yaw: 1, elbow: 2 } } },
+          { metrics: { tracking_error_max_deg: { shoulder: 1 } } }]).map((c) => c.key),
+      };
+    }""", [elbow.to_dict(), th.tolist(), w.tolist()])
+    assert out["form"] == "gravity_friction" and out["formOld"] == "cable_friction"
+    np.testing.assert_allclose(out["f"], elbow.evaluate(th, w), rtol=1e-12, atol=1e-15)
+    # the static part is the gravity term, the friction part the rest (f = stat + fric)
+    np.testing.assert_allclose(out["stat"], 0.03 * np.sin(th - 1.5707963), rtol=1e-12)
+    np.testing.assert_allclose(out["fric"], 0.004 * np.arctan(50.0 * w) + 0.008 * w,
+                               rtol=1e-12, atol=1e-15)
+    assert out["range"] == {"lo": 0.35, "hi": 1.92, "th0": 1.05}
+    assert out["fallback"] == {"lo": -2.1, "hi": 2.1, "th0": 0}
+    assert out["refs"] == [["tracking_error_max_deg.yaw", "±1°", True],
+                           ["tracking_error_max_deg.shoulder", "—", None],
+                           ["tracking_error_max_deg.elbow", "—", None]]
+    assert out["seedRefs"] == ["tracking_error_max_deg.yaw", "tracking_error_max_deg.pitch"]
+    assert out["cols"] == ["metrics.tracking_error_max_deg.yaw",
+                           "metrics.tracking_error_max_deg.elbow",
+                           "metrics.tracking_error_max_deg.shoulder"]

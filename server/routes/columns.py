@@ -1,4 +1,5 @@
-"""Column metadata (name, unit, label, joint, side): the one table every view uses."""
+"""Column metadata (name, unit, label, joint, side): the one table every view uses; and
+the arm presets (their joints with limits and geometry) the console draws from."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
 
+from encbilat.plant.arm import ArmParams
 from encbilat.plant.presets import ARMS
 from encbilat.record import column_meta, node_columns, trial_record_columns
 from server import crud
@@ -13,6 +15,27 @@ from server.deps import DbDep, ViewerDep
 from server.schemas import DbId
 
 router = APIRouter(tags=["columns"])
+
+def arm_summary(arm: ArmParams) -> dict[str, Any]:
+    """What the console needs of an arm: its joints in order with their range (rad),
+    rest angle, rated current, f̂ form and kinematics, and the tool tip (m)."""
+    joints = []
+    for j, kin in zip(arm.joints, arm.kinematics):
+        p = j.physics
+        joints.append({
+            "name": j.name, "theta_min": p.theta_min, "theta_max": p.theta_max,
+            "theta0": p.theta0, "current_max": p.current_max,
+            "f_form": None if j.f_hat is None else j.f_hat.form,
+            "kinematics": kin.to_dict(),
+        })
+    return {"name": arm.name, "joints": joints, "tool": list(arm.tool)}
+
+
+@router.get("/arms")
+def arms(_: ViewerDep) -> dict[str, Any]:
+    """The arm presets a run may name (``arm``), each with its joints and limits."""
+    return {"arms": [arm_summary(a) for a in ARMS.values()]}
+
 
 @router.get("/columns")
 def columns(

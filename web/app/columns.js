@@ -4,12 +4,40 @@
 import * as api from "./api.js";
 
 let cache = null;
+let armsCache = null;
 
-/** Metadata of every known trial column, fetched once: Map name -> meta. */
+/** The arm presets (GET /api/v1/arms): [{name, joints: [{name, theta_min, theta_max,
+ * theta0, current_max, f_form, kinematics}], tool}], fetched once. */
+export async function loadArms() {
+  if (!armsCache) {
+    armsCache = api.get("arms").then((r) => r.arms || []).catch((e) => { armsCache = null; throw e; });
+  }
+  return armsCache;
+}
+
+/** joint name -> {theta_min, theta_max, theta0, ...} over every arm preset (the first
+ * arm that has a joint of that name wins). */
+export async function jointLimits() {
+  const out = new Map();
+  for (const a of await loadArms().catch(() => [])) for (const j of a.joints) if (!out.has(j.name)) out.set(j.name, j);
+  return out;
+}
+
+/** Metadata of every known trial column — the columns of every arm preset's joints, in
+ * the seed's order first — fetched once: Map name -> meta. */
 export async function loadMeta() {
   if (!cache) {
-    cache = api.get("columns").then((r) => new Map((r.columns || []).map((m) => [m.name, m])))
-      .catch((e) => { cache = null; throw e; });
+    cache = (async () => {
+      const arms = await loadArms().catch(() => [{ name: "seed" }]);
+      const lists = await Promise.all(arms.map((a) => api.get("columns", { arm: a.name })));
+      const all = new Map();
+      for (const r of lists) for (const m of r.columns || []) if (!all.has(m.name)) all.set(m.name, m);
+      // another arm's joints go next to the same quantity's (θ elbow after θ pitch), not last
+      const rank = new Map();
+      for (const m of all.values()) { const q = m.quantity || m.name; if (!rank.has(q)) rank.set(q, rank.size); }
+      const sorted = [...all.values()].map((m, i) => [rank.get(m.quantity || m.name), i, m]).sort((a, b) => a[0] - b[0] || a[1] - b[1]);
+      return new Map(sorted.map(([, , m]) => [m.name, m]));
+    })().catch((e) => { cache = null; throw e; });
   }
   return cache;
 }

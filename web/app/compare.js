@@ -1,6 +1,6 @@
 // Compare 2-4 runs: signals overlaid (aligned at each run's start), metrics side by side.
 import * as api from "./api.js";
-import { REFERENCES, getPath, plotGroups, toPlot } from "./channels.js";
+import { getPath, plotGroups, references, toPlot } from "./channels.js";
 import { loadMeta, signalChooser } from "./columns.js";
 import { LinkedX, fitWidth, paletteColor, timePlot, uPlot } from "./plots.js";
 import { clear, fmt, h, outcomeOf, pill } from "./util.js";
@@ -42,7 +42,9 @@ export async function render(main, { query, session }) {
   const metrics = cmp.metrics || {};
 
   // ---- metrics side by side ---------------------------------------------------------
-  const refByKey = Object.fromEntries(REFERENCES.map((r) => [r.key, r]));
+  // the joints the compared runs have (their per-joint tracking error rows)
+  const tracked = Object.keys(metrics).filter((k) => k.startsWith("tracking_error_max_deg.")).map((k) => [k.slice(23), 0]);
+  const refByKey = Object.fromEntries(references({ tracking_error_max_deg: Object.fromEntries(tracked) }).map((r) => [r.key, r]));
   const keys = Object.keys(metrics).sort((a, b) => (refByKey[b] ? 1 : 0) - (refByKey[a] ? 1 : 0) || a.localeCompare(b));
   const table = h("table.data.compact#compare-metrics",
     h("thead", h("tr", h("th", "metric"), h("th", "seed"), runs.map((r, i) => h("th.num", { style: `border-bottom: 3px solid ${paletteColor(i)}` }, h("a", { href: `#/runs/${r.id}` }, `run ${r.id}`))))),

@@ -4,7 +4,7 @@
 import * as api from "./api.js";
 import * as feed from "./feed.js";
 import { setSafetyState } from "./safety.js";
-import { loadMeta, plotGroups, signalChooser } from "./columns.js";
+import { loadArms, loadMeta, plotGroups, signalChooser } from "./columns.js";
 import { capFrames } from "./frames.js";
 import { fitWidth, timePlot } from "./plots.js";
 import { Ring } from "./ring.js";
@@ -152,8 +152,14 @@ export async function render(main, ctx = {}) {
   const keysBox = h("div#keys-box", h("p.muted", "Loading keys…"));
 
   const scenarioSel = select("scenario", FALLBACK_SCENARIOS, "free-motion");
+  const armSel = select("arm", ["seed"], "seed");
+  loadArms().then((arms) => {
+    clear(armSel).append(...arms.map((a) => h("option", { value: a.name, selected: a.name === "seed" },
+      `${a.name} (${a.joints.map((j) => j.name).join(", ")})`)));
+  }).catch(() => {});
   const form = h("form.trial-form#trial-form", { on: { submit: (e) => { e.preventDefault(); startTrial(); } } },
     field("Scenario", scenarioSel), h("p.muted.small#scenario-info"),
+    field("Arm", armSel, "the arm preset: its joints are plotted and drawn in the 3D scene"),
     h("div.row2",
       field("Kind", select("kind", [{ value: "batch", label: "batch (lock-step)" }, { value: "realtime", label: "real-time (nodes)" }], "batch")),
       field("Mode", select("mode", ["encrypted", "plain"], "encrypted"))),
@@ -543,6 +549,7 @@ export async function render(main, ctx = {}) {
     };
     // empty duration: the scenario's own (the server fills it in)
     if (f.duration_s.value !== "") body.duration_s = Number(f.duration_s.value);
+    if (f.arm.value && f.arm.value !== "seed") body.arm = f.arm.value; // the seed's is the default
     const btn = document.getElementById("start");
     try {
       const r = await pending(btn, "Starting…", () => api.createRun(body));

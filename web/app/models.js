@@ -1,13 +1,25 @@
 // Models page: plant models (identified f̂ coefficients), the default for new trials,
 // identification runs, fitted curves over the measured points.
 import * as api from "./api.js";
+import { jointLimits } from "./columns.js";
 import { fitWidth, paletteColor, timePlot, uPlot } from "./plots.js";
 import { clear, fmt, fmtTime, h, outcomeOf, pill, requireRole, select, toast } from "./util.js";
 
-/** f(θ, ω) of one joint's coefficient dict (yaw: cable+friction, pitch: gravity+friction). */
+/** The f̂ form of a coefficient dict: its ``form`` (encbilat/plant/nonlinear.py to_dict:
+ * "cable_friction", "gravity_friction", "zero"), else told by its coefficients. */
+export function formOf(c) {
+  if (c && typeof c.form === "string") return c.form;
+  if (c && ("a_g" in c || "e_f" in c)) return "gravity_friction";
+  if (c && ("a_c" in c || "b_c" in c)) return "cable_friction";
+  return "zero";
+}
+
+/** f(θ, ω) of one joint's coefficient dict, by its form (cable+friction, gravity+friction, zero). */
 export function fOf(c) {
   const at = (x) => Math.atan(x);
-  if ("a_g" in c || "e_f" in c) {
+  const form = formOf(c);
+  if (form === "zero") return () => 0;
+  if (form === "gravity_friction") {
     return (th, w) => (c.a_g ?? 0) * Math.sin((c.b_g ?? 1) * th + (c.c_g ?? 0)) + (c.a_f ?? 0) * at((c.b_f ?? 1) * w + (c.c_f ?? 0)) + (c.d_f ?? 0) * w + (c.e_f ?? 0);
   }
   return (th, w) => (c.a_c ?? 0) * th + (c.b_c ?? 0) + (c.a_f ?? 0) * at((c.b_f ?? 1) * w + (c.c_f ?? 0)) + (c.d_f ?? 0);
@@ -24,13 +36,30 @@ function measured(run, joint, axis) {
   return Array.isArray(x) && Array.isArray(y) ? { x, y } : null;
 }
 
-/** The fitted curves of one joint: static part vs θ, friction vs ω (what the fit saw). */
+/** The fitted curves of one joint: static part vs θ, friction vs ω (what the fit saw),
+ * chosen by the coefficients' form, not by the joint's name. */
 export function fitCurves(joint, c) {
   const at = Math.atan;
   const lin = (lo, hi) => Array.from({ length: 201 }, (_, i) => lo + ((hi - lo) * i) / 200);
-  const stat = joint === "pitch" ? (th) => c.a_g * Math.sin(c.b_g * th + c.c_g) : (th) => c.a_c * th + c.b_c;
-  const fric = joint === "pitch" ? (w) => c.a_f * at(c.b_f * w + c.c_f) + c.d_f * w + c.e_f : (w) => c.a_f * at(c.b_f * w + c.c_f) + c.d_f;
+  const form = formOf(c);
+  let stat, fric;
+  if (form === "gravity_friction") {
+    stat = (th) => c.a_g * Math.sin(c.b_g * th + c.c_g);
+    fric = (w) => c.a_f * at(c.b_f * w + c.c_f) + c.d_f * w + c.e_f;
+  } else if (form === "cable_friction") {
+    stat = (th) => c.a_c * th + c.b_c;
+    fric = (w) => c.a_f * at(c.b_f * w + c.c_f) + c.d_f;
+  } else {
+    stat = () => 0; fric = () => 0;
+  }
   return { theta: { stat }, omega: { fric }, lin };
+}
+
+/** The θ range and the rest angle a joint's curves are drawn over: its limits from the
+ * arm presets (GET /api/v1/arms), else ±2.1 rad around 0. */
+export function thetaRange(limits, joint) {
+  const j = limits && limits.get(joint);
+  return j ? { lo: j.theta_min, hi: j.theta_max, th0: j.theta0 } : { lo: -2.1, hi: 2.1, th0: 0 };
 }
 
 export async function render(main, { session } = {}) {
@@ -55,12 +84,14 @@ export async function render(main, { session } = {}) {
     document.getElementById("curves-title").textContent = `model ${model.id} · ${model.name}`;
     let run = null;
     if (model.ident_run_id) run = await api.getRun(model.ident_run_id).catch(() => null);
+    const limits = await jointLimits();
     for (const [joint, coeffs] of Object.entries(model.coefficients || {})) {
       const f = fOf(coeffs);
-      const th0 = joint === "pitch" ? Math.PI / 4 : 0;
+      const range = thetaRange(limits, joint);
+      const th0 = range.th0;
       for (const axis of ["omega", "theta"]) {
         const xs = [];
-        const lo = axis === "omega" ? -1 : joint === "pitch" ? 0.17 : -2.1, hi = axis === "omega" ? 1 : joint === "pitch" ? 1.4 : 2.1;
+        const lo = axis === "omega" ? -1 : range.lo, hi = axis === "omega" ? 1 : range.hi;
         for (let i = 0; i <= 200; i++) xs.push(lo + ((hi - lo) * i) / 200);
         const fit = [xs, xs.map((x) => (axis === "omega" ? f(th0, x) : f(x, 0)))];
         const pts = measured(run, joint, axis);

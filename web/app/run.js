@@ -2,7 +2,7 @@
 // plots of every channel (+ derived signals), events timeline, CSV of the visible
 // window, tags and notes.
 import * as api from "./api.js";
-import { REFERENCES, flatten, getPath, plotGroups, toPlot } from "./channels.js";
+import { flatten, getPath, plotGroups, references, toPlot } from "./channels.js";
 import { runMeta, signalChooser } from "./columns.js";
 import { isInsecure } from "./live.js";
 import { LinkedX, fitWidth, timePlot } from "./plots.js";
@@ -37,14 +37,15 @@ export async function render(main, { parts, session }) {
 
   // ---- metrics vs references --------------------------------------------------------
   const m = run.metrics || {};
-  const refRows = REFERENCES.map((r) => {
+  const refs = references(m); // one tracking row per joint of this run
+  const refRows = refs.map((r) => {
     const v = getPath(m, r.key);
     const has = typeof v === "number";
-    return h("tr", h("th", r.label), h("td.num", has ? `${fmt(v)} ${r.unit}` : "—"), h("td.muted", r.ref),
-      h("td", has ? pill(r.ok(v) ? "ok" : "warn", r.ok(v) ? "within" : "outside") : ""));
+    return h("tr", { dataset: { ref: r.key } }, h("th", r.label), h("td.num", has ? `${fmt(v)} ${r.unit}` : "—"), h("td.muted", r.ref),
+      h("td", has && r.ok ? pill(r.ok(v) ? "ok" : "warn", r.ok(v) ? "within" : "outside") : ""));
   });
   const flat = flatten(m);
-  const refKeys = new Set(REFERENCES.map((r) => r.key));
+  const refKeys = new Set(refs.map((r) => r.key));
   const otherRows = Object.entries(flat).filter(([k]) => !refKeys.has(k)).map(([k, v]) => h("tr", h("th", k), h("td.num", fmt(v))));
 
   // ---- tags and notes ---------------------------------------------------------------

@@ -1,7 +1,7 @@
 // Runs page: filterable, sortable, paged table; select 2-4 runs to compare.
 import * as api from "./api.js";
 import { GROUPS } from "./live.js";
-import { flatten } from "./channels.js";
+import { flatten, jointsOf } from "./channels.js";
 import { clear, field, fmt, fmtTime, h, outcomeOf, pill, select } from "./util.js";
 
 const DEFAULT_PAGE = 25;
@@ -11,7 +11,7 @@ const OUTCOMES = ["", "completed", "completed_with_faults", "estopped", "degrade
 // Sorting is done by the server (GET /runs?sort=), so it covers every page, not just this one.
 const state = { filters: {}, offset: 0, sort: { key: "id", dir: -1 }, selected: new Set() };
 
-const COLUMNS = [
+const BASE_COLUMNS = [
   { key: "id", label: "ID", num: true },
   { key: "created", label: "created", fmt: fmtTime },
   { key: "scenario", label: "scenario" },
@@ -21,10 +21,19 @@ const COLUMNS = [
   { key: "period_s", label: "T (ms)", num: true, fmt: (v) => fmt(v * 1000) },
   { key: "duration_s", label: "dur (s)", num: true, fmt: (v) => fmt(v) },
   { key: "outcome", label: "outcome", cell: (r) => pill(outcomeOf(r)) },
-  { key: "metrics.tracking_error_max_deg.yaw", label: "max err yaw (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.yaw, fmt: (v) => fmt(v, 3) },
-  { key: "metrics.tracking_error_max_deg.pitch", label: "max err pitch (°)", num: true, get: (r) => r.metrics?.tracking_error_max_deg?.pitch, fmt: (v) => fmt(v, 3) },
-  { key: "tags", label: "tags", nosort: true, cell: (r) => (r.tags || []).map((t) => h("span.tag", t)) },
 ];
+const TAGS = { key: "tags", label: "tags", nosort: true, cell: (r) => (r.tags || []).map((t) => h("span.tag", t)) };
+
+/** One "max err <joint>" column per joint the listed runs have (the seed's yaw, pitch
+ * when none says). */
+export function errorColumns(runs) {
+  const joints = [];
+  for (const r of runs) for (const j of jointsOf(r.metrics)) if (!joints.includes(j)) joints.push(j);
+  return (joints.length ? joints : ["yaw", "pitch"]).map((j) => ({
+    key: `metrics.tracking_error_max_deg.${j}`, label: `max err ${j} (°)`, num: true,
+    get: (r) => r.metrics?.tracking_error_max_deg?.[j], fmt: (v) => fmt(v, 3),
+  }));
+}
 
 export async function render(main, { query } = {}) {
   // #/runs?limit=N sets the page size (1–500)
@@ -82,7 +91,9 @@ export async function render(main, { query } = {}) {
   }
 
   let rows = [];
+  let COLUMNS = [...BASE_COLUMNS, ...errorColumns([]), TAGS];
   function draw() {
+    COLUMNS = [...BASE_COLUMNS, ...errorColumns(rows), TAGS];
     const { key, dir } = state.sort;
     const head = h("tr", h("th", h("span.sr-only", "select")), COLUMNS.map((c) => {
       const active = c.key === key;

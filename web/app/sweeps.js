@@ -6,7 +6,8 @@ import { fitWidth, paletteColor, uPlot } from "./plots.js";
 import { clear, fmt, fmtTime, h, pill, select, toast } from "./util.js";
 
 const POLL_MS = 1500;
-const PREFERRED = ["tracking_error_max_deg.yaw", "compute_ms_mean.leader", "tracking_error_max_deg.pitch"];
+// the yaw's tracking error, else any joint's (another arm), else the compute time
+const PREFERRED = [/^tracking_error_max_deg\.yaw$/, /^tracking_error_max_deg\./, /^compute_ms_mean\.leader$/];
 const state = { sort: { key: "index", dir: 1 }, plot: {} };
 
 const listSweeps = (q) => api.get("sweeps", q);
@@ -137,7 +138,7 @@ async function renderSweep(main, id) {
   function fillSelectors() {
     const numericMetrics = sw.metric_columns.filter((m) => sw.points.some((p) => isNum(p.metrics[m])));
     const want = state.plot.metric && numericMetrics.includes(state.plot.metric) ? state.plot.metric
-      : PREFERRED.find((m) => numericMetrics.includes(m)) || numericMetrics[0];
+      : PREFERRED.map((re) => numericMetrics.find((m) => re.test(m))).find(Boolean) || numericMetrics[0];
     if (metricSel.options.length !== numericMetrics.length) {
       clear(metricSel).append(...numericMetrics.map((m) => h("option", { value: m, selected: m === want }, m)));
     }
