@@ -186,3 +186,35 @@ def test_three_joint_run_plots_the_elbow_and_the_scene_shows_three_joints(
     assert page.locator("tr[data-ref='tracking_error_max_deg.pitch']").count() == 0
     shot(page, "three-joint-03-run-page")
     ctx.close()
+
+
+def test_replay_of_an_archived_three_joint_run_poses_at_the_stored_angles(lab: Any) -> None:
+    with api(lab) as c:
+        r = c.post("/runs", json={"scenario": "free-motion", "mode": "plain", "arm": "three-joint",
+                                  "duration_s": 2.0, "tags": ["replay-3j"]})
+        assert r.status_code == 201, r.text
+        rid = int(r.json()["id"])
+        wait_until(lambda: c.get(f"/runs/{rid}").json()["status"] not in ("queued", "running"),
+                   120, f"run {rid} to end")
+        js = c.get(f"/runs/{rid}/samples").json()
+        arr = np.array([[np.nan if v is None else v for v in row] for row in js["rows"]],
+                       dtype=float)
+        cols = {name: arr[:, j] for j, name in enumerate(js["columns"])}
+        assert "theta_l_elbow" in cols
+        opened = c.post(f"/runs/{rid}/replay")
+        assert opened.status_code == 201, opened.text
+        sid = opened.json()["id"]
+        try:
+            for t_want in (0.37, 1.61):
+                st = c.put(f"/replays/{sid}/cursor", json={"t": t_want}).json()
+                k = st["index"]
+                assert k == int(np.argmin(np.abs(cols["t"] - t_want)))
+                assert st["joints"] == ["yaw", "shoulder", "elbow"]
+                for arm, s in (("leader", "l"), ("follower", "f")):
+                    for j in st["joints"]:
+                        assert st["pose"][arm][j] == pytest.approx(cols[f"theta_{s}_{j}"][k],
+                                                                   abs=1e-12)
+                        assert st["pose"][arm][f"tau_e_{j}"] == pytest.approx(
+                            cols[f"tau_{s}_{j}"][k], abs=1e-12)
+        finally:
+            c.delete(f"/replays/{sid}")
