@@ -282,23 +282,26 @@ def test_scene_follows_trial_drag_moves_leader_and_estop_stops(
                 await c.send(name, **fields)
             button = await c.wait_for(lambda m: m["type"] == "GuiButtonMessage")
             await c.send("GuiUpdateMessage", uuid=button["uuid"], updates={"value": True})
-            # It still watches: the leader's posture arrives through the relay.
+            # It still watches: the leader's posture arrives through the relay (the joint
+            # that moves: at rest under the refused target only gravity moves the pitch).
             await c.wait_for(lambda m: m["type"] == "SetOrientationMessage"
-                             and m["name"] == "/arms/leader/yaw", timeout=20)
+                             and m["name"].startswith("/arms/leader/yaw"), timeout=20)
             await asyncio.sleep(1.0)
 
     async def operator_drives() -> tuple[list[float], bool]:
         async with ViserWireClient(relay, {"Authorization": f"Bearer {op_token}"}) as c:
             await c.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
-            for name, fields in drag_frames(0.6, math.radians(45)):
+            # Short of the sponge at 20° (0.349 rad): against it the pair settles at the
+            # block, and only a transient would pass it.
+            for name, fields in drag_frames(0.26, math.radians(45)):
                 await c.send(name, **fields)
             # The leader's pose in the scene follows the trial toward the dragged yaw.
             await c.wait_for(lambda m: m["type"] == "SetOrientationMessage"
-                             and m["name"] == "/arms/leader/yaw" and _yaw_of(m) > 0.4,
+                             and m["name"] == "/arms/leader/yaw" and _yaw_of(m) > 0.2,
                              timeout=30)
             follower = await c.wait_for(lambda m: m["type"] == "SetOrientationMessage"
                                         and m["name"] == "/arms/follower/yaw"
-                                        and _yaw_of(m) > 0.3, timeout=30)
+                                        and _yaw_of(m) > 0.15, timeout=30)
             yaws = [_yaw_of(m) for m in c.seen if m["type"] == "SetOrientationMessage"
                     and m["name"] == "/arms/leader/yaw"]
             button = await c.wait_for(lambda m: m["type"] == "GuiButtonMessage")
@@ -310,7 +313,9 @@ def test_scene_follows_trial_drag_moves_leader_and_estop_stops(
         asyncio.run(viewer_tries())
         assert op.get("/safety").json()["safety"] == "normal"  # the viewer's click dropped
         yaws, _ = asyncio.run(operator_drives())
-        assert yaws[-1] > 0.4 and min(yaws) < 0.3
+        # it moved there in steps (how many the paced scene sends depends on the load;
+        # at rest at yaw 0 it sends none)
+        assert yaws[-1] > 0.2 and len(set(yaws)) >= 2 and min(yaws) < yaws[-1]
         safety = wait_for(lambda: (lambda s: s if s == "estop" else None)(
             op.get("/safety").json()["safety"]), timeout=20)
         assert safety == "estop"
@@ -327,7 +332,7 @@ def test_scene_follows_trial_drag_moves_leader_and_estop_stops(
     assert run["status"] == "stopped"
     leader = node_records(lab, rid)["leader"]
     yaw = np.asarray(leader["theta_yaw"])
-    assert yaw.max() > 0.4  # the dragged target reached the trial's operator
+    assert yaw.max() > 0.2  # the dragged target reached the trial's operator
     assert yaw.min() > -0.3  # the viewer's target did not
     state = np.asarray(leader["safety_state"])
     assert (state == SafetyState.ESTOP.code).any()  # the scene's E-STOP stopped the arm
