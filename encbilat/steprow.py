@@ -78,6 +78,33 @@ class StepRow:
                 *self.sat, self.jitter_ms, self.deadline_miss, self.stale_input,
                 self.safety_state, self.key_epoch)  # fmt: skip
 
+    @staticmethod
+    def flat(
+        step: int,
+        t: float,
+        theta: Sequence[float] = (),
+        omega: Sequence[float] = (),
+        i: Sequence[float] = (),
+        i_cmd: Sequence[float] = (),
+        tau_e: Sequence[float] = (),
+        tau_d: Sequence[float] = (),
+        delta: Sequence[float] = (),
+        f_hat: Sequence[float] = (),
+        compute_ms: float = _NAN,
+        sat: Sequence[int] = (),
+        jitter_ms: float = _NAN,
+        deadline_miss: int = 0,
+        stale_input: int = 0,
+        safety_state: int = 0,
+        key_epoch: int = 0,
+    ) -> tuple[Any, ...]:
+        """``StepRow(...).values()`` without building the row (the same arguments, any
+        sequences per joint): the drivers' per-period path, where a row object costs
+        more than the rest of a plaintext period's bookkeeping."""
+        return (step, t, *theta, *omega, *i, *i_cmd, *tau_e, *tau_d, *delta, *f_hat,
+                compute_ms, *sat, jitter_ms, deadline_miss, stale_input, safety_state,
+                key_epoch)  # fmt: skip
+
     def get(self, column: str, joints: Sequence[str] = JOINTS) -> Any:
         """One value by its column name (``row.get("theta_pitch")``); KeyError if none."""
         if column in _FIELD_NAMES and column not in _PER_JOINT:
@@ -94,7 +121,7 @@ _FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(StepRow))
 _PER_JOINT: frozenset[str] = frozenset(
     f.name for f in fields(StepRow) if f.metadata.get("per_joint")
 )
-# values() spells the field order out for speed; it must be the dataclass's order
+# values() and flat() spell the field order out for speed; it must be the dataclass's order
 assert _FIELD_NAMES == ("step", "t", "theta", "omega", "i", "i_cmd", "tau_e", "tau_d",
                         "delta", "f_hat", "compute_ms", "sat", "jitter_ms", "deadline_miss",
                         "stale_input", "safety_state", "key_epoch"), _FIELD_NAMES

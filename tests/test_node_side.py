@@ -102,3 +102,22 @@ def test_gap_restarts_the_derivative() -> None:
     arm.angles = [0.05, 0.0, -0.05]
     side.sense(gap_periods=5)  # five periods elapsed: mean speed over 50 ms
     assert all(abs(a - b) < 1e-12 for a, b in zip(side.omega, (1.0, 0.0, -1.0)))
+
+
+def test_row_values_is_the_row_flattened() -> None:
+    # The drivers record row_values() (no StepRow built per period): it must be the
+    # same tuple as the StepRow's values, in the columns' order.
+    arm = _Arm([0.1, -0.2, 0.3])
+    side = _side(arm)
+    side.sense()
+    side.incoming({j: PeerMessage(0.05, 0.01) for j in JOINTS3})
+    outs = side.control()
+    cmd = [o.current for o in outs]
+    lim = side.limit(cmd)
+    kw = dict(compute_ms=0.2, jitter_ms=0.1, deadline_miss=1, stale_input=1,
+              safety_state=2, key_epoch=3)
+    assert side.row_values(4, cmd, lim, outs, **kw) == side.row(4, cmd, lim, outs, **kw).values()
+    none = side.row_values(4, cmd, lim, None)
+    assert none == side.row(4, cmd, lim, None).values()
+    assert math.isnan(none[StepRow.columns(JOINTS3).index("tau_e_elbow")])
+    assert side.theta == (0.1, -0.2, 0.3)  # the side's state, read-only copies

@@ -43,6 +43,7 @@ __all__ = [
     "XI_THETA_PEER",
     "JointController",
     "JointOutput",
+    "KeyedController",
     "PeerMessage",
     "PooledController",
     "Role",
@@ -136,4 +137,15 @@ class PooledController(JointController, Protocol):
 
     def refill(self, next_step: int | None = None) -> None:
         """Precompute the randomizers of the coming period(s)."""
+        ...
+
+
+@runtime_checkable
+class KeyedController(JointController, Protocol):
+    """A controller whose Φ and ξ are under a key with an epoch (the encrypted one); a
+    plaintext controller has none (its records carry epoch 0)."""
+
+    @property
+    def epoch(self) -> int:
+        """Epoch of this side's key that Φ and ξ are currently encrypted under."""
         ...

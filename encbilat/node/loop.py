@@ -551,6 +551,11 @@ class RealtimeNode:
         # the current keys (a new Enc(Φ) is prepared, the keys do not change).
         self._build_controllers()
 
+    def _sensed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The side's θ_k, ω_k, f̂_k as arrays (the hold's vector arithmetic)."""
+        side = self.side
+        return np.array(side.theta), np.array(side.omega), np.array(side.f_hat)
+
     def _hold_currents(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
                        ) -> np.ndarray:
         comp = f_hat / self.setup.torque_constant  # gravity + spring + friction compensation
@@ -699,11 +704,8 @@ class RealtimeNode:
                 t_start = time.perf_counter()
                 c_start = time.thread_time_ns()
                 jitter = t_start - deadline
-                side.sense(gap_periods)
+                theta = side.sense(gap_periods)  # lists: arrays only for a hold (_sensed)
                 gap_periods = 1
-                theta = np.array(side.theta)
-                omega = np.array(side.omega)
-                f_hat = np.array(side.f_hat)
                 state = self.monitor.state
                 cmd: list[float] = [0.0] * n_joints
                 outs = None
@@ -715,9 +717,9 @@ class RealtimeNode:
                     # No peer input yet: stepping Φ on a made-up θ_peer = 0 would kick the
                     # error states. Hold still (on the brake in the pre-roll) until it comes.
                     if k >= pre:
-                        cmd = self._hold_currents(theta, omega, f_hat).tolist()
+                        cmd = self._hold_currents(*self._sensed()).tolist()
                 elif state == SafetyState.RUNNING and self._resync is not None:
-                    cmd = self._resync_step(theta, omega, f_hat).tolist()
+                    cmd = self._resync_step(*self._sensed()).tolist()
                 elif state == SafetyState.RUNNING:
                     if self._bumpless:
                         # First step after a resume: e = θ_peer − θ_own, ė = 0, and the
@@ -725,7 +727,7 @@ class RealtimeNode:
                         self._bumpless = False
                         for j, joint in enumerate(self.joints):
                             self._ctrl[joint].restart(  # type: ignore[attr-defined]
-                                float(theta[j]), self._observers.get(joint, (0.0, 0.0, 0.0)))
+                                theta[j], self._observers.get(joint, (0.0, 0.0, 0.0)))
                     try:
                         outs = side.control()
                         cmd = [o.current for o in outs]
@@ -734,7 +736,7 @@ class RealtimeNode:
                         self._fault(f"decoded value beyond its bound: {exc}")
                         state = self.monitor.state
                 if state == SafetyState.SAFE_HOLD:
-                    cmd = self._hold_currents(theta, omega, f_hat).tolist()
+                    cmd = self._hold_currents(*self._sensed()).tolist()
                 elif state in (SafetyState.ESTOP, SafetyState.STOPPED):
                     cmd = [0.0] * n_joints
                 lim = side.limit(cmd)
@@ -766,11 +768,11 @@ class RealtimeNode:
                 if lim.saturated:
                     self.counters["saturation_steps"] += 1
                 if k >= pre:
-                    row = side.row(k - pre, cmd, lim, outs, compute_ms=compute * 1e3,
-                                   jitter_ms=jitter * 1e3, deadline_miss=int(miss),
-                                   stale_input=int(stale), safety_state=state.code,
-                                   key_epoch=self._epoch())
-                    values_row = row.values()
+                    values_row = side.row_values(
+                        k - pre, cmd, lim, outs, compute_ms=compute * 1e3,
+                        jitter_ms=jitter * 1e3, deadline_miss=int(miss),
+                        stale_input=int(stale), safety_state=state.code,
+                        key_epoch=self._epoch())
                     self.record.append_row(values_row)
                     batch.append(values_row)
                 # ---- between periods: everything that does not need the newest reading

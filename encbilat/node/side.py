@@ -20,9 +20,10 @@ Each period yields one :class:`~encbilat.steprow.StepRow` (:meth:`Side.row`).
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from itertools import repeat
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -35,11 +36,14 @@ from encbilat.steprow import JOINTS, StepRow
 __all__ = ["JOINTS", "Limited", "Side", "StepRow"]
 
 _NAN = math.nan
+_call = operator.call
+_pd_step = PseudoDerivative.step
+_flat = StepRow.flat
 
 
-@dataclass(frozen=True, slots=True)
-class Limited:
-    """What :meth:`Side.limit` made of the commanded currents."""
+class Limited(NamedTuple):
+    """What :meth:`Side.limit` made of the commanded currents (a tuple: made every
+    period, cheaper than a frozen dataclass)."""
 
     applied: tuple[float, ...]  # per joint, after the limits
     sat: tuple[int, ...]  # per joint: 1 if the applied current differs from the command
@@ -83,29 +87,39 @@ class Side:
         self.arm = arm
         self.joints = tuple(joints)
         self.T = period_s
-        n = len(self.joints)
+        n = self._n = len(self.joints)
         self.controllers: dict[str, JointController] = {}
         self._ctrl: list[JointController] = []
         self.set_controllers(controllers)
         self._f = [f_hat[j] for j in self.joints]
         self._pd = [PseudoDerivative(g_p[j], period_s) for j in self.joints]
-        self._imax = np.array([float(current_max[j]) for j in self.joints])
-        self._amin = np.full(n, -np.inf) if angle_min is None else \
-            np.array([float(angle_min[j]) for j in self.joints])
-        self._amax = np.full(n, np.inf) if angle_max is None else \
-            np.array([float(angle_max[j]) for j in self.joints])
-        self._imax_l = self._imax.tolist()
-        self._amin_l = self._amin.tolist()
-        self._amax_l = self._amax.tolist()
-        self._out = np.zeros(n)  # the currents written to the arm
-        self.theta = np.zeros(n)
-        self.omega = np.zeros(n)
-        self.f_hat = np.zeros(n)
+        # Per-joint state as lists of Python floats: for a handful of joints a scalar loop
+        # is several times faster than numpy calls on tiny arrays, and this runs every
+        # period on both sides. Arrays are made only where a caller needs one.
+        self._imax = [float(current_max[j]) for j in self.joints]
+        self._amin = [-math.inf] * n if angle_min is None else \
+            [float(angle_min[j]) for j in self.joints]
+        self._amax = [math.inf] * n if angle_max is None else \
+            [float(angle_max[j]) for j in self.joints]
         self._has_last = False
-        # the same values as Python floats, for the scalar controllers and the row
-        self._th: list[float] = [0.0] * n
-        self._w: list[float] = [0.0] * n
-        self._fh: list[float] = [0.0] * n
+        self._th: list[float] = [0.0] * n  # θ_k
+        self._w: list[float] = [0.0] * n  # ω_k
+        self._fh: list[float] = [0.0] * n  # f̂(θ_k, ω_k)
+
+    @property
+    def theta(self) -> tuple[float, ...]:
+        """θ_k per joint (rad), from the last :meth:`sense`."""
+        return tuple(self._th)
+
+    @property
+    def omega(self) -> tuple[float, ...]:
+        """ω_k per joint (rad/s), from the last :meth:`sense`."""
+        return tuple(self._w)
+
+    @property
+    def f_hat(self) -> tuple[float, ...]:
+        """f̂(θ_k, ω_k) per joint (Nm), from the last :meth:`sense`."""
+        return tuple(self._fh)
 
     def set_controllers(self, controllers: Mapping[str, JointController]) -> None:
         """Replace the joint controllers (a node rebuilds them after a resume; it starts
@@ -115,46 +129,51 @@ class Side:
             raise ConfigError(f"{self.role}: no controller for joint(s) {missing}")
         self.controllers = dict(controllers)
         self._ctrl = [self.controllers[j] for j in self.joints if j in self.controllers]
+        # bound methods, mapped over the joints each period (no per-call attribute look-up)
+        self._out_fns = [c.outgoing for c in self._ctrl]
+        self._in_fns = [c.incoming for c in self._ctrl]
+        self._step_fns = [c.step for c in self._ctrl]
 
     # ---------------------------------------------------------------- sense
-    def sense(self, gap_periods: int = 1) -> npt.NDArray[np.float64]:
-        """Read θ_k from the arm, compute ω_k and f̂_k(θ_k, ω_k); returns θ_k.
+    def sense(self, gap_periods: int = 1) -> list[float]:
+        """Read θ_k from the arm, compute ω_k and f̂_k(θ_k, ω_k); returns θ_k (a list the
+        side keeps: do not modify it).
 
         ``gap_periods`` > 1 (periods were skipped on real hardware): ω is the mean speed
         over the real elapsed time and the derivative filters restart there, instead of
         seeing the whole gap as one step.
         """
-        theta = self.theta
-        theta[:] = self.arm.read_angles()
-        th = theta.tolist()
+        raw = self.arm.read_angles()
+        th = raw.tolist() if type(raw) is np.ndarray else [float(a) for a in raw]
+        if len(th) != self._n:
+            raise ConfigError(f"{self.role}: the arm read {len(th)} angles for the joints "
+                              f"{list(self.joints)}")  # fmt: skip
         if gap_periods > 1 and self._has_last:
             dt = gap_periods * self.T
             w = [(a - b) / dt for a, b in zip(th, self._th)]
             for pd, a, b in zip(self._pd, th, w):
                 pd.reset(a, b)
         else:
-            w = [pd.step(a) for pd, a in zip(self._pd, th)]
+            w = list(map(_pd_step, self._pd, th))
         self._has_last = True
-        fh = [f(a, b) for f, a, b in zip(self._f, th, w)]
-        self.omega[:] = w
-        self.f_hat[:] = fh
-        self._th, self._w, self._fh = th, w, fh
-        return theta
+        self._th, self._w = th, w
+        self._fh = list(map(_call, self._f, th, w))
+        return th
 
     # ---------------------------------------------------------------- link side
     def outgoing(self, step: int | None) -> dict[str, PeerMessage]:
         """θ_k and τ̂_e per joint for the peer (encrypted: under the peer's key)."""
-        return {j: c.outgoing(a, step) for j, c, a in zip(self.joints, self._ctrl, self._th)}
+        return dict(zip(self.joints, map(_call, self._out_fns, self._th, repeat(step))))
 
     def incoming(self, peer: Mapping[str, PeerMessage]) -> None:
         """Feed the peer's messages to the joint controllers (encrypted: decrypt them)."""
-        for j, c in zip(self.joints, self._ctrl):
-            c.incoming(peer[j])
+        for fn, j in zip(self._in_fns, self.joints):
+            fn(peer[j])
 
     # ---------------------------------------------------------------- control
     def control(self) -> list[JointOutput]:
         """Step every joint's controller on (θ_k, ω_k, f̂_k); the outputs in joint order."""
-        return [c.step(a, b, f) for c, a, b, f in zip(self._ctrl, self._th, self._w, self._fh)]
+        return list(map(_call, self._step_fns, self._th, self._w, self._fh))
 
     def limit(self, commanded: Sequence[float] | npt.NDArray[np.float64]) -> Limited:
         """The plant-side limits, the ONE place they are applied.
@@ -162,13 +181,10 @@ class Side:
         A non-finite command becomes 0; the current is clipped at ±rated; at a joint
         range limit, current that pushes further out is refused (0).
         """
-        # A scalar loop: for a handful of joints it is several times faster than numpy
-        # calls on tiny arrays, and this runs every period on both sides.
         applied: list[float] = []
         sat: list[int] = []
         saturated = joint_limit = nonfinite = False
-        for c, m, th, lo, hi in zip(commanded, self._imax_l, self._th, self._amin_l,
-                                    self._amax_l):  # fmt: skip
+        for c, m, th, lo, hi in zip(commanded, self._imax, self._th, self._amin, self._amax):
             c = float(c)
             a = c
             if not math.isfinite(a):
@@ -183,11 +199,10 @@ class Side:
             sat.append(int(a != c))
         return Limited(tuple(applied), tuple(sat), saturated, joint_limit, nonfinite)
 
-    def apply(self, currents: Sequence[float] | npt.NDArray[np.float64]) -> None:
-        """Write the (limited) currents to the arm (one array over the joints)."""
-        out = self._out
-        out[:] = currents
-        self.arm.write_currents(out)
+    def apply(self, currents: Sequence[float]) -> None:
+        """Write the (limited) currents to the arm, one value per joint in joint order
+        (the driver gets them as one sequence, as its protocol allows)."""
+        self.arm.write_currents(currents)
 
     def row(
         self,
@@ -210,3 +225,32 @@ class Side:
             limited.applied, tuple([float(c) for c in commanded]), tau_e,
             tau_d, delta, tuple(self._fh), sat=limited.sat, **fields_,
         )  # fmt: skip
+
+    def row_values(
+        self,
+        step: int,
+        commanded: Sequence[float],
+        limited: Limited,
+        outputs: Sequence[JointOutput] | None = None,
+        compute_ms: float = _NAN,
+        jitter_ms: float = _NAN,
+        deadline_miss: int = 0,
+        stale_input: int = 0,
+        safety_state: int = 0,
+        key_epoch: int = 0,
+    ) -> tuple[Any, ...]:
+        """``row(...).values()`` without building the :class:`StepRow`: the per-period
+        path of both drivers (one tuple in :meth:`StepRow.columns` order)."""
+        tau_e: Sequence[float]
+        tau_d: Sequence[float]
+        delta: Sequence[float]
+        if outputs is None:
+            tau_e = tau_d = delta = (_NAN,) * self._n
+        else:
+            tau_e = [o.tau_e for o in outputs]
+            tau_d = [o.tau_d for o in outputs]
+            delta = [o.delta for o in outputs]
+        # positional: a keyword call costs more than the rest of this method
+        return _flat(step, step * self.T, self._th, self._w, limited.applied, commanded,
+                     tau_e, tau_d, delta, self._fh, compute_ms, limited.sat, jitter_ms,
+                     deadline_miss, stale_input, safety_state, key_epoch)  # fmt: skip

@@ -32,7 +32,13 @@ from typing import Any
 
 from encbilat.control.bilateral import controller_matrix, signal_bounds
 from encbilat.control.factory import JOINTS, SideKeys, build_side_controllers
-from encbilat.control.interface import JointController, PeerMessage, Role
+from encbilat.control.interface import (
+    JointController,
+    KeyedController,
+    PeerMessage,
+    PooledController,
+    Role,
+)
 from encbilat.control.params import CONTROLLER_PARAMS, F_MAX
 from encbilat.errors import ConfigError
 from encbilat.link.peer import StepTransport, StepTransportPairFactory, memory_pair
@@ -106,9 +112,12 @@ class SideCore:
         self.T = period_s
         self._last_peer: dict[str, PeerMessage] | None = None
         # encrypted controllers: randomizer pools refilled between steps (off the clock)
-        self._refills = [c.refill for c in controllers.values()  # type: ignore[attr-defined]
-                         if callable(getattr(c, "refill", None))]  # fmt: skip
-        self._first = next(iter(controllers.values()))
+        self._refills = [c.refill for c in controllers.values()
+                         if isinstance(c, PooledController)]  # fmt: skip
+        first = next(iter(controllers.values()))
+        # this side's own key epoch is in the record (0 in plaintext: no key)
+        self._keyed = first if isinstance(first, KeyedController) else None
+        self.sat: tuple[int, ...] = (0,) * len(joints)  # the last step's saturation flags
         #: CPU time (ns) per phase: online (outgoing + steps), unmask (incoming), refill
         self.phase_ns: dict[str, int] = {"online": 0, "unmask": 0, "refill": 0}
 
@@ -131,10 +140,12 @@ class SideCore:
         self.phase_ns["online"] += _cpu_ns() - t0
         return out
 
-    def actuate(self, step: int, peer: dict[str, PeerMessage] | None) -> StepRow:
+    def actuate(self, step: int, peer: dict[str, PeerMessage] | None) -> tuple[Any, ...]:
         """Feed the peer's messages, step the controllers, limit and write the currents.
 
         ``peer`` None (nothing arrived) holds the last input and flags ``stale_input``.
+        Returns the record row's values in :meth:`StepRow.columns` order (``sat`` keeps
+        this step's saturation flags).
         """
         stale = 0
         if peer is None:
@@ -160,9 +171,13 @@ class SideCore:
                 f"{self.role}: controller produced a non-finite current at step {step}"
             )
         side.apply(lim.applied)
-        epoch = getattr(self._first, "epoch", 0)  # this side's own key epoch (0 in plaintext)
-        return side.row(step, cmd, lim, outs, compute_ms=sum(o.compute_s for o in outs) * 1e3,
-                        stale_input=stale, key_epoch=epoch)  # fmt: skip
+        self.sat = lim.sat
+        compute_s = 0.0
+        for o in outs:
+            compute_s += o.compute_s
+        epoch = 0 if self._keyed is None else self._keyed.epoch
+        return side.row_values(step, cmd, lim, outs, compute_ms=compute_s * 1e3,
+                               stale_input=stale, key_epoch=epoch)
 
 
 def _motion(sc: Scenario, joint: Joint, name: str) -> float:
@@ -438,15 +453,15 @@ def run_trial(
             ep_f.send(k, mf)
             row_l = leader.actuate(k, _recv_step(ep_l, k))
             row_f = follower.actuate(k, _recv_step(ep_f, k))
-            rec_l.append_step(row_l)
-            rec_f.append_step(row_f)
+            rec_l.append_row(row_l)
+            rec_f.append_row(row_f)
             # the hand's target for this period is sampled inside advance(); record it after
             arm_l.advance(T)
             arm_f.advance(T)
             sink = 0.0
             contact = 0
             if block is not None:
-                pen = block.penetration(row_f.theta[block_idx])
+                pen = block.penetration(follower.side.theta[block_idx])
                 sink = math.degrees(pen)
                 contact = 1 if pen > 0.0 else 0
                 if contact != in_contact:
@@ -460,7 +475,7 @@ def run_trial(
                 targets.append(tgt[0])
                 push += tgt[2]
             extras_rows.append((*targets, push, contact, sink))
-            sat = row_l.sat + row_f.sat
+            sat = leader.sat + follower.sat
             if sat != sat_prev:
                 if any(s and not p for s, p in zip(sat, sat_prev)):
                     events.append({"step": k, "t": k * T, "event": "saturation",
