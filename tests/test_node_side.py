@@ -121,3 +121,18 @@ def test_row_values_is_the_row_flattened() -> None:
     assert none == side.row(4, cmd, lim, None).values()
     assert math.isnan(none[StepRow.columns(JOINTS3).index("tau_e_elbow")])
     assert side.theta == (0.1, -0.2, 0.3)  # the side's state, read-only copies
+
+
+def test_limits_nonfinite_and_unranged() -> None:
+    arm = _Arm([5.0, 0.0, 0.0])
+    phi = controller_matrix(SEED_YAW, 0.02)
+    side = Side("leader", arm, {j: PlainJointController(phi, "leader") for j in JOINTS3},
+                {j: (lambda th, w: 0.0) for j in JOINTS3}, 0.02,
+                {j: SEED_YAW.g_p for j in JOINTS3},
+                current_max={j: 1.0 for j in JOINTS3}, joints=JOINTS3)  # no angle limits
+    side.sense()
+    lim = side.limit([math.inf, -math.inf, 0.5])
+    assert lim.applied == (0.0, 0.0, 0.5) and lim.nonfinite and not lim.saturated
+    lim = side.limit([0.3, -3.0, 1.0])  # far outside any range: no range guard here
+    assert lim.applied == (0.3, -1.0, 1.0) and lim.sat == (0, 1, 0)
+    assert lim.saturated and not lim.joint_limit

@@ -101,6 +101,7 @@ class Side:
             [float(angle_min[j]) for j in self.joints]
         self._amax = [math.inf] * n if angle_max is None else \
             [float(angle_max[j]) for j in self.joints]
+        self._ranged = angle_min is not None or angle_max is not None
         self._has_last = False
         self._th: list[float] = [0.0] * n  # θ_k
         self._w: list[float] = [0.0] * n  # ω_k
@@ -184,19 +185,20 @@ class Side:
         applied: list[float] = []
         sat: list[int] = []
         saturated = joint_limit = nonfinite = False
+        ranged = self._ranged
         for c, m, th, lo, hi in zip(commanded, self._imax, self._th, self._amin, self._amax):
-            c = float(c)
-            a = c
-            if not math.isfinite(a):
-                a, nonfinite = 0.0, True
-            if a > m:
-                a, saturated = m, True
-            elif a < -m:
-                a, saturated = -m, True
-            if (th <= lo and a < 0.0) or (th >= hi and a > 0.0):
+            a = c = float(c)
+            if not -m <= a <= m:  # the common case skips the rest (NaN lands here too)
+                if not math.isfinite(a):
+                    a, nonfinite = 0.0, True
+                elif a > m:
+                    a, saturated = m, True
+                else:
+                    a, saturated = -m, True
+            if ranged and ((th <= lo and a < 0.0) or (th >= hi and a > 0.0)):
                 a, joint_limit = 0.0, True
             applied.append(a)
-            sat.append(int(a != c))
+            sat.append(0 if a == c else 1)
         return Limited(tuple(applied), tuple(sat), saturated, joint_limit, nonfinite)
 
     def apply(self, currents: Sequence[float]) -> None:

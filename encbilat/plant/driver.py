@@ -220,7 +220,7 @@ def current_vector(n: int, i: npt.ArrayLike, more: tuple[float, ...]) -> list[fl
         vals = [float(i), *(float(v) for v in more)]  # type: ignore[arg-type]
     elif type(i) is list or type(i) is tuple:
         # the Side's per-period call: floats already, no array round trip
-        vals = [float(v) for v in i]
+        vals = list(map(float, i))
     else:
         a = np.asarray(i, dtype=np.float64).reshape(-1)
         vals = a.tolist()
