@@ -304,7 +304,7 @@ def login_source(conn: Any) -> str:
     """
     import ipaddress
 
-    client = getattr(conn, "client", None)
+    client = conn.client  # None for a client without a TCP peer (ASGI test clients)
     host = client.host if client else "unknown"
     try:
         ip = ipaddress.ip_address(host)

@@ -37,18 +37,18 @@ from typing import Any
 
 from encbilat.control.bilateral import controller_matrix
 from encbilat.control.factory import SideKeys, build_side_controllers
-from encbilat.control.params import CONTROLLER_PARAMS
+from encbilat.control.interface import PooledController
 from encbilat.control.preflight import xi_bounds
 from encbilat.crypto import KeyPair, generate_group, get_group
 from encbilat.crypto.overflow import check_overflow
-from encbilat.plant.arm import DEFAULT_ARM
+from encbilat.plant.arm import ArmParams
+from encbilat.plant.presets import resolve_arm
 
 __all__ = ["clear_cache", "estimate", "measure_ms"]
 
-JOINTS = ("yaw", "pitch")
 CACHE_TTL_S = 600.0
 _WARMUP = 2  # periods that fill caches and pools first: not counted
-_CACHE: dict[tuple[str, str | None, tuple[str, ...]], dict[str, Any]] = {}
+_CACHE: dict[tuple[str, str | None, str, tuple[str, ...]], dict[str, Any]] = {}
 _LOCK = threading.Lock()
 
 
@@ -64,30 +64,35 @@ def _group_for(name: str) -> Any:
     return get_group(name)
 
 
-def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS,
+def measure_ms(mode: str, group: str | None, *, arm: str | ArmParams | dict = "seed",
                periods: int = 12, period_s: float = 0.01) -> dict[str, Any]:
-    """Time the per-period crypto of one side on this machine (not cached).
+    """Time the per-period crypto of one side on this machine (not cached), for every
+    joint of ``arm`` (a preset name, an arm object or ``ArmParams``; default the seed's).
 
     Returns ``per_period_ms`` (lower quartile over ``periods`` periods of the slower side),
     ``max_ms``, ``samples`` and ``setup_ms`` (key generation and Enc(Φ), paid once
     before the trial starts).
     """
-    phis = {j: controller_matrix(CONTROLLER_PARAMS[j], period_s) for j in joints}
+    spec = resolve_arm(arm)
+    joints = spec.names
+    params = spec.controller_params
+    phis = {j: controller_matrix(params[j], period_s) for j in joints}
     t_setup = time.perf_counter()
     if mode == "encrypted":
         grp = _group_for(str(group))
         kl, kf = KeyPair.generate(grp, epoch=0), KeyPair.generate(grp, epoch=0)
-        bounds = {j: xi_bounds(CONTROLLER_PARAMS[j], period_s, DEFAULT_ARM.limits[j])
-                  for j in joints}
+        bounds = {j: xi_bounds(params[j], period_s, spec.limits[j]) for j in joints}
         kw: dict[str, Any] = {"xi_bounds": bounds}
         gam = _gammas(phis, bounds, grp)
         kw.update(gamma_c=gam, gamma_p=gam)
-        ctrl = {"leader": build_side_controllers("encrypted", "leader", phis,
+        ctrl = {"leader": build_side_controllers("encrypted", "leader", phis, joints=joints,
                                                  keys=SideKeys(kl, kf.public), **kw),
                 "follower": build_side_controllers("encrypted", "follower", phis,
-                                                   keys=SideKeys(kf, kl.public), **kw)}
+                                                   joints=joints, keys=SideKeys(kf, kl.public),
+                                                   **kw)}
     else:
-        ctrl = {r: build_side_controllers("plain", r, phis) for r in ("leader", "follower")}
+        ctrl = {r: build_side_controllers("plain", r, phis, joints=joints)
+                for r in ("leader", "follower")}
     setup_ms = (time.perf_counter() - t_setup) * 1e3
     theta = {"leader": 0.1, "follower": 0.09}
     times: dict[str, list[float]] = {"leader": [], "follower": []}
@@ -100,14 +105,14 @@ def measure_ms(mode: str, group: str | None, *, joints: tuple[str, ...] = JOINTS
                 c.incoming(msgs[peer][j])
                 c.step(theta[role], 0.0, 0.0)
                 c.outgoing(theta[role])
-                refill = getattr(c, "refill", None)
-                if refill is not None:
-                    refill()
+                if isinstance(c, PooledController):
+                    c.refill()
             if k >= _WARMUP:
                 times[role].append((time.perf_counter() - t0) * 1e3)
     per_side = {r: float(statistics.quantiles(v, n=4)[0]) if len(v) > 1 else v[0]
                 for r, v in times.items()}
     return {"per_period_ms": max(per_side.values()), "per_side_ms": per_side,
+            "joints": list(joints),
             "max_ms": max(max(v) for v in times.values()), "samples": periods,
             "setup_ms": setup_ms}
 
@@ -122,16 +127,19 @@ def _gammas(phis: dict[str, Any], bounds: dict[str, Any], grp: Any) -> float:
 
 
 def estimate(*, mode: str, group: str | None, period_s: float, budget: float = 0.9,
-             joints: tuple[str, ...] = JOINTS, periods: int = 12, refresh: bool = False
+             arm: str | ArmParams | dict = "seed", periods: int = 12, refresh: bool = False
              ) -> dict[str, Any]:
-    """The preflight verdict for a real-time config (measured once per key, then cached).
+    """The preflight verdict for a real-time config (measured once per key, then cached)
+    on the run's arm (every joint's controllers; default the seed's two joints).
 
     ``refresh`` measures again (e.g. after the machine's load changed).
 
     Returns a JSON-able dict: ``per_period_ms``, ``period_ms``, ``budget``,
     ``feasible``, ``shortest_feasible_period_s``, ``cached``, ``group``, ``mode``.
     """
-    key = (mode, group if mode == "encrypted" else None, tuple(joints))
+    spec = resolve_arm(arm)
+    joints = spec.names
+    key = (mode, group if mode == "encrypted" else None, spec.name, joints)
     period_ms = float(period_s) * 1e3
     with _LOCK:
         hit = None if refresh else _CACHE.get(key)
@@ -139,11 +147,11 @@ def estimate(*, mode: str, group: str | None, period_s: float, budget: float = 0
         hit = None
     cached = hit is not None
     if hit is None:
-        hit = {**measure_ms(mode, key[1], joints=tuple(joints), periods=periods),
+        hit = {**measure_ms(mode, key[1], arm=spec, periods=periods),
                "confirmed": False, "measured_at": time.time()}
     if hit["per_period_ms"] > budget * period_ms and not hit["confirmed"]:
         # Before a refusal, measure again; the lower estimate counts (noise only adds).
-        again = measure_ms(mode, key[1], joints=tuple(joints), periods=periods)
+        again = measure_ms(mode, key[1], arm=spec, periods=periods)
         if again["per_period_ms"] < hit["per_period_ms"]:
             hit = {**again, "measured_at": time.time()}
         hit["confirmed"] = True
@@ -153,7 +161,7 @@ def estimate(*, mode: str, group: str | None, period_s: float, budget: float = 0
     cost = float(hit["per_period_ms"])
     shortest = math.ceil(cost / budget * 2.0) / 2.0 / 1e3  # ms, rounded up to 0.5 ms
     return {
-        "mode": mode, "group": key[1], "joints": list(joints),
+        "mode": mode, "group": key[1], "arm": spec.name, "joints": list(joints),
         "per_period_ms": round(cost, 4), "max_ms": round(float(hit["max_ms"]), 4),
         "per_side_ms": {r: round(v, 4) for r, v in hit["per_side_ms"].items()},
         "setup_ms": round(float(hit["setup_ms"]), 1), "samples": hit["samples"],

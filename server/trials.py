@@ -188,9 +188,8 @@ class EncbilatTrialBackend:
                                     Path(tmp) / "trajectory.csv")
             result = trial.run_trial(cfg, progress=progress, stop=stop)
         columns, data = record_to_array(result.record)
-        events = [dict(e) if isinstance(e, dict) else {
-            "step": getattr(e, "step", None), "kind": getattr(e, "kind", "event"),
-            "detail": getattr(e, "detail", None)} for e in (result.events or [])]
-        keys = list(getattr(result, "keys", None) or [])
-        return TrialOutput(columns=columns, data=data, metrics=dict(result.metrics or {}),
-                           events=events, stopped=stop.is_set(), keys=keys)
+        # a TrialResult: events are JSON-able dicts; a lock-step trial announces no keys
+        # (its key pairs live only inside run_trial)
+        events = [dict(e) for e in result.events]
+        return TrialOutput(columns=columns, data=data, metrics=dict(result.metrics),
+                           events=events, stopped=stop.is_set(), keys=[])

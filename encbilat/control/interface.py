@@ -46,6 +46,7 @@ __all__ = [
     "KeyedController",
     "PeerMessage",
     "PooledController",
+    "ResumableController",
     "Role",
 ]
 
@@ -148,4 +149,25 @@ class KeyedController(JointController, Protocol):
     @property
     def epoch(self) -> int:
         """Epoch of this side's key that Φ and ξ are currently encrypted under."""
+        ...
+
+
+@runtime_checkable
+class ResumableController(JointController, Protocol):
+    """A controller a node can hold and resume bumplessly (both implementations): its
+    decrypted state, the latest peer angle and a restart from given observers."""
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        """The controller state x_k = [e, ė, q, z, i] (decrypted on the plant side)."""
+        ...
+
+    @property
+    def peer_theta(self) -> float | None:
+        """θ_peer of the latest peer message (None before the first one)."""
+        ...
+
+    def restart(self, theta_own: float, observers: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                ) -> None:
+        """Bumpless restart after a hold: e = θ_peer − θ_own, ė = 0, (q, z, i) given."""
         ...

@@ -155,7 +155,7 @@ def group_fingerprint(group: Group | None) -> bytes:
         return bytes(FINGERPRINT_BYTES)
     n = int(group.byte_length)
     p = int(group.p)
-    g = int(getattr(group, "g", 0))
+    g = int(group.g)
     return hashlib.sha256(
         b"encbilat group v1\x00" + p.to_bytes(n, "big") + g.to_bytes(n, "big")
     ).digest()
@@ -375,22 +375,22 @@ def _check_uint(name: str, value: int, maximum: int) -> int:
     return value
 
 
-def _public_key_bytes(public_key: Any, config: LinkConfig, epoch: int) -> bytes:
+def _public_key_bytes(public_key: PublicKey | None, config: LinkConfig, epoch: int) -> bytes:
     if config.mode == "plain":
         if public_key is not None:
             raise ConfigError("plain mode sends no public key; pass public_key=None")
         return b""
     if public_key is None:
         raise ConfigError("encrypted mode needs the sender's PublicKey in hello/key-announce")
-    pk_group = getattr(public_key, "group", None)
-    if pk_group is not None and (int(pk_group.p), int(pk_group.g)) != (
-        int(config.group.p), int(config.group.g)
-    ):
+    if not isinstance(public_key, PublicKey):
+        raise ConfigError(f"public_key: expected a PublicKey, got {type(public_key).__name__}")
+    pk_group, group = public_key.group, config.group
+    if group is None or (int(pk_group.p), int(pk_group.g)) != (int(group.p), int(group.g)):
         raise ConfigError(
-            f"public key is in group {getattr(pk_group, 'name', '?')}, the session uses "
-            f"{getattr(config.group, 'name', '?')}; both nodes must use the session's group"
+            f"public key is in group {pk_group.name}, the session uses "
+            f"{group.name if group is not None else None}; both nodes must use the session's group"
         )
-    if int(getattr(public_key, "epoch", epoch)) != epoch:
+    if int(public_key.epoch) != epoch:
         raise ConfigError(
             f"public key has epoch {public_key.epoch}, the packet announces epoch {epoch}"
         )

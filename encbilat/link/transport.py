@@ -23,6 +23,7 @@ __all__ = [
     "MAX_DATAGRAM",
     "DatagramTransport",
     "InMemoryTransport",
+    "SocketTransport",
     "UdpTransport",
     "resolve_udp_address",
 ]
@@ -48,6 +49,18 @@ class DatagramTransport(Protocol):
 
     def close(self) -> None:
         """Release resources; further sends are dropped."""
+        ...
+
+
+@runtime_checkable
+class SocketTransport(DatagramTransport, Protocol):
+    """A transport on a socket (:class:`UdpTransport`): a descriptor to wait on, and a
+    count of datagrams dropped for coming from another address than the peer's."""
+
+    foreign: int
+
+    def fileno(self) -> int:
+        """The socket's descriptor (for ``select``)."""
         ...
 
 

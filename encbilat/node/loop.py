@@ -52,16 +52,29 @@ from typing import Any
 import numpy as np
 
 from encbilat.control.factory import SideKeys, build_side_controllers
-from encbilat.control.interface import JointController, PeerMessage
+from encbilat.control.interface import (
+    JointController,
+    PeerMessage,
+    PooledController,
+    ResumableController,
+)
 from encbilat.control.plain import PlainJointController
 from encbilat.crypto import KeyPair
-from encbilat.errors import DecodeBoundError, EncbilatError, KeyEpochError, SafetyFault
+from encbilat.errors import (
+    ConfigError,
+    DecodeBoundError,
+    EncbilatError,
+    KeyEpochError,
+    SafetyFault,
+)
 from encbilat.link import LinkConfig, LinkReceiver, LinkSender, PacketType
+from encbilat.link.transport import SocketTransport
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
 from encbilat.node.rotation import KeyRotation, RotationState
 from encbilat.node.safety import SafetyMonitor, SafetyState
 from encbilat.node.side import Side
+from encbilat.plant.driver import BrakedArm, SimulationFlag
 from encbilat.record import NodeRecordBuilder, node_columns
 from encbilat.steprow import JOINTS
 
@@ -116,7 +129,7 @@ class RealtimeNode:
         self.channel = channel
         self.group = group
         self.monitor = SafetyMonitor(node=self.role)
-        n_joints = len(tuple(getattr(setup, "joints", JOINTS)))
+        n_joints = len(setup.joints)
         link_cfg = LinkConfig(session_id=config.session_id, mode=config.mode,
                               group=group if config.mode == "encrypted" else None,
                               max_age_steps=config.stale_steps, joints=n_joints)
@@ -124,7 +137,7 @@ class RealtimeNode:
         self.rx = LinkReceiver(link_secret, link_cfg, self.role)
         self.counters: Counter[str] = Counter()
         #: the arm's joint names (record and packet order)
-        self.joints: tuple[str, ...] = tuple(getattr(setup, "joints", JOINTS))
+        self.joints: tuple[str, ...] = tuple(setup.joints)
         lim = setup.limits
         # The period's phases (sense, controllers, limits, actuate, outgoing): the same
         # Side the lock-step runner steps; the controllers come with the handshake.
@@ -141,6 +154,7 @@ class RealtimeNode:
         self._keypair: Any = None
         self._peer_pk: Any = None
         self._ctrl: dict[str, JointController] = {}
+        self._pooled: list[PooledController] = []  # the controllers with randomizer pools
         self._k = 0
         self._last_peer_data_step = -1
         self._last_peer_rx_k = -1
@@ -178,7 +192,8 @@ class RealtimeNode:
         """Receiver counts (accepted, one per rejection reason) plus ``foreign``:
         datagrams from a source address other than the peer's, dropped by the UDP
         transport before the MAC check."""
-        return {**self.rx.stats(), "foreign": int(getattr(self.transport, "foreign", 0))}
+        t = self.transport
+        return {**self.rx.stats(), "foreign": t.foreign if isinstance(t, SocketTransport) else 0}
     def command(self, cmd: dict) -> None:
         """Queue a supervisor command (thread-safe); e-stop takes effect next period."""
         if cmd.get("cmd") == "estop":
@@ -288,6 +303,7 @@ class RealtimeNode:
             gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True,
             joints=self.joints)
         self.side.set_controllers(self._ctrl)
+        self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
 
     # ------------------------------------------------------------------ rotation
     def _start_rotation(self) -> None:
@@ -570,7 +586,7 @@ class RealtimeNode:
             self._hold_angles = theta.copy()
             self._hold_ctrl = {}
             for j, joint in enumerate(self.joints):
-                _, _, q, z, i = getattr(self._ctrl[joint], "state", (0.0,) * 5)
+                _, _, q, z, i = _resumable(self._ctrl[joint]).state
                 # Same estimates τ̂_d = q − J g_d ω, τ̂_e = z − J g_r ω under the hold's J.
                 dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
                 prm = self.setup.params[joint]
@@ -602,7 +618,7 @@ class RealtimeNode:
         ramp = self._resync
         assert ramp is not None
         cmd = self._hold_currents(theta, omega, f_hat)
-        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in self.joints]
+        peer = [_resumable(self._ctrl[j]).peer_theta for j in self.joints]
         if any(p is None for p in peer):
             return cmd  # no leader angle yet: hold where the arm is
         self._hold_angles = ramp.step([float(p) for p in peer if p is not None],
@@ -623,7 +639,7 @@ class RealtimeNode:
         # Servo-on settling as in the lock-step runner: the arm on its holding brake
         # (where it has one) while the observers converge; those steps are not recorded.
         pre = self.setup.preroll_steps
-        brake = getattr(self.arm, "set_brake", None)
+        brake = self.arm.set_brake if isinstance(self.arm, BrakedArm) else None
         n_steps = None if cfg.duration_s is None else pre + round(cfg.duration_s / T)
         if cfg.rotate_every_s:
             self._next_rotation_k = max(1, round(cfg.rotate_every_s / T))
@@ -652,7 +668,7 @@ class RealtimeNode:
         self.arm.enable()
         if brake is not None:
             brake(True)
-        simulated = bool(getattr(self.arm, "simulated", True))
+        simulated = self.arm.simulated if isinstance(self.arm, SimulationFlag) else True
         start_wall = self._start_wall if self._start_wall is not None else time.time() + 0.01
         if self.role == "follower":
             # Half a period out of phase with the leader: each side's packet then
@@ -726,7 +742,7 @@ class RealtimeNode:
                         # observers where the hold left them (a jump would be a fault).
                         self._bumpless = False
                         for j, joint in enumerate(self.joints):
-                            self._ctrl[joint].restart(  # type: ignore[attr-defined]
+                            _resumable(self._ctrl[joint]).restart(
                                 theta[j], self._observers.get(joint, (0.0, 0.0, 0.0)))
                     try:
                         outs = side.control()
@@ -865,11 +881,9 @@ class RealtimeNode:
         """
         t0 = time.thread_time_ns()
         misses = 0
-        for ctrl in self._ctrl.values():
-            refill = getattr(ctrl, "refill", None)
-            if refill is not None:
-                refill(next_step)
-                misses += int(getattr(ctrl, "pool_misses", 0))
+        for ctrl in self._pooled:
+            ctrl.refill(next_step)
+            misses += ctrl.pool_misses
         self.phase_ns["refill"] += time.thread_time_ns() - t0
         if misses > self._pool_misses_seen:
             # (rebuilt controllers start from zero again: only increases count)
@@ -889,7 +903,7 @@ class RealtimeNode:
         Packets that arrive meanwhile are checked and pre-decrypted at once (off the
         critical path), so the step at ``deadline`` uses the peer's latest data.
         """
-        fileno = getattr(self.transport, "fileno", None)
+        fileno = self.transport.fileno if isinstance(self.transport, SocketTransport) else None
         fd = None
         if fileno is not None:
             try:
@@ -948,6 +962,14 @@ class RealtimeNode:
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0
+
+
+def _resumable(ctrl: JointController) -> ResumableController:
+    """The controller as one a node can hold and resume (both implementations are)."""
+    if not isinstance(ctrl, ResumableController):
+        raise ConfigError(f"controller {type(ctrl).__name__} cannot be held and resumed "
+                          "(no state, peer_theta, restart)")
+    return ctrl
 
 
 class DeadlineMisses:

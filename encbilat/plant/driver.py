@@ -60,7 +60,7 @@ from encbilat.control.params import F_MAX, signal_bound_kwargs
 from encbilat.errors import ConfigError, DriverError
 
 __all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "BrakedArm", "JointLimits",
-           "current_vector"]
+           "SimulationFlag", "current_vector"]
 
 AXES: tuple[str, str] = ("yaw", "pitch")
 
@@ -163,6 +163,15 @@ class BrakedArm(Protocol):
     def set_brake(self, engaged: bool) -> None:
         """Engage (True) or release (False) the holding brake."""
         ...
+
+
+@runtime_checkable
+class SimulationFlag(Protocol):
+    """A driver that says whether its plant is a simulation (``simulated``): a simulated
+    plant pauses with the process that steps it, real hardware moves on. A driver
+    without the flag is taken as simulated (the node then advances it every period)."""
+
+    simulated: bool
 
 
 @runtime_checkable

@@ -99,8 +99,9 @@ def _preflight(config: dict[str, Any], s: Any, *, force: bool) -> dict[str, Any]
     group = config.get("group") if mode == "encrypted" else None
     try:
         est = estimate(mode=mode, group=str(group) if group else None,
-                       period_s=float(config["period_s"]), budget=s.preflight_budget)
-    except (ValueError, KeyError, TypeError) as exc:
+                       period_s=float(config["period_s"]), budget=s.preflight_budget,
+                       arm=config.get("arm") or "seed")
+    except (ValueError, KeyError, TypeError) as exc:  # ConfigError (bad arm) is a ValueError
         raise _unprocessable(f"preflight of group {group!r} failed: {exc}") from None
     if not est["feasible"] and not force:
         raise HTTPException(422, detail={
