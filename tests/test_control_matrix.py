@@ -162,7 +162,12 @@ def test_factory_plain_and_encrypted_requirements():
     with pytest.raises(ConfigError, match="keys"):
         build_side_controllers("encrypted", "leader", phis)
     with pytest.raises(ConfigError, match="missing"):
-        build_side_controllers("plain", "leader", {"yaw": phis["yaw"]})
+        build_side_controllers("plain", "leader", {"yaw": phis["yaw"]}, joints=("yaw", "pitch"))
+    # no joint list: the joints are phis' keys, in their order (any arm, not two joints)
+    three = {"yaw": phis["yaw"], "shoulder": phis["pitch"], "elbow": phis["pitch"]}
+    assert list(build_side_controllers("plain", "leader", three)) == ["yaw", "shoulder", "elbow"]
+    with pytest.raises(ConfigError, match="at least one joint"):
+        build_side_controllers("plain", "leader", {})
     assert "secret" not in repr(SideKeys(own=object(), peer_public=object())).lower()
 
 

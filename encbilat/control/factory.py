@@ -1,4 +1,4 @@
-"""Build one side's controllers (yaw and pitch) in plaintext or encrypted mode.
+"""Build one side's controllers (one per joint of the arm) in plaintext or encrypted mode.
 
 Switching between the two is this one configuration value; the rest of the program sees
 only :class:`~encbilat.control.interface.JointController`.
@@ -60,10 +60,11 @@ def build_side_controllers(
     gamma_p: float = 1e16,
     xi_bounds: Mapping[str, npt.NDArray[np.float64]] | None = None,
     shadow: bool = True,
-    joints: Sequence[str] = JOINTS,
+    joints: Sequence[str] | None = None,
     shared_columns: tuple[int, ...] | None = None,
 ) -> dict[str, JointController]:
-    """One controller per joint (default the seed's "yaw", "pitch") for one side.
+    """One controller per joint of the arm (``joints``; default the keys of ``phis``, in
+    their order) for one side.
 
     Args:
         mode: "plain" (numpy/float) or "encrypted" (ElGamal, seed §IV).
@@ -74,7 +75,7 @@ def build_side_controllers(
         xi_bounds: per joint |ξ| bounds for the overflow check (encrypted only); see
             :func:`~encbilat.control.signal_bounds`.
         shadow: encrypted only: run a plaintext shadow to report δ_k.
-        joints: the arm's joint names, in order.
+        joints: the arm's joint names, in order (default: ``phis``' keys).
         shared_columns: encrypted only: ``()`` gives θ_own and τ̂_e,own their own
             randomizers (default: the controller's, reusing the cross values').
 
@@ -85,7 +86,9 @@ def build_side_controllers(
     if mode not in MODES:
         raise ConfigError(f"mode: expected one of {list(MODES)}, got {mode!r}")
     check_role(role)
-    joints = tuple(joints)
+    joints = tuple(phis) if joints is None else tuple(joints)
+    if not joints:
+        raise ConfigError("phis: expected a controller matrix for at least one joint")
     missing = [j for j in joints if j not in phis]
     if missing:
         raise ConfigError(f"phis: missing joint(s) {missing}; expected keys {list(joints)}")

@@ -6,8 +6,8 @@
 - ``"seed"``: the seed's Table II coefficients, literally;
 - ``"true"``: the simulated arm's true terms (an oracle, for comparison);
 - ``"zero"``: no compensation;
-- anything else: a JSON file ``{"yaw": {...}, "pitch": {...}}`` as written by
-  :func:`save_f_models`.
+- anything else: a JSON file ``{joint: model, ...}`` over the arm's joint names (the
+  seed's ``{"yaw": {...}, "pitch": {...}}``), as written by :func:`save_f_models`.
 
 Example:
     >>> sorted(resolve_f_models("true"))
@@ -17,6 +17,7 @@ Example:
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 from encbilat.errors import ConfigError
@@ -30,6 +31,7 @@ from encbilat.plant.nonlinear import (
     FModel,
     model_from_dict,
 )
+from encbilat.steprow import JOINTS
 from encbilat.trial._f_hat_default import F_HAT
 
 __all__ = ["default_f_hat", "load_f_models", "resolve_f_models", "save_f_models"]
@@ -43,12 +45,19 @@ def default_f_hat() -> dict[str, FModel]:
 
 
 def save_f_models(models: dict[str, FModel], path: str | Path) -> None:
-    """Write ``{"yaw": model.to_dict(), "pitch": ...}`` as JSON."""
+    """Write ``{joint: model.to_dict(), ...}`` (one entry per joint of the arm) as JSON."""
     Path(path).write_text(json.dumps({k: m.to_dict() for k, m in models.items()}, indent=2))
 
 
-def load_f_models(path: str | Path) -> dict[str, FModel]:
-    """Read a JSON file written by :func:`save_f_models`."""
+def load_f_models(path: str | Path, joints: Sequence[str] = JOINTS) -> dict[str, FModel]:
+    """Read a JSON file written by :func:`save_f_models`: one model per joint of the arm
+    (``joints``, default the seed's yaw and pitch), in the arm's joint order.
+
+    Raises:
+        ConfigError: no such file, not JSON, not an object, a joint the arm does not
+            have, a joint of the arm without a model, or a model that does not parse
+            (the error names the joint).
+    """
     p = Path(path)
     if not p.is_file():
         raise ConfigError(
@@ -58,9 +67,26 @@ def load_f_models(path: str | Path) -> dict[str, FModel]:
         data = json.loads(p.read_text())
     except json.JSONDecodeError as exc:
         raise ConfigError(f"f_model: {p} is not valid JSON ({exc})") from exc
-    if not isinstance(data, dict) or not {"yaw", "pitch"} <= set(data):
-        raise ConfigError(f"f_model: {p} must hold an object with 'yaw' and 'pitch' models")
-    return {"yaw": model_from_dict(data["yaw"]), "pitch": model_from_dict(data["pitch"])}
+    if not isinstance(data, dict):
+        raise ConfigError(f"f_model: {p} must hold an object {{joint: model}}, "
+                          f"got {type(data).__name__}")  # fmt: skip
+    joints = tuple(joints)
+    unknown = [k for k in data if k not in joints]
+    if unknown:
+        raise ConfigError(f"f_model: {p} has model(s) for {unknown}, which the arm does not "
+                          f"have (its joints: {list(joints)})")  # fmt: skip
+    missing = [j for j in joints if j not in data]
+    if missing:
+        raise ConfigError(f"f_model: {p} has no model for joint(s) {missing} "
+                          f"(the arm's joints: {list(joints)})")  # fmt: skip
+    out: dict[str, FModel] = {}
+    for j in joints:
+        try:
+            out[j] = model_from_dict(data[j])
+        except (ConfigError, TypeError, ValueError, KeyError) as exc:
+            raise ConfigError(f"f_model: {p}: the model of joint {j!r} is invalid ({exc})") \
+                from exc
+    return out
 
 
 def resolve_f_models(choice: str, arm: ArmParams | None = None) -> dict[str, FModel]:
@@ -79,7 +105,8 @@ def resolve_f_models(choice: str, arm: ArmParams | None = None) -> dict[str, FMo
     elif choice == "zero":
         out = {"yaw": ZERO_F, "pitch": ZERO_F}
     else:
-        out = load_f_models(choice)
+        # a file names every joint of the arm (a clear error otherwise)
+        out = load_f_models(choice, JOINTS if arm is None else arm.names)
     for j in () if arm is None else arm.joints:
         if j.name not in out:
             if choice == "true":
