@@ -155,6 +155,7 @@ class RealtimeNode:
         self._peer_pk: Any = None
         self._ctrl: dict[str, JointController] = {}
         self._pooled: list[PooledController] = []  # the controllers with randomizer pools
+        self._pooled_for: object = None  # the _ctrl dict _pooled was taken from
         self._k = 0
         self._last_peer_data_step = -1
         self._last_peer_rx_k = -1
@@ -303,7 +304,6 @@ class RealtimeNode:
             gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True,
             joints=self.joints)
         self.side.set_controllers(self._ctrl)
-        self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
 
     # ------------------------------------------------------------------ rotation
     def _start_rotation(self) -> None:
@@ -881,6 +881,9 @@ class RealtimeNode:
         """
         t0 = time.thread_time_ns()
         misses = 0
+        if self._pooled_for is not self._ctrl:  # controllers rebuilt (or replaced)
+            self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
+            self._pooled_for = self._ctrl
         for ctrl in self._pooled:
             ctrl.refill(next_step)
             misses += ctrl.pool_misses
