@@ -881,7 +881,7 @@ class RealtimeNode:
         """
         t0 = time.thread_time_ns()
         misses = 0
-        if self._pooled_for is not self._ctrl:  # controllers rebuilt (or replaced)
+        if getattr(self, "_pooled_for", None) is not self._ctrl:  # rebuilt or replaced
             self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
             self._pooled_for = self._ctrl
         for ctrl in self._pooled:
