@@ -166,6 +166,7 @@ def test_node_counts_pool_misses_and_logs_events(g128) -> None:
     node._k = 3
     node._pool_misses_seen = 0
     node._pool_miss_events = 0
+    node._pooled_for = None  # what __init__ sets: no pooled controllers listed yet
     lead, foll, _, _ = _pair(g128, pool_steps=0)
     node._ctrl = {"yaw": foll}
     for k in range(3):

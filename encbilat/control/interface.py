@@ -43,8 +43,10 @@ __all__ = [
     "XI_THETA_PEER",
     "JointController",
     "JointOutput",
+    "KeyedController",
     "PeerMessage",
     "PooledController",
+    "ResumableController",
     "Role",
 ]
 
@@ -136,4 +138,36 @@ class PooledController(JointController, Protocol):
 
     def refill(self, next_step: int | None = None) -> None:
         """Precompute the randomizers of the coming period(s)."""
+        ...
+
+
+@runtime_checkable
+class KeyedController(JointController, Protocol):
+    """A controller whose Φ and ξ are under a key with an epoch (the encrypted one); a
+    plaintext controller has none (its records carry epoch 0)."""
+
+    @property
+    def epoch(self) -> int:
+        """Epoch of this side's key that Φ and ξ are currently encrypted under."""
+        ...
+
+
+@runtime_checkable
+class ResumableController(JointController, Protocol):
+    """A controller a node can hold and resume bumplessly (both implementations): its
+    decrypted state, the latest peer angle and a restart from given observers."""
+
+    @property
+    def state(self) -> tuple[float, ...]:
+        """The controller state x_k = [e, ė, q, z, i] (decrypted on the plant side)."""
+        ...
+
+    @property
+    def peer_theta(self) -> float | None:
+        """θ_peer of the latest peer message (None before the first one)."""
+        ...
+
+    def restart(self, theta_own: float, observers: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                ) -> None:
+        """Bumpless restart after a hold: e = θ_peer − θ_own, ė = 0, (q, z, i) given."""
         ...

@@ -52,7 +52,12 @@ from typing import Any
 import numpy as np
 
 from encbilat.control.factory import SideKeys, build_side_controllers
-from encbilat.control.interface import JointController, PeerMessage
+from encbilat.control.interface import (
+    JointController,
+    PeerMessage,
+    PooledController,
+    ResumableController,
+)
 from encbilat.control.plain import PlainJointController
 from encbilat.crypto import KeyPair
 from encbilat.errors import (
@@ -63,12 +68,14 @@ from encbilat.errors import (
     SafetyFault,
 )
 from encbilat.link import LinkConfig, LinkReceiver, LinkSender, PacketType
+from encbilat.link.transport import SocketTransport
 from encbilat.node.channel import parse_target
 from encbilat.node.config import NodeConfig
 from encbilat.node.resync import ResyncRamp
 from encbilat.node.rotation import KeyRotation, RotationState
 from encbilat.node.safety import SafetyMonitor, SafetyState
 from encbilat.node.side import Side
+from encbilat.plant.driver import BrakedArm, OperatorTargetArm, SimulationFlag
 from encbilat.record import NodeRecordBuilder, node_columns
 from encbilat.steprow import JOINTS
 
@@ -123,7 +130,7 @@ class RealtimeNode:
         self.channel = channel
         self.group = group
         self.monitor = SafetyMonitor(node=self.role)
-        n_joints = len(tuple(getattr(setup, "joints", JOINTS)))
+        n_joints = len(setup.joints)
         link_cfg = LinkConfig(session_id=config.session_id, mode=config.mode,
                               group=group if config.mode == "encrypted" else None,
                               max_age_steps=config.stale_steps, joints=n_joints)
@@ -131,7 +138,7 @@ class RealtimeNode:
         self.rx = LinkReceiver(link_secret, link_cfg, self.role)
         self.counters: Counter[str] = Counter()
         #: the arm's joint names (record and packet order)
-        self.joints: tuple[str, ...] = tuple(getattr(setup, "joints", JOINTS))
+        self.joints: tuple[str, ...] = tuple(setup.joints)
         lim = setup.limits
         # The period's phases (sense, controllers, limits, actuate, outgoing): the same
         # Side the lock-step runner steps; the controllers come with the handshake.
@@ -148,6 +155,8 @@ class RealtimeNode:
         self._keypair: Any = None
         self._peer_pk: Any = None
         self._ctrl: dict[str, JointController] = {}
+        self._pooled: list[PooledController] = []  # the controllers with randomizer pools
+        self._pooled_for: object = None  # the _ctrl dict _pooled was taken from
         self._k = 0
         self._last_peer_data_step = -1
         self._last_peer_rx_k = -1
@@ -185,7 +194,8 @@ class RealtimeNode:
         """Receiver counts (accepted, one per rejection reason) plus ``foreign``:
         datagrams from a source address other than the peer's, dropped by the UDP
         transport before the MAC check."""
-        return {**self.rx.stats(), "foreign": int(getattr(self.transport, "foreign", 0))}
+        t = self.transport
+        return {**self.rx.stats(), "foreign": t.foreign if isinstance(t, SocketTransport) else 0}
     def command(self, cmd: dict) -> None:
         """Queue a supervisor command (thread-safe); e-stop takes effect next period."""
         if cmd.get("cmd") == "estop":
@@ -557,14 +567,18 @@ class RealtimeNode:
             self.counters["bad_commands"] += 1
             self._event("bad_command", str(exc))
             return
-        setter = getattr(self.arm, "set_operator_target", None)
-        if setter is not None:
-            setter(theta)
+        if isinstance(self.arm, OperatorTargetArm):
+            self.arm.set_operator_target(theta)
 
     def _build_controllers_keep_keys(self) -> None:
         # After a hold the controller states are stale; restart them from zero under
         # the current keys (a new Enc(Φ) is prepared, the keys do not change).
         self._build_controllers()
+
+    def _sensed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The side's θ_k, ω_k, f̂_k as arrays (the hold's vector arithmetic)."""
+        side = self.side
+        return np.array(side.theta), np.array(side.omega), np.array(side.f_hat)
 
     def _hold_currents(self, theta: np.ndarray, omega: np.ndarray, f_hat: np.ndarray
                        ) -> np.ndarray:
@@ -580,7 +594,7 @@ class RealtimeNode:
             self._hold_angles = theta.copy()
             self._hold_ctrl = {}
             for j, joint in enumerate(self.joints):
-                _, _, q, z, i = getattr(self._ctrl[joint], "state", (0.0,) * 5)
+                _, _, q, z, i = _resumable(self._ctrl[joint]).state
                 # Same estimates τ̂_d = q − J g_d ω, τ̂_e = z − J g_r ω under the hold's J.
                 dj = float(self.setup.hold_inertia[j] - self.setup.nominal_inertia[j])
                 prm = self.setup.params[joint]
@@ -612,7 +626,7 @@ class RealtimeNode:
         ramp = self._resync
         assert ramp is not None
         cmd = self._hold_currents(theta, omega, f_hat)
-        peer = [getattr(self._ctrl[j], "peer_theta", None) for j in self.joints]
+        peer = [_resumable(self._ctrl[j]).peer_theta for j in self.joints]
         if any(p is None for p in peer):
             return cmd  # no leader angle yet: hold where the arm is
         self._hold_angles = ramp.step([float(p) for p in peer if p is not None],
@@ -633,7 +647,7 @@ class RealtimeNode:
         # Servo-on settling as in the lock-step runner: the arm on its holding brake
         # (where it has one) while the observers converge; those steps are not recorded.
         pre = self.setup.preroll_steps
-        brake = getattr(self.arm, "set_brake", None)
+        brake = self.arm.set_brake if isinstance(self.arm, BrakedArm) else None
         n_steps = None if cfg.duration_s is None else pre + round(cfg.duration_s / T)
         if cfg.rotate_every_s:
             self._next_rotation_k = max(1, round(cfg.rotate_every_s / T))
@@ -662,7 +676,7 @@ class RealtimeNode:
         self.arm.enable()
         if brake is not None:
             brake(True)
-        simulated = bool(getattr(self.arm, "simulated", True))
+        simulated = self.arm.simulated if isinstance(self.arm, SimulationFlag) else True
         start_wall = self._start_wall if self._start_wall is not None else time.time() + 0.01
         if self.role == "follower":
             # Half a period out of phase with the leader: each side's packet then
@@ -714,11 +728,8 @@ class RealtimeNode:
                 t_start = time.perf_counter()
                 c_start = time.thread_time_ns()
                 jitter = t_start - deadline
-                side.sense(gap_periods)
+                theta = side.sense(gap_periods)  # lists: arrays only for a hold (_sensed)
                 gap_periods = 1
-                theta = np.array(side.theta)
-                omega = np.array(side.omega)
-                f_hat = np.array(side.f_hat)
                 state = self.monitor.state
                 cmd: list[float] = [0.0] * n_joints
                 outs = None
@@ -730,17 +741,17 @@ class RealtimeNode:
                     # No peer input yet: stepping Φ on a made-up θ_peer = 0 would kick the
                     # error states. Hold still (on the brake in the pre-roll) until it comes.
                     if k >= pre:
-                        cmd = self._hold_currents(theta, omega, f_hat).tolist()
+                        cmd = self._hold_currents(*self._sensed()).tolist()
                 elif state == SafetyState.RUNNING and self._resync is not None:
-                    cmd = self._resync_step(theta, omega, f_hat).tolist()
+                    cmd = self._resync_step(*self._sensed()).tolist()
                 elif state == SafetyState.RUNNING:
                     if self._bumpless:
                         # First step after a resume: e = θ_peer − θ_own, ė = 0, and the
                         # observers where the hold left them (a jump would be a fault).
                         self._bumpless = False
                         for j, joint in enumerate(self.joints):
-                            self._ctrl[joint].restart(  # type: ignore[attr-defined]
-                                float(theta[j]), self._observers.get(joint, (0.0, 0.0, 0.0)))
+                            _resumable(self._ctrl[joint]).restart(
+                                theta[j], self._observers.get(joint, (0.0, 0.0, 0.0)))
                     try:
                         outs = side.control()
                         cmd = [o.current for o in outs]
@@ -749,7 +760,7 @@ class RealtimeNode:
                         self._fault(f"decoded value beyond its bound: {exc}")
                         state = self.monitor.state
                 if state == SafetyState.SAFE_HOLD:
-                    cmd = self._hold_currents(theta, omega, f_hat).tolist()
+                    cmd = self._hold_currents(*self._sensed()).tolist()
                 elif state in (SafetyState.ESTOP, SafetyState.STOPPED):
                     cmd = [0.0] * n_joints
                 lim = side.limit(cmd)
@@ -781,11 +792,11 @@ class RealtimeNode:
                 if lim.saturated:
                     self.counters["saturation_steps"] += 1
                 if k >= pre:
-                    row = side.row(k - pre, cmd, lim, outs, compute_ms=compute * 1e3,
-                                   jitter_ms=jitter * 1e3, deadline_miss=int(miss),
-                                   stale_input=int(stale), safety_state=state.code,
-                                   key_epoch=self._epoch())
-                    values_row = row.values()
+                    values_row = side.row_values(
+                        k - pre, cmd, lim, outs, compute_ms=compute * 1e3,
+                        jitter_ms=jitter * 1e3, deadline_miss=int(miss),
+                        stale_input=int(stale), safety_state=state.code,
+                        key_epoch=self._epoch())
                     self.record.append_row(values_row)
                     batch.append(values_row)
                 # ---- between periods: everything that does not need the newest reading
@@ -878,11 +889,12 @@ class RealtimeNode:
         """
         t0 = time.thread_time_ns()
         misses = 0
-        for ctrl in self._ctrl.values():
-            refill = getattr(ctrl, "refill", None)
-            if refill is not None:
-                refill(next_step)
-                misses += int(getattr(ctrl, "pool_misses", 0))
+        if self._pooled_for is not self._ctrl:  # rebuilt or replaced
+            self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
+            self._pooled_for = self._ctrl
+        for ctrl in self._pooled:
+            ctrl.refill(next_step)
+            misses += ctrl.pool_misses
         self.phase_ns["refill"] += time.thread_time_ns() - t0
         if misses > self._pool_misses_seen:
             # (rebuilt controllers start from zero again: only increases count)
@@ -902,7 +914,7 @@ class RealtimeNode:
         Packets that arrive meanwhile are checked and pre-decrypted at once (off the
         critical path), so the step at ``deadline`` uses the peer's latest data.
         """
-        fileno = getattr(self.transport, "fileno", None)
+        fileno = self.transport.fileno if isinstance(self.transport, SocketTransport) else None
         fd = None
         if fileno is not None:
             try:
@@ -961,6 +973,14 @@ class RealtimeNode:
 
     def _epoch(self) -> int:
         return int(self._keypair.epoch) if self._keypair is not None else 0
+
+
+def _resumable(ctrl: JointController) -> ResumableController:
+    """The controller as one a node can hold and resume (both implementations are)."""
+    if not isinstance(ctrl, ResumableController):
+        raise ConfigError(f"controller {type(ctrl).__name__} cannot be held and resumed "
+                          "(no state, peer_theta, restart)")
+    return ctrl
 
 
 class DeadlineMisses:

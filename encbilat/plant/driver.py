@@ -60,7 +60,7 @@ from encbilat.control.params import F_MAX, signal_bound_kwargs
 from encbilat.errors import ConfigError, DriverError
 
 __all__ = ["AXES", "PREROLL_S", "ArmDriver", "ArmLimits", "BrakedArm", "JointLimits",
-           "current_vector"]
+           "OperatorTargetArm", "SimulationFlag", "current_vector"]
 
 AXES: tuple[str, str] = ("yaw", "pitch")
 
@@ -166,6 +166,25 @@ class BrakedArm(Protocol):
 
 
 @runtime_checkable
+class OperatorTargetArm(Protocol):
+    """A driver whose operator can be steered (the simulated arm's interactive hand:
+    the scene's dragged target, one angle per joint in the arm's order)."""
+
+    def set_operator_target(self, theta: Any) -> None:
+        """Move the operator's hand target to ``theta`` (rad, one per joint)."""
+        ...
+
+
+@runtime_checkable
+class SimulationFlag(Protocol):
+    """A driver that says whether its plant is a simulation (``simulated``): a simulated
+    plant pauses with the process that steps it, real hardware moves on. A driver
+    without the flag is taken as simulated (the node then advances it every period)."""
+
+    simulated: bool
+
+
+@runtime_checkable
 class ArmDriver(Protocol):
     """An N-joint arm: read angles, write currents, enable/disable, limits, advance."""
 
@@ -218,6 +237,9 @@ def current_vector(n: int, i: npt.ArrayLike, more: tuple[float, ...]) -> list[fl
     """
     if more:
         vals = [float(i), *(float(v) for v in more)]  # type: ignore[arg-type]
+    elif type(i) is list or type(i) is tuple:
+        # the Side's per-period call: floats already, no array round trip
+        vals = list(map(float, i))
     else:
         a = np.asarray(i, dtype=np.float64).reshape(-1)
         vals = a.tolist()
