@@ -23,6 +23,7 @@ import httpx
 import pytest
 
 from encbilat.labproc import LabProcess
+from server.scene_wire import decode_server_frame
 
 ROOT = Path(__file__).resolve().parent.parent
 WEB = ROOT / "web"
@@ -133,3 +134,27 @@ def logged_in_page(browser: Any, lab: LabProcess, token: str | None = None,
     pg.errors = errors
     login(pg, lab, token, hash_, timeout_ms=None)
     return pg
+
+
+def on_viser_messages(page: Any, handle: Any, *, on_connect: Any = None) -> None:
+    """Call ``handle(message)`` for every Viser message the page's scene iframe receives
+    over its ``/viser`` websocket (``on_connect(url)`` once per such socket)."""
+    def on_ws(ws: Any) -> None:
+        if "/viser" not in ws.url:
+            return
+        if on_connect is not None:
+            on_connect(ws.url)
+
+        def on_frame(payload: Any) -> None:
+            if not isinstance(payload, bytes | bytearray):
+                return
+            try:
+                msgs = decode_server_frame(bytes(payload))
+            except Exception:
+                return
+            for m in msgs:
+                handle(m)
+
+        ws.on("framereceived", on_frame)
+
+    page.on("websocket", on_ws)

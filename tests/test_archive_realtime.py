@@ -8,6 +8,7 @@ runs ``encbilat serve`` as a subprocess with DEFAULT settings (no --recovery-dir
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sqlite3
@@ -190,8 +191,10 @@ def test_dropped_telemetry_batch_does_not_stop_storage(lab: InProcServer,
     assert set(dropped) <= set(steps) and steps == sorted(set(steps))
 
 
-def test_write_failure_loses_no_row_and_never_answers_a_bare_500(
-        lab: InProcServer, c: httpx.Client) -> None:
+@contextlib.contextmanager
+def failing_storage(lab: InProcServer) -> Iterator[threading.Event]:
+    """While the yielded event is set, every database write fails ("disk I/O error");
+    writes give up after 1 s (live batches are dropped during the fault)."""
     st = lab.ctx.storage
     broken = threading.Event()
     real = type(st)._apply
@@ -202,8 +205,18 @@ def test_write_failure_loses_no_row_and_never_answers_a_bare_500(
         return real(self, job, db)
 
     st._apply = types.MethodType(faulty, st)
-    old_retry, st.retry_s = st.retry_s, 1.0  # live writes give up during the fault
+    old_retry, st.retry_s = st.retry_s, 1.0
     try:
+        yield broken
+    finally:
+        broken.clear()
+        st.retry_s = old_retry
+        del st._apply
+
+
+def test_write_failure_loses_no_row_and_never_answers_a_bare_500(
+        lab: InProcServer, c: httpx.Client) -> None:
+    with failing_storage(lab) as broken:
         rid = start_rt(c, duration_s=6)
         wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 50, timeout=30)
         broken.set()
@@ -216,10 +229,6 @@ def test_write_failure_loses_no_row_and_never_answers_a_bare_500(
         time.sleep(2.5)
         broken.clear()
         run = finished(c, lab, rid)
-    finally:
-        broken.clear()
-        st.retry_s = old_retry
-        del st._apply
     recs = lab.node_records(rid)
     assert run["status"] == "completed"
     assert run["n_samples"] == merged_len(recs)  # nothing lost once the fault cleared
@@ -235,19 +244,8 @@ def test_trial_ending_during_a_write_fault_keeps_its_status_and_every_row(
     """The final write fails (the database is still broken when the trial ends): the
     record goes to a recovery file with the status the server decided, and the rescan
     stores both once the database answers: ``completed``, not ``aborted``."""
-    st = lab.ctx.storage
-    broken = threading.Event()
-    real = type(st)._apply
-
-    def faulty(self: Any, job: Any, db: Any) -> Any:
-        if broken.is_set():
-            raise sqlite3.OperationalError("disk I/O error")
-        return real(self, job, db)
-
-    st._apply = types.MethodType(faulty, st)
-    old_retry, st.retry_s = st.retry_s, 1.0
     path = lab.settings.recovery_dir / "run-{}.npz"
-    try:
+    with failing_storage(lab) as broken:
         rid = start_rt(c, duration_s=2)
         wait_for(lambda: c.get(f"/runs/{rid}").json()["n_samples"] > 20, timeout=30)
         broken.set()
@@ -258,10 +256,6 @@ def test_trial_ending_during_a_write_fault_keeps_its_status_and_every_row(
         assert c.get(f"/runs/{rid}").json()["status"] == "running"  # not stored yet
         broken.clear()
         run = finished(c, lab, rid)
-    finally:
-        broken.clear()
-        st.retry_s = old_retry
-        del st._apply
     recs = lab.node_records(rid)
     assert run["status"] == "completed", run
     assert run["outcome"] == "completed_with_faults"  # a storage error is a fault

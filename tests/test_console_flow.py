@@ -23,7 +23,6 @@ from websockets.sync.client import connect
 
 from encbilat.labproc import wait_until
 from server.export import csv_header
-from server.scene_wire import decode_server_frame
 
 pytestmark = pytest.mark.browser
 browser, lab = bh.browser, bh.lab  # fixtures: one browser per session, one server per module
@@ -77,25 +76,11 @@ def page(browser: Any, lab: Any) -> Any:
     STATE["leader_yaw_poses"] = poses
     STATE["viser_ws"] = []
 
-    def on_ws(ws: Any) -> None:
-        if "/viser" not in ws.url:
-            return
-        STATE["viser_ws"].append(ws.url)
+    def on_message(m: dict[str, Any]) -> None:
+        if m.get("type") == "SetOrientationMessage" and m.get("name") == "/arms/leader/yaw":
+            poses.append(tuple(round(float(x), 6) for x in m["wxyz"]))
 
-        def on_frame(payload: Any) -> None:
-            if not isinstance(payload, bytes | bytearray):
-                return
-            try:
-                msgs = decode_server_frame(bytes(payload))
-            except Exception:
-                return
-            for m in msgs:
-                if m.get("type") == "SetOrientationMessage" and m.get("name") == "/arms/leader/yaw":
-                    poses.append(tuple(round(float(x), 6) for x in m["wxyz"]))
-
-        ws.on("framereceived", on_frame)
-
-    pg.on("websocket", on_ws)
+    bh.on_viser_messages(pg, on_message, on_connect=STATE["viser_ws"].append)
     yield pg
     ctx.close()
 

@@ -25,7 +25,7 @@ from encbilat.labproc import wait_until
 from encbilat.plant.kinematics import chain_forward
 from encbilat.plant.presets import THREE_JOINT_ARM
 from server.scene import default_T_world_base
-from server.scene_wire import ViserWireClient, decode_server_frame
+from server.scene_wire import ViserWireClient
 
 pytestmark = pytest.mark.browser
 browser, lab = bh.browser, bh.lab
@@ -73,26 +73,13 @@ def test_three_joint_run_plots_the_elbow_and_the_scene_shows_three_joints(
     names: set[str] = set()
     elbow_poses: list[float] = []
 
-    def on_ws(ws: Any) -> None:
-        if "/viser" not in ws.url:
-            return
+    def on_message(m: dict[str, Any]) -> None:
+        if m.get("name"):
+            names.add(m["name"])
+        if m.get("type") == "SetOrientationMessage" and m.get("name") == ELBOW:
+            elbow_poses.append(_pitch_of(m))
 
-        def on_frame(payload: Any) -> None:
-            if not isinstance(payload, bytes | bytearray):
-                return
-            try:
-                msgs = decode_server_frame(bytes(payload))
-            except Exception:
-                return
-            for m in msgs:
-                if m.get("name"):
-                    names.add(m["name"])
-                if m.get("type") == "SetOrientationMessage" and m.get("name") == ELBOW:
-                    elbow_poses.append(_pitch_of(m))
-
-        ws.on("framereceived", on_frame)
-
-    page.on("websocket", on_ws)
+    bh.on_viser_messages(page, on_message)
     rid = None
     try:
         bh.login(page, lab)
