@@ -20,6 +20,7 @@ from encbilat.control import (
 from encbilat.control.factory import SideKeys
 from encbilat.control.interface import JointController
 from encbilat.control.observers import dob_continuous, dob_discrete, rfob_continuous, rfob_discrete
+from encbilat.control.plain import compile_phi
 from encbilat.errors import ConfigError
 
 
@@ -186,3 +187,38 @@ def test_signal_bounds_cover_a_run():
         assert np.abs(node[f"i_cmd_{ax}"]).max() <= b[4]
     with pytest.raises(ConfigError, match="theta_range"):
         signal_bounds(SEED_YAW, 0.02, theta_range=(1.0, 0.0))
+
+
+def test_compiled_phi_is_the_sum_over_nonzero_entries_bit_for_bit():
+    # compile_phi replaces a per-entry loop summing c * xi_j left to right; the compiled
+    # rows must give exactly those floats (the reference currents depend on it), for the
+    # seed's Φ, a random dense Φ, and rows that are all zero or have one entry.
+    rng = np.random.default_rng(7)
+    sparse = np.zeros((7, 11))
+    sparse[4, 6] = -2.5
+    sparse[6, 0] = 1e-300
+    for phi in (controller_matrix(SEED_YAW, 0.001), controller_matrix(SEED_PITCH, 0.02),
+                rng.normal(size=(7, 11)) * 10.0 ** rng.integers(-6, 6, size=(7, 11)), sparse):
+        fn = compile_phi(phi)
+        for _ in range(50):
+            xi = (rng.normal(size=11) * 10.0 ** rng.integers(-8, 4, size=11)).tolist()
+            want = [sum([float(c) * xi[j] for j, c in enumerate(row) if c != 0.0])
+                    for row in phi]
+            got = fn(xi[:5], *xi[5:])
+            assert got == want  # exact, not approximate
+
+
+def test_compile_phi_refuses_a_bad_matrix():
+    with pytest.raises(ConfigError, match="shape"):
+        compile_phi(np.zeros((7, 10)))
+    bad = np.zeros((7, 11))
+    bad[0, 0] = math.nan
+    with pytest.raises(ConfigError, match="nan or inf"):
+        compile_phi(bad)
+
+
+def test_plain_controller_phi_is_read_only():
+    # ψ is compiled from Φ once: writing into Φ afterwards would silently not take effect
+    ctrl = PlainJointController(controller_matrix(SEED_YAW, 0.02), "leader")
+    with pytest.raises(ValueError):
+        ctrl.phi[0, 0] = 1.0

@@ -136,3 +136,24 @@ def test_limits_nonfinite_and_unranged() -> None:
     lim = side.limit([0.3, -3.0, 1.0])  # far outside any range: no range guard here
     assert lim.applied == (0.3, -1.0, 1.0) and lim.sat == (0, 1, 0)
     assert lim.saturated and not lim.joint_limit
+
+
+def test_limit_fast_path_matches_the_general_one() -> None:
+    # Without a range guard, a list of in-rating floats is applied as it is (the lock-step
+    # path); anything else takes the general path. Both must give the same Limited.
+    arm = _Arm([0.0, 0.0, 0.0])
+    phi = controller_matrix(SEED_YAW, 0.02)
+    side = Side("leader", arm, {j: PlainJointController(phi, "leader") for j in JOINTS3},
+                {j: (lambda th, w: 0.0) for j in JOINTS3}, 0.02,
+                {j: SEED_YAW.g_p for j in JOINTS3},
+                current_max={"yaw": 1.0, "shoulder": 2.0, "elbow": 0.5},
+                joints=JOINTS3)  # fmt: skip
+    side.sense()
+    for cmd in ([0.3, -1.9, 0.5], [1.0, 2.0, -0.5], [0.3, 2.5, 0.0], [0.1, math.nan, 0.0],
+                [1, 0, 0], [0.0, -0.0, 0.25]):
+        fast = side.limit(cmd)
+        general = side.limit(tuple(cmd))  # a tuple is never taken on the fast path
+        assert fast == general, cmd
+        assert all(type(a) is float for a in fast.applied)
+    lim = side.limit([0.3, 2.5, 0.0])
+    assert lim.applied == (0.3, 2.0, 0.0) and lim.sat == (0, 1, 0) and lim.saturated

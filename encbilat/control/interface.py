@@ -25,7 +25,7 @@ objects under the *receiver's* public key; in plaintext mode they are floats.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 from encbilat.types import Role
 
@@ -87,9 +87,9 @@ class PeerMessage:
     checked: bool = field(default=False, repr=False, compare=False)
 
 
-@dataclass(frozen=True, slots=True)
-class JointOutput:
-    """Result of one controller step for one joint.
+class JointOutput(NamedTuple):
+    """Result of one controller step for one joint (a named tuple: one is made per joint
+    and period, and a frozen dataclass costs three times as much to build).
 
     Attributes:
         current: i_{k+1} = ψ₅ in A, *before* plant-side saturation.

@@ -1,7 +1,9 @@
 """The plaintext implementation of :class:`~encbilat.control.interface.JointController`.
 
-``ψ_k = Φ ξ_k`` evaluated in float64 (pure Python over Φ's non-zero entries, which is
-faster than numpy for an 7×11 matrix). The quantization error δ is ``nan`` (no shadow).
+``ψ_k = Φ ξ_k`` evaluated in float64 by a function compiled for the controller's Φ
+(:func:`compile_phi`: one expression per row over Φ's non-zero entries, four times faster
+than a loop over them and an order faster than numpy on a 7×11 matrix). The quantization
+error δ is ``nan`` (no shadow).
 
 Example:
     >>> from encbilat.control import SEED_YAW, PlainJointController, controller_matrix
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -32,9 +35,13 @@ from encbilat.control.interface import (
 )
 from encbilat.errors import ConfigError
 
-__all__ = ["PlainJointController", "check_phi", "check_role"]
+__all__ = ["PlainJointController", "check_phi", "check_role", "compile_phi"]
 
 _perf = time.perf_counter
+# the names compile_phi gives ξ's entries: x_k = [e, ė, q, z, i], then v
+_XI_NAMES = ("x0", "x1", "x2", "x3", "x4", "theta_peer", "theta_own", "omega", "tau_peer",
+             "tau_own", "f_hat")
+PsiFunction = Callable[[Sequence[float], float, float, float, float, float, float], list[float]]
 
 
 def check_phi(phi: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -48,6 +55,37 @@ def check_phi(phi: npt.ArrayLike) -> npt.NDArray[np.float64]:
     if not np.all(np.isfinite(arr)):
         raise ConfigError("phi: contains nan or inf; fix: check the parameters and T")
     return arr
+
+
+def compile_phi(phi: npt.ArrayLike) -> PsiFunction:
+    """ψ = Φ ξ as a Python function of (x_k, θ_peer, θ_own, ω, τ̂_e,peer, τ̂_e,own, f̂).
+
+    Each row of Φ becomes one sum over its non-zero entries, with the coefficients written
+    as literals (``repr`` of a finite float reads back bit for bit), summed left to right:
+    the same value as ``sum(c * ξ_j)`` over those entries. The source is built only from
+    the validated, finite Φ and fixed names, so nothing outside reaches ``exec``; the
+    trick is the one :mod:`dataclasses` and :func:`collections.namedtuple` use, and here
+    it removes the per-entry loop from a function that runs every period on every joint.
+
+    Example:
+        >>> import numpy as np
+        >>> phi = np.zeros((7, 11)); phi[4, 6] = -2.0; phi[6, 10] = 1.0
+        >>> compile_phi(phi)([0.0] * 5, 0.0, 0.5, 0.0, 0.0, 0.0, 3.0)
+        [0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 3.0]
+    """
+    arr = check_phi(phi)
+    rows = []
+    for r in range(N_PSI):
+        terms = [f"{float(arr[r, j])!r} * {_XI_NAMES[j]}" for j in range(N_XI)
+                 if arr[r, j] != 0.0]  # fmt: skip
+        rows.append(" + ".join(terms) if terms else "0.0")
+    src = (f"def psi(x, {', '.join(_XI_NAMES[5:])}):\n"
+           f"    {', '.join(_XI_NAMES[:5])} = x\n"
+           f"    return [{', '.join(rows)}]\n")  # fmt: skip
+    namespace: dict[str, object] = {}
+    exec(compile(src, "<compile_phi>", "exec"), namespace)  # noqa: S102 - see the docstring
+    fn: PsiFunction = namespace["psi"]  # type: ignore[assignment]
+    return fn
 
 
 def check_role(role: str) -> Role:
@@ -69,10 +107,8 @@ class PlainJointController:
     def __init__(self, phi: npt.ArrayLike, role: Role, x0: npt.ArrayLike | None = None) -> None:
         self.phi = check_phi(phi)
         self.role: Role = check_role(role)
-        self._rows = tuple(
-            tuple((j, float(self.phi[r, j])) for j in range(N_XI) if self.phi[r, j] != 0.0)
-            for r in range(N_PSI)
-        )
+        self.phi.setflags(write=False)  # ψ is compiled from it once
+        self._psi = compile_phi(self.phi)
         if x0 is None:
             self._x = [0.0] * 5
         else:
@@ -138,8 +174,8 @@ class PlainJointController:
                 f"{self.role} controller: step() before incoming(); "
                 "fix: call incoming(peer_msg) every step (see the interface docstring)"
             )
-        xi = self.xi(theta_own, omega, f_hat)
-        psi = [sum([c * xi[j] for j, c in row]) for row in self._rows]
+        psi = self._psi(self._x, self._theta_peer, theta_own, omega, self._tau_peer,
+                        self._tau_own, f_hat)  # fmt: skip
         self._x = psi[:5]
         self._tau_own = psi[6]
         dt = _perf() - t0

@@ -102,6 +102,7 @@ class Side:
         self._amax = [math.inf] * n if angle_max is None else \
             [float(angle_max[j]) for j in self.joints]
         self._ranged = angle_min is not None or angle_max is not None
+        self._no_sat = (0,) * n
         self._has_last = False
         self._th: list[float] = [0.0] * n  # θ_k
         self._w: list[float] = [0.0] * n  # ω_k
@@ -111,6 +112,10 @@ class Side:
     def theta(self) -> tuple[float, ...]:
         """θ_k per joint (rad), from the last :meth:`sense`."""
         return tuple(self._th)
+
+    def angle(self, index: int) -> float:
+        """θ_k of one joint, by its index in ``joints`` (no tuple of all of them)."""
+        return self._th[index]
 
     @property
     def omega(self) -> tuple[float, ...]:
@@ -182,10 +187,18 @@ class Side:
         A non-finite command becomes 0; the current is clipped at ±rated; at a joint
         range limit, current that pushes further out is refused (0).
         """
+        ranged = self._ranged
+        if not ranged and type(commanded) is list:
+            # the lock-step path (floats from the controllers, no range guard): when every
+            # command is a float within its rating (NaN is not) it is applied as it is
+            for c, m in zip(commanded, self._imax):
+                if type(c) is not float or not -m <= c <= m:
+                    break
+            else:
+                return Limited(tuple(commanded), self._no_sat, False, False, False)
         applied: list[float] = []
         sat: list[int] = []
         saturated = joint_limit = nonfinite = False
-        ranged = self._ranged
         for c, m, th, lo, hi in zip(commanded, self._imax, self._th, self._amin, self._amax):
             a = c = float(c)
             if not -m <= a <= m:  # the common case skips the rest (NaN lands here too)

@@ -618,6 +618,29 @@ class SimulatedArm:
         th, w = j.theta, j.omega
         co = j.coeffs
         fmodel = phys.f
+        if co is not None and not walls:
+            # the common case (an inline f, no contact wall), with the loop-invariant
+            # branches taken out of the sub-step loop; the same operations in the same order
+            lin, ag, bg, cg, af, bf, cf, visc, const = co
+            grav = ag != 0.0
+            for _ in range(n):
+                tau = lin * th + const + af * _atan(bf * w + cf) + visc * w
+                if grav:
+                    tau += ag * _sin(bg * th + cg)
+                tau_e = ks * th + cs * w - P
+                if th > hi:
+                    F = k_stop * (th - hi) + c_stop * w
+                    if F > 0.0:
+                        tau_e += F
+                elif th < lo:
+                    F = k_stop * (lo - th) - c_stop * w
+                    if F > 0.0:
+                        tau_e -= F
+                w += (Ki - tau - tau_e) * hJ
+                th += w * h
+            j.theta, j.omega = th, w
+            self._last_tau_e[idx] = ks * th + cs * w - P
+            return
         if co is not None:
             lin, ag, bg, cg, af, bf, cf, visc, const = co
         tau = 0.0

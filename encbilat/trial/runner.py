@@ -127,6 +127,8 @@ class SideCore:
         ``next_step`` is the step the next :meth:`sense` sends (its cross-value
         randomizers are prepared now).
         """
+        if not self._refills:
+            return  # plaintext: nothing to refill, and a CPU-clock read costs ~1 µs
         t0 = _cpu_ns()
         for fn in self._refills:
             fn(next_step)
@@ -176,8 +178,8 @@ class SideCore:
         for o in outs:
             compute_s += o.compute_s
         epoch = 0 if self._keyed is None else self._keyed.epoch
-        return side.row_values(step, cmd, lim, outs, compute_ms=compute_s * 1e3,
-                               stale_input=stale, key_epoch=epoch)
+        # positional (NaN jitter, no deadline, plant-side state 0): cheaper than keywords
+        return side.row_values(step, cmd, lim, outs, compute_s * 1e3, _NAN, 0, stale, 0, epoch)
 
 
 def _motion(sc: Scenario, joint: Joint, name: str) -> float:
@@ -290,8 +292,9 @@ def _resolve_endpoints(
     return pair
 
 
-def _cpu_ns() -> int:
-    return time.thread_time_ns()
+_NAN = math.nan
+# this thread's CPU clock (the phase timing); bound once, it runs several times a period
+_cpu_ns = time.thread_time_ns
 
 
 def _recv_step(ep: StepTransport, step: int) -> dict[str, PeerMessage] | None:
@@ -461,7 +464,7 @@ def run_trial(
             sink = 0.0
             contact = 0
             if block is not None:
-                pen = block.penetration(follower.side.theta[block_idx])
+                pen = block.penetration(follower.side.angle(block_idx))
                 sink = math.degrees(pen)
                 contact = 1 if pen > 0.0 else 0
                 if contact != in_contact:
