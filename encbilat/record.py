@@ -287,6 +287,17 @@ class _Columnar:
         return data, meta
 
 
+def _resolve_joints(joints: Sequence[str] | None, meta: Mapping[str, Any],
+                    data: Iterable[str]) -> tuple[str, ...]:
+    """A record's joints: given, else ``meta["joints"]``, else the joints of ``data``'s
+    columns (:func:`joints_of`), else the seed's."""
+    if joints is None:
+        joints = meta.get("joints") or joints_of(data) or JOINTS
+    if isinstance(joints, str) or not all(isinstance(j, str) and j for j in joints):
+        raise ConfigError(f"record joints: expected a list of joint names, got {joints!r}")
+    return tuple(joints)
+
+
 class NodeRecord(_Columnar):
     """One side's per-step record (see the module docstring).
 
@@ -305,9 +316,7 @@ class NodeRecord(_Columnar):
     ) -> None:
         self.role = role
         self.meta = dict(meta or {})
-        if joints is None:
-            joints = self.meta.get("joints") or joints_of(data) or JOINTS
-        self.joints = tuple(joints)
+        self.joints = _resolve_joints(joints, self.meta, data)
         cols = node_columns(self.joints)
         extra = [c for c in data if c not in cols]
         self._data = _columnar(list(cols) + extra, data)
@@ -347,9 +356,9 @@ class NodeRecord(_Columnar):
 class NodeRecordBuilder:
     """Collects rows cheaply during a run; :meth:`build` makes the :class:`NodeRecord`.
 
-    Rows are :class:`~encbilat.steprow.StepRow` via :meth:`append_step` (the stepping
-    loops), dicts (missing columns get defaults) via :meth:`append`, or tuples in
-    ``columns`` order via :meth:`append_row`.
+    Rows are tuples in ``columns`` order via :meth:`append_row` (the stepping loops append
+    :meth:`~encbilat.node.side.Side.row_values`, or ``StepRow.values()``), or dicts
+    (missing columns get defaults) via :meth:`append`.
     """
 
     def __init__(self, role: str, columns: Sequence[str] = NODE_COLUMNS,
@@ -367,10 +376,6 @@ class NodeRecordBuilder:
     def append_row(self, row: tuple[Any, ...]) -> None:
         """Append one step as a tuple in column order (e.g. ``StepRow.values()``)."""
         self._rows.append(row)
-
-    def append_step(self, row: StepRow) -> None:
-        """Append one :class:`~encbilat.steprow.StepRow` (its values in column order)."""
-        self._rows.append(row.values())
 
     def append(self, values: Mapping[str, Any]) -> None:
         """Append one step given as ``{column: value}``; absent columns get defaults."""
@@ -407,9 +412,7 @@ class TrialRecord(_Columnar):
         *, joints: Sequence[str] | None = None,
     ) -> None:
         self.meta = dict(meta or {})
-        if joints is None:
-            joints = self.meta.get("joints") or joints_of(data) or JOINTS
-        self.joints = tuple(joints)
+        self.joints = _resolve_joints(joints, self.meta, data)
         lead = trial_columns(self.joints)
         missing = [c for c in lead if c not in data]
         if missing:

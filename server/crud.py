@@ -372,8 +372,6 @@ def append_samples(
     # chunks instead grows with the run and is paid on every live batch
     row = db.execute("SELECT n_samples FROM runs WHERE id = ?", [run_id]).fetchone()
     count0 = int(row[0] or 0) if row is not None and last_chunk is not None else 0
-    if row is not None and last_chunk is not None and row[0] is None:
-        count0 = sample_step_count(db, run_id)
     chunk = -1 if last_chunk is None else int(last_chunk)
     ti = cols.index("t")
     cols_json = _dumps(cols)

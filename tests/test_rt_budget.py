@@ -166,9 +166,9 @@ def test_node_counts_pool_misses_and_logs_events(g128) -> None:
     node._k = 3
     node._pool_misses_seen = 0
     node._pool_miss_events = 0
-    node._pooled_for = None  # what __init__ sets: no pooled controllers listed yet
     lead, foll, _, _ = _pair(g128, pool_steps=0)
     node._ctrl = {"yaw": foll}
+    node._pooled = [foll]  # what _build_controllers lists with _ctrl
     for k in range(3):
         foll.incoming(lead.outgoing(0.0, k))
         foll.step(0.0, 0.0, 0.0)

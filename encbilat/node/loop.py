@@ -155,8 +155,8 @@ class RealtimeNode:
         self._keypair: Any = None
         self._peer_pk: Any = None
         self._ctrl: dict[str, JointController] = {}
-        self._pooled: list[PooledController] = []  # the controllers with randomizer pools
-        self._pooled_for: object = None  # the _ctrl dict _pooled was taken from
+        # the controllers with randomizer pools (set with _ctrl, in _build_controllers)
+        self._pooled: list[PooledController] = []
         self._k = 0
         self._last_peer_data_step = -1
         self._last_peer_rx_k = -1
@@ -304,6 +304,7 @@ class RealtimeNode:
             self.cfg.mode, self.role, self.setup.phis, keys=keys, gamma_c=self.cfg.gamma_c,
             gamma_p=self.cfg.gamma_p, xi_bounds=self.setup.xi_bounds, shadow=True,
             joints=self.joints)
+        self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
         self.side.set_controllers(self._ctrl)
 
     # ------------------------------------------------------------------ rotation
@@ -889,9 +890,6 @@ class RealtimeNode:
         """
         t0 = time.thread_time_ns()
         misses = 0
-        if self._pooled_for is not self._ctrl:  # rebuilt or replaced
-            self._pooled = [c for c in self._ctrl.values() if isinstance(c, PooledController)]
-            self._pooled_for = self._ctrl
         for ctrl in self._pooled:
             ctrl.refill(next_step)
             misses += ctrl.pool_misses

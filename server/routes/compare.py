@@ -8,26 +8,17 @@ from fastapi import APIRouter, HTTPException, Query, status
 
 from server.deps import DbDep, ViewerDep, require_run
 from server.schemas import MAX_DB_ID
+from server.sweeps import flatten_metrics
 
 router = APIRouter(tags=["compare"])
-
-
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
 
 
 @router.get("/compare")
 def compare(db: DbDep, _: ViewerDep,
             ids: Annotated[str, Query(max_length=100, description="e.g. 3,5,8",
                                       examples=["1,2"])]) -> dict[str, Any]:
-    """Config and metrics of 2-4 runs; ``metrics`` maps each key to one value per run."""
+    """Config and metrics of 2-4 runs; ``metrics`` maps each scalar metric (nested keys
+    joined with ``.``, as a sweep's table has them) to one value per run."""
     try:
         run_ids = [int(x) for x in ids.split(",") if x.strip()]
     except ValueError:
@@ -40,7 +31,7 @@ def compare(db: DbDep, _: ViewerDep,
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY,
                             detail=f"compare needs 2 to 4 distinct run ids; got {run_ids}")
     runs = [require_run(db, rid) for rid in run_ids]
-    flat = [_flatten(r["metrics"]) for r in runs]
+    flat = [flatten_metrics(r["metrics"]) for r in runs]
     keys = sorted(set().union(*flat))
     return {
         "runs": [{k: r[k] for k in ("id", "scenario", "kind", "mode", "group", "period_s",
