@@ -65,14 +65,25 @@ def test_committed_default_matches_regeneration(tmp_path):
     ns: dict = {}
     exec(target.read_text(), ns)
     committed = default_f_hat()
+    # What must match is the function f̂(θ, ω) the controllers compensate. numpy's arctan
+    # differs in the last bits between CPUs (SVML kernels on AVX-512; libm's atan without
+    # it), and the friction fit has one near-degenerate direction (c_f, the offset inside
+    # atan, against d_f): on a CPU without AVX-512 the committed file's c_f ≈ 9e-5 comes
+    # out 2.6e-7 higher, and f̂ moves by < 4e-9 Nm. So: the function within 1e-7 Nm over
+    # the operating range, and every coefficient within 1e-6 relative or 1e-6 absolute.
     for ax in ("yaw", "pitch"):
         got = ns["F_HAT"][ax]
         want = committed[ax].to_dict()
         assert got["form"] == want["form"]
         for k, v in want.items():
             if k != "form":
-                assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-9), (ax, k)
+                assert got[k] == pytest.approx(v, rel=1e-6, abs=1e-6), (ax, k)
         assert res.models[ax].to_dict()["form"] == want["form"]
+        lim = DEFAULT_ARM.limits[ax]
+        th = np.linspace(lim.theta_min, lim.theta_max, 49)
+        for w in np.linspace(-2.0, 2.0, 81):
+            diff = res.models[ax].evaluate(th, w) - committed[ax].evaluate(th, w)
+            assert np.max(np.abs(diff)) < 1e-7, (ax, w)
 
 
 def test_identified_f_hat_is_the_trial_default(tmp_path):
