@@ -47,9 +47,13 @@ Example:
     {'yaw': 'cable_friction', 'shoulder': 'gravity_friction', 'elbow': 'gravity_friction'}
     >>> static_angles_deg(THREE_JOINT_ARM.spec("elbow"))
     (20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0, 110.0)
-    >>> result = identify(THREE_JOINT_ARM)  # doctest: +SKIP
-    >>> sorted(result.models)  # doctest: +SKIP
-    ['elbow', 'shoulder', 'yaw']
+    >>> elbow_only = ArmParams((THREE_JOINT_ARM.spec("elbow"),), name="elbow")
+    >>> result = identify(elbow_only, IdentSettings(speeds=(0.2, 0.5, 1.0)))
+    >>> type(result.models["elbow"]).__name__, result.residuals["elbow"]["static_rms_nm"] < 1e-3
+    ('GravityFrictionModel', True)
+
+``identify(THREE_JOINT_ARM)`` (≈ 3 s) gives ``models`` and ``residuals`` for ``yaw``,
+``shoulder`` and ``elbow``; ``encbilat ident --arm three-joint`` does it from the shell.
 """
 
 from __future__ import annotations

@@ -1,15 +1,17 @@
 """``encbilat ident``: identify the arm's nonlinear terms f(θ, ω) and save the model.
 
-Runs the seed's static and constant-velocity tests on the simulated arm
-(:func:`encbilat.trial.ident.identify`), fits the seed's forms, prints the
-coefficients with their fit residuals and writes the model as JSON, which a trial then
-uses as f̂ (``encbilat trial --f-model model.json``; the lab server stores it as a plant
-model).
+Runs the seed's static and constant-velocity tests on every joint of a simulated arm
+preset (``--arm``, default the seed's yaw/pitch arm; :func:`encbilat.trial.ident.identify`),
+fits each joint's form (by its f-model family), prints the coefficients with their fit
+residuals and writes the model as JSON, one entry per joint, which a trial on that arm
+then uses as f̂ (``encbilat trial --f-model model.json``; the lab server stores it as a
+plant model).
 
 Example::
 
     $ encbilat ident --out model.json --plot figures/
-    yaw    CableFrictionModel  a_c=0.0601 b_c=0.0100 ...   rms residual 1.6e-04 Nm
+    yaw    cable_friction  a_c=0.0619 b_c=0.0107 ...   residuals: static_rms_nm=1.76e-04 ...
+    $ encbilat ident --arm three-joint --out model3.json   # yaw, shoulder, elbow
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from encbilat.plant.presets import arm_names, get_arm
 from encbilat.trial.fhat import save_f_models
 from encbilat.trial.ident import identify
 
@@ -30,7 +33,8 @@ __all__ = ["main", "plot_identification"]
 
 
 def plot_identification(result: Any, out_dir: Path) -> list[Path]:
-    """Fitted curves over the measured points: static and velocity test per axis."""
+    """Fitted curves over the measured points: static and velocity test per joint
+    (``ident_<joint>.png``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,8 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="write the fitted model (JSON) here")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write fit figures (PNG) here")
     p.add_argument("--json", action="store_true", help="print coefficients and residuals as JSON")
+    p.add_argument("--arm", choices=arm_names(), default="seed",
+                   help="arm preset to identify (its joints; default: seed)")
     args = p.parse_args(argv)
-    result = identify()
+    result = identify(get_arm(args.arm))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         save_f_models(result.models, args.out)
