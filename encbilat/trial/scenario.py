@@ -8,7 +8,7 @@ Presets (:data:`SCENARIOS`):
   (300 Nm/rad) at 20° on the follower side, pushes with 0.4 Nm, releases, returns.
 - ``soft-contact`` — the same against a sponge (4 Nm/rad); it sinks a few degrees.
 - ``ident-static`` / ``ident-velocity`` — the seed's identification tests (§III-C) on
-  the simulated arm (see :mod:`encbilat.trial.ident`).
+  every joint of the simulated arm (see :mod:`encbilat.trial.ident`).
 
 Every field is overridable by name (``overrides={"block_stiffness": 500}``); angles in
 degrees, times in seconds, stiffness in Nm/rad, damping in Nm s/rad, torques in Nm.
@@ -203,13 +203,14 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             name="ident-static",
-            description="stand-still test: yaw −120…120°, pitch 10…80° in 10° steps",
+            description="stand-still test, joint by joint, over each joint's range in 10° "
+            "steps (seed arm: yaw −120…120°, pitch 10…80°)",
             kind="ident-static",
             duration_s=60.0,
         ),
         Scenario(
             name="ident-velocity",
-            description="constant-velocity test at ±0.05…1.0 rad/s on both axes",
+            description="constant-velocity test at ±0.05…1.0 rad/s, joint by joint",
             kind="ident-velocity",
             duration_s=120.0,
         ),
