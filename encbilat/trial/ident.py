@@ -39,8 +39,10 @@ controllers need as f̂ and what the fit recovers. Results are keyed by joint na
 (:mod:`encbilat.trial._f_hat_default`); :func:`regenerate_default_f_hat` recomputes it.
 
 Example:
+    >>> from encbilat.plant.arm import ArmParams
     >>> from encbilat.plant.presets import THREE_JOINT_ARM
-    >>> from encbilat.trial.ident import default_f_hat
+    >>> from encbilat.trial.ident import (IdentSettings, arm_forms, default_f_hat,
+    ...                                   identify, static_angles_deg)
     >>> sorted(default_f_hat())
     ['pitch', 'yaw']
     >>> arm_forms(THREE_JOINT_ARM)
