@@ -98,12 +98,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     else:
+        width = max(6, *(len(a) for a in summary["models"]))  # the joint names line up
         for axis, model in summary["models"].items():
             coeffs = " ".join(f"{k}={v:.6g}" for k, v in model.items()
                               if isinstance(v, int | float))
             res = summary["residuals"][axis]
             res_txt = " ".join(f"{k}={v:.2e}" for k, v in res.items())
-            print(f"{axis:6s} {model.get('form', '')}  {coeffs}   residuals: {res_txt}")
+            print(f"{axis:{width}s} {model.get('form', '')}  {coeffs}   residuals: {res_txt}")
         if args.out is not None:
             print(f"model written to {args.out}")
     return 0
