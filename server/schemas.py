@@ -9,15 +9,22 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    RootModel,
     StringConstraints,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    WrapValidator,
     create_model,
     field_validator,
+    model_validator,
 )
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from encbilat.plant.nonlinear import COEFFICIENT_RANGES, JOINT_FORMS
 from server.trajectories import FILE_NAME_PATTERN
 
-__all__ = ["MAX_DB_ID", "DbId", "LoginBody", "ModelCoefficients", "ModelCreate", "RotateBody",
+__all__ = ["MAX_DB_ID", "CableFrictionCoefficients", "DbId", "GravityFrictionCoefficients",
+           "JointCoefficients", "LoginBody", "ModelCoefficients", "ModelCreate", "RotateBody",
            "RunCreate", "RunPatch", "ScheduleBody", "TokenCreate"]
 
 MAX_DB_ID = 2**63 - 1
@@ -117,35 +124,102 @@ class ScheduleBody(_Body):
     interval_s: float | None = Field(None, ge=1.0, le=86_400.0)
 
 
-def _joint_model(joint: str) -> type[BaseModel]:
-    """Every coefficient of the joint's form: required, finite, within its declared range."""
-    ranges = COEFFICIENT_RANGES[JOINT_FORMS[joint]]
+def _form_model(form: str, title: str) -> type[BaseModel]:
+    """One joint of ``form``: the form's tag and every coefficient of it, required, finite,
+    within its declared range."""
+    ranges = COEFFICIENT_RANGES[form]
     fields: dict[str, Any] = {
-        name: (float, Field(ge=lo, le=hi, allow_inf_nan=False,
-                            description=f"declared range [{lo:g}, {hi:g}]"))
-        for name, (lo, hi) in ranges.items()}
-    return create_model(f"{joint.capitalize()}Coefficients", __base__=_Body, **fields)
+        "form": (Literal[form], Field(description="the f̂ form (discriminator); yaw and "
+                                      "pitch may omit it (the seed's forms)")),
+        **{name: (float, Field(ge=lo, le=hi, allow_inf_nan=False,
+                               description=f"declared range [{lo:g}, {hi:g}]"))
+           for name, (lo, hi) in ranges.items()}}
+    return create_model(title, __base__=_Body, **fields)
 
 
-YawCoefficients = _joint_model("yaw")
-PitchCoefficients = _joint_model("pitch")
+CableFrictionCoefficients = _form_model("cable_friction", "CableFrictionCoefficients")
+GravityFrictionCoefficients = _form_model("gravity_friction", "GravityFrictionCoefficients")
+assert set(COEFFICIENT_RANGES) == {"cable_friction", "gravity_friction"}, \
+    "a new f̂ form needs its coefficients model here"
 
 
-class ModelCoefficients(_Body):
-    """f̂ of both joints (yaw: cable spring + friction; pitch: gravity + friction)."""
+def _strip_form_from_loc(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    # The discriminated union puts the tag into each error's location
+    # (coefficients.yaw.cable_friction.a_c); the field a client sent is
+    # coefficients.yaw.a_c, and a missing tag gets a message that names the fix.
+    if isinstance(value, dict) and "form" not in value:
+        raise PydanticCustomError(
+            "form_missing", "form: missing; name the joint's form, one of {forms} (only "
+            "yaw and pitch may omit it: they take the seed's forms)",
+            {"forms": sorted(COEFFICIENT_RANGES)})
+    try:
+        return handler(value)
+    except ValidationError as exc:
+        tag = value.get("form") if isinstance(value, dict) else None
+        errors: list[InitErrorDetails] = []
+        for e in exc.errors():
+            loc = tuple(e["loc"])
+            if loc and loc[0] == tag:
+                loc = loc[1:]
+            detail = InitErrorDetails(type=e["type"], loc=loc, input=e["input"])
+            if "ctx" in e:
+                detail["ctx"] = e["ctx"]
+            errors.append(detail)
+        raise ValidationError.from_exception_data(exc.title, errors) from None
 
-    yaw: YawCoefficients  # type: ignore[valid-type]
-    pitch: PitchCoefficients  # type: ignore[valid-type]
+
+JointCoefficients = Annotated[
+    CableFrictionCoefficients | GravityFrictionCoefficients,  # type: ignore[valid-type]
+    Field(discriminator="form"), WrapValidator(_strip_form_from_loc)]
+"""One joint's f̂: ``{"form": "cable_friction" | "gravity_friction", <coefficients>}``."""
+
+JointName = Annotated[str, StringConstraints(pattern=r"^_*[a-z][a-z0-9_]*$", max_length=64)]
+"""A joint name as :class:`encbilat.plant.arm.Joint` requires (a lower-case identifier)."""
+
+
+class ModelCoefficients(RootModel[dict[JointName, JointCoefficients]]):
+    """f̂ of every joint of an arm, ``{joint: {"form": ..., <coefficient>: number}}``.
+
+    Forms: ``cable_friction`` (yaw: cable spring + friction), ``gravity_friction``
+    (pitch, shoulder, elbow: gravity + friction). The seed's shape (yaw and pitch
+    without ``form``) is still accepted: each takes its seed form, and such a model
+    has both joints.
+    """
+
+    root: dict[JointName, JointCoefficients] = Field(min_length=1, max_length=64)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _seed_forms(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        legacy = [j for j in JOINT_FORMS if isinstance(data.get(j), dict)
+                  and "form" not in data[j]]
+        if not legacy:
+            return data
+        missing = [j for j in JOINT_FORMS if j not in data]
+        if missing:
+            raise ValidationError.from_exception_data("ModelCoefficients", [InitErrorDetails(
+                type=PydanticCustomError(
+                    "joint_missing", "missing; a model whose yaw/pitch omit 'form' (the "
+                    "seed's shape) has both yaw and pitch"), loc=(missing[0],), input=data)])
+        return {**data, **{j: {"form": JOINT_FORMS[j], **data[j]} for j in legacy}}
 
 
 class ModelCreate(_Body):
-    """Identified f̂ coefficients (both joints, complete) with the run they came from."""
+    """Identified f̂ coefficients (every joint of an arm, complete) with their run."""
 
     name: str = Field(min_length=1, max_length=100)
     coefficients: ModelCoefficients = Field(examples=[{
         "yaw": {"a_c": 0.06, "b_c": 0.01, "a_f": 0.015, "b_f": 40.0, "c_f": 0.0, "d_f": 0.0},
         "pitch": {"a_g": 0.05, "b_g": 1.0, "c_g": -1.5708, "a_f": 0.005, "b_f": 50.0,
-                  "c_f": 0.0, "d_f": 0.01, "e_f": 0.0}}])
+                  "c_f": 0.0, "d_f": 0.01, "e_f": 0.0}}, {
+        "yaw": {"form": "cable_friction", "a_c": 0.06, "b_c": 0.01, "a_f": 0.015,
+                "b_f": 40.0, "c_f": 0.0, "d_f": 0.0},
+        "shoulder": {"form": "gravity_friction", "a_g": 0.05, "b_g": 1.0, "c_g": -1.5708,
+                     "a_f": 0.005, "b_f": 50.0, "c_f": 0.0, "d_f": 0.01, "e_f": 0.0},
+        "elbow": {"form": "gravity_friction", "a_g": 0.02, "b_g": 1.0, "c_g": -1.5708,
+                  "a_f": 0.003, "b_f": 50.0, "c_f": 0.0, "d_f": 0.005, "e_f": 0.0}}])
     ident_run_id: int | None = Field(None, ge=0, le=MAX_DB_ID)
     notes: str = Field("", max_length=10_000)
     make_default: bool = False

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from encbilat.errors import ConfigError
-from encbilat.plant.nonlinear import JOINT_FORMS
+from encbilat.trial.ident import models_for_arm
 
 __all__ = ["EncbilatTrialBackend", "TrialBackend", "TrialOutput", "load_backend",
            "record_to_array"]
@@ -144,14 +144,16 @@ class EncbilatTrialBackend:
             kwargs["overrides"] = {**(kwargs.get("overrides") or {}),
                                    "csv_path": str(csv_file)}
         model = config.get("plant_model")
-        if model and "f_model" not in config and model_file is not None:
-
-            # Stored coefficients are validated numbers per joint; the f̂ file also
-            # names each joint's form.
-            coeffs = {j: {"form": JOINT_FORMS.get(j, "zero"), **c}
-                      for j, c in model["coefficients"].items()}
-            model_file.write_text(json.dumps(coeffs), encoding="utf-8")
-            kwargs["f_model"] = str(model_file)
+        if model and "f_model" not in config:
+            # The stored model must cover the run's arm (each joint in its family's
+            # form) before anything starts; its other joints are not the arm's and
+            # stay out of the f̂ file (which names exactly the arm's joints).
+            arm = trial.TrialConfig(**kwargs).arm_params()
+            f_hat = models_for_arm(model["coefficients"], arm)
+            if model_file is not None:
+                model_file.write_text(json.dumps({j: m.to_dict() for j, m in f_hat.items()}),
+                                      encoding="utf-8")
+                kwargs["f_model"] = str(model_file)
         return trial.TrialConfig(**kwargs)
 
     def validate(self, request: dict[str, Any]) -> dict[str, Any]:

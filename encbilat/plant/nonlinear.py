@@ -51,6 +51,8 @@ __all__ = [
     "GravityFrictionModel",
     "ZeroModel",
     "check_joint_coefficients",
+    "check_model_coefficients",
+    "coefficients_form",
     "model_from_dict",
     "model_from_json",
 ]
@@ -224,7 +226,8 @@ ZERO_F = ZeroModel()
 
 
 JOINT_FORMS: dict[str, str] = {"yaw": "cable_friction", "pitch": "gravity_friction"}
-"""The f̂ form of each joint (the seed's §III-C forms)."""
+"""The seed joints' f̂ forms (§III-C): the form a stored ``yaw``/``pitch`` entry without a
+``"form"`` key takes (models stored before any arm could have other joints)."""
 
 COEFFICIENT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
     # Physically meaningful bounds, generous around the arm's scale (rated torque ≈ 1.3 Nm
@@ -251,8 +254,36 @@ COEFFICIENT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
 """Declared range (inclusive) of every coefficient of each form."""
 
 
+def coefficients_form(joint: str, coeffs: Any) -> str:
+    """The form of one joint's stored coefficients: their ``"form"`` key, else (the
+    form-less seed shape) :data:`JOINT_FORMS` of a ``yaw``/``pitch`` joint.
+
+    Raises:
+        ConfigError: naming ``coefficients.<joint>[.form]``: a bad joint name, not an
+            object, an unknown form, or no form on a joint other than yaw/pitch.
+    """
+    if not (isinstance(joint, str) and joint.isidentifier() and joint.islower()):
+        # the rule of Joint.name: a model's joints must be able to name an arm's joints
+        raise ConfigError(f"coefficients.{joint}: a joint name is a lower-case identifier "
+                          f"such as 'elbow', got {joint!r}")
+    if not isinstance(coeffs, dict):
+        raise ConfigError(f"coefficients.{joint}: expected an object of coefficients")
+    if "form" not in coeffs:
+        if joint in JOINT_FORMS:
+            return JOINT_FORMS[joint]
+        raise ConfigError(f"coefficients.{joint}.form: missing; name the joint's form, one "
+                          f"of {sorted(COEFFICIENT_RANGES)} (only {sorted(JOINT_FORMS)} may "
+                          "omit it: they take the seed's forms)")
+    form = coeffs["form"]
+    if form not in COEFFICIENT_RANGES:
+        raise ConfigError(f"coefficients.{joint}.form: unknown form {form!r}; expected one of "
+                          f"{sorted(COEFFICIENT_RANGES)}")
+    return str(form)
+
+
 def check_joint_coefficients(joint: str, coeffs: Any) -> FModel:
-    """Validate one joint's coefficients (finite, complete, in range); returns the model.
+    """Validate one joint's coefficients by their form (finite, complete, in range);
+    returns the model. The form is ``coeffs["form"]`` (see :func:`coefficients_form`).
 
     Raises:
         ConfigError: naming ``coefficients.<joint>[.<name>]`` and what is expected.
@@ -260,28 +291,24 @@ def check_joint_coefficients(joint: str, coeffs: Any) -> FModel:
     Examples:
         >>> check_joint_coefficients("yaw", TRUE_F_YAW.coefficients()) == TRUE_F_YAW
         True
+        >>> check_joint_coefficients("elbow", TRUE_F_PITCH.to_dict()) == TRUE_F_PITCH
+        True
         >>> check_joint_coefficients("yaw", {"a_c": 0.1})  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
         encbilat.errors.ConfigError: coefficients.yaw: missing coefficient(s) ['a_f', ...
     """
-    form = JOINT_FORMS.get(joint)
-    if form is None:
-        raise ConfigError(f"coefficients.{joint}: unknown joint; expected {sorted(JOINT_FORMS)}")
-    if not isinstance(coeffs, dict):
-        raise ConfigError(f"coefficients.{joint}: expected an object of coefficients")
+    form = coefficients_form(joint, coeffs)
     ranges = COEFFICIENT_RANGES[form]
     given = {k: v for k, v in coeffs.items() if k != "form"}
-    if coeffs.get("form", form) != form:
-        raise ConfigError(f"coefficients.{joint}.form: expected {form!r}, got {coeffs['form']!r}")
     unknown = sorted(set(given) - set(ranges))
     if unknown:
-        raise ConfigError(f"coefficients.{joint}: unknown coefficient(s) {unknown}; expected "
-                          f"{sorted(ranges)}")
+        raise ConfigError(f"coefficients.{joint}: unknown coefficient(s) {unknown} of form "
+                          f"{form!r}; expected {sorted(ranges)}")
     missing = sorted(set(ranges) - set(given))
     if missing:
-        raise ConfigError(f"coefficients.{joint}: missing coefficient(s) {missing}; a model "
-                          f"needs all of {sorted(ranges)}")
+        raise ConfigError(f"coefficients.{joint}: missing coefficient(s) {missing}; a "
+                          f"{form!r} model needs all of {sorted(ranges)}")
     for name, (lo, hi) in ranges.items():
         v = given[name]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
@@ -290,3 +317,30 @@ def check_joint_coefficients(joint: str, coeffs: Any) -> FModel:
             raise ConfigError(f"coefficients.{joint}.{name}: {v!r} is outside the declared "
                               f"range [{lo:g}, {hi:g}]")
     return model_from_dict({"form": form, **given})
+
+
+def check_model_coefficients(coefficients: Any) -> dict[str, FModel]:
+    """Validate a stored model's coefficients ``{joint: {"form": ..., <name>: number}}``
+    (any joints); returns joint → model in the given order.
+
+    A form-less ``yaw``/``pitch`` entry is the seed's two-joint shape: such a model must
+    have both (as every model had before arms could have other joints).
+
+    Raises:
+        ConfigError: naming ``coefficients[.<joint>[.<name>]]``.
+
+    Example:
+        >>> sorted(check_model_coefficients({"elbow": TRUE_F_PITCH.to_dict()}))
+        ['elbow']
+    """
+    if not isinstance(coefficients, dict) or not coefficients:
+        raise ConfigError("coefficients: expected a non-empty object {joint: {\"form\": ..., "
+                          "<coefficient>: number}}")
+    out = {j: check_joint_coefficients(j, c) for j, c in coefficients.items()}
+    if any(isinstance(coefficients[j], dict) and "form" not in coefficients[j]
+           for j in JOINT_FORMS if j in coefficients):
+        for j in JOINT_FORMS:
+            if j not in coefficients:
+                raise ConfigError(f"coefficients.{j}: missing; a model whose yaw/pitch omit "
+                                  f"'form' (the seed's shape) has both {sorted(JOINT_FORMS)}")
+    return out

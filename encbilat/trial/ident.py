@@ -80,6 +80,7 @@ from encbilat.plant.nonlinear import (
     FModel,
     GravityFrictionModel,
     ZeroModel,
+    check_joint_coefficients,
 )
 from encbilat.plant.presets import ARMS
 from encbilat.record import NodeRecord, TrialRecord
@@ -102,6 +103,7 @@ __all__ = [
     "fit_yaw",
     "identify",
     "joint_form",
+    "models_for_arm",
     "regenerate_default_f_hat",
     "run_ident_trial",
     "run_static_test",
@@ -209,6 +211,39 @@ def joint_form(joint: Joint) -> str:
 def arm_forms(arm: ArmParams) -> dict[str, str]:
     """Joint name → :func:`joint_form`, in the arm's joint order (raises like it)."""
     return {j.name: joint_form(j) for j in arm.joints}
+
+
+def models_for_arm(coefficients: Mapping[str, Any], arm: ArmParams) -> dict[str, FModel]:
+    """A stored plant model's f̂ for each joint of ``arm`` (in the arm's order).
+
+    Every joint of the arm needs coefficients of its :func:`joint_form` (a model fitted
+    for another family would compensate the wrong physics); joints the arm does not have
+    are ignored (a model of the three-joint arm also covers a seed arm's yaw).
+
+    Raises:
+        ConfigError: a joint without coefficients or with another form (named), or
+            invalid coefficients (see :func:`~encbilat.plant.nonlinear.check_joint_coefficients`).
+
+    Example:
+        >>> from encbilat.plant.nonlinear import TRUE_F_PITCH, TRUE_F_YAW
+        >>> sorted(models_for_arm({"yaw": TRUE_F_YAW.to_dict(), "pitch": TRUE_F_PITCH.to_dict(),
+        ...                        "elbow": TRUE_F_PITCH.to_dict()}, DEFAULT_ARM))
+        ['pitch', 'yaw']
+    """
+    out: dict[str, FModel] = {}
+    for j in arm.joints:
+        if j.name not in coefficients:
+            raise ConfigError(f"plant model: no coefficients for joint {j.name!r} of the arm "
+                              f"(its joints: {list(arm.names)}; the model has "
+                              f"{sorted(coefficients)}); fit a model on this arm")  # fmt: skip
+        model = check_joint_coefficients(j.name, coefficients[j.name])
+        want = joint_form(j)
+        if model.form != want:
+            raise ConfigError(f"plant model: coefficients.{j.name} are of form "
+                              f"{model.form!r}, but joint {j.name!r} of the arm takes the "
+                              f"{want!r} form")  # fmt: skip
+        out[j.name] = model
+    return out
 
 
 def static_angles_deg(joint: Joint, step_deg: float = 10.0) -> tuple[float, ...]:

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, status
 
 from encbilat.errors import ConfigError
-from encbilat.plant.nonlinear import JOINT_FORMS, check_joint_coefficients
+from encbilat.plant.nonlinear import check_model_coefficients
 from server import crud
 from server.deps import CtxDep, DbDep, OperatorDep, ViewerDep
 from server.schemas import DbId, ModelCreate
@@ -16,16 +16,9 @@ router = APIRouter(prefix="/models", tags=["models"])
 
 
 def check_model(coefficients: Any) -> None:
-    """Raise ConfigError naming the field unless both joints are complete and in range."""
-    if not isinstance(coefficients, dict):
-        raise ConfigError("coefficients: expected an object with 'yaw' and 'pitch'")
-    extra = sorted(set(coefficients) - set(JOINT_FORMS))
-    if extra:
-        raise ConfigError(f"coefficients: unknown joint(s) {extra}; expected {sorted(JOINT_FORMS)}")
-    for joint in JOINT_FORMS:
-        if joint not in coefficients:
-            raise ConfigError(f"coefficients.{joint}: missing")
-        check_joint_coefficients(joint, coefficients[joint])
+    """Raise ConfigError naming the field unless every joint is complete and in range
+    for its form (``{joint: {"form": ..., ...}}``; yaw/pitch may omit the form)."""
+    check_model_coefficients(coefficients)
 
 
 @router.get("")
@@ -57,7 +50,12 @@ def get_model(model_id: DbId, db: DbDep, _: ViewerDep) -> dict[str, Any]:
 
 @router.post("", status_code=status.HTTP_201_CREATED)
 def create_model(body: ModelCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]:
-    """Store fitted coefficients (optionally making them the default)."""
+    """Store fitted coefficients (optionally making them the default).
+
+    ``coefficients`` is ``{joint: {"form": ..., <coefficient>: number}}`` for the joints
+    of any arm; each is stored with its form (a seed-shaped yaw/pitch without one takes
+    the seed's form). A run uses the entries of its arm's joints and ignores the rest.
+    """
     def tx(db: Any) -> dict[str, Any]:
         if body.ident_run_id is not None and crud.get_run(db, body.ident_run_id) is None:
             raise LookupError(f"ident_run_id {body.ident_run_id} is not a run")
