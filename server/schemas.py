@@ -165,7 +165,11 @@ def _strip_form_from_loc(value: Any, handler: ValidatorFunctionWrapHandler) -> A
             if "ctx" in e:
                 detail["ctx"] = e["ctx"]
             errors.append(detail)
-        raise ValidationError.from_exception_data(exc.title, errors) from None
+        try:
+            stripped = ValidationError.from_exception_data(exc.title, errors)
+        except (KeyError, TypeError, ValueError):  # an error type it cannot rebuild
+            raise exc from None
+        raise stripped from None
 
 
 JointCoefficients = Annotated[

@@ -25,6 +25,14 @@ export function fOf(c) {
   return (th, w) => (c.a_c ?? 0) * th + (c.b_c ?? 0) + (c.a_f ?? 0) * at((c.b_f ?? 1) * w + (c.c_f ?? 0)) + (c.d_f ?? 0);
 }
 
+/** One line per joint of a stored model, whatever its arm: `joint (form): name=value …`
+ * (the form is the coefficients' own, or told by them for a seed-shaped yaw/pitch). */
+export function coefficientRows(coefficients) {
+  return Object.entries(coefficients || {}).map(([j, c]) => h("div", { dataset: { joint: j } },
+    `${j} (${formOf(c)}): `,
+    Object.entries(c || {}).filter(([k]) => k !== "form").map(([k, v]) => `${k}=${fmt(v, 3)}`).join(" ")));
+}
+
 /** Measured points of an identification run, if its metrics carry them. */
 function measured(run, joint, axis) {
   const m = run && run.metrics;
@@ -120,7 +128,7 @@ export async function render(main, { session } = {}) {
       h("tbody", items.length ? items.map((m) => h("tr", { dataset: { modelId: m.id } },
         h("td.num", String(m.id)), h("td", m.name), h("td", fmtTime(m.created)),
         h("td", m.ident_run_id ? h("a", { href: `#/runs/${m.ident_run_id}` }, String(m.ident_run_id)) : "—"),
-        h("td.mono.small", Object.entries(m.coefficients || {}).map(([j, c]) => h("div", `${j}: `, Object.entries(c).map(([k, v]) => `${k}=${fmt(v, 3)}`).join(" ")))),
+        h("td.mono.small", coefficientRows(m.coefficients)),
         h("td", m.is_default ? pill("normal", "default") : ""),
         h("td", h("div.actions",
           h("button.btn.btn-small", { type: "button", on: { click: () => showCurves(m) } }, "Curves"),
@@ -179,7 +187,8 @@ export async function render(main, { session } = {}) {
     fitPlots = [];
     clear(out);
     const res = r.residuals || {};
-    out.append(h("p#fit-summary", r.model ? `stored as model ${r.model.id} “${r.model.name}”` : "not stored", " · residual RMS: ",
+    out.append(h("p#fit-summary", r.model ? `stored as model ${r.model.id} “${r.model.name}”` : "not stored",
+      r.arm ? ` · arm ${r.arm}` : "", " · residual RMS: ",
       Object.entries(res).map(([j, v]) => `${j} ${fmt(v.static_rms_nm)} / ${fmt(v.velocity_rms_nm)} Nm`).join(", ")));
     const grid = h("div.plots#fit-plots");
     out.append(grid);
