@@ -139,8 +139,9 @@ def _form_model(form: str, title: str) -> type[BaseModel]:
 
 CableFrictionCoefficients = _form_model("cable_friction", "CableFrictionCoefficients")
 GravityFrictionCoefficients = _form_model("gravity_friction", "GravityFrictionCoefficients")
-assert set(COEFFICIENT_RANGES) == {"cable_friction", "gravity_friction"}, \
-    "a new f̂ form needs its coefficients model here"
+if set(COEFFICIENT_RANGES) != {"cable_friction", "gravity_friction"}:
+    # the union below lists the forms: a new one would otherwise be refused as unknown
+    raise RuntimeError("server.schemas: a new f̂ form needs its coefficients model here")
 
 
 def _strip_form_from_loc(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
