@@ -158,6 +158,12 @@ def test_a_default_model_must_cover_the_run_arm_too(op: httpx.Client) -> None:
         run = wait_run(op, op.post("/runs", json={**RUN, "arm": "three-joint"}).json()["id"])
         assert run["status"] == "completed", run
         assert run["config"]["plant_model"]["id"] == mid
+        # the real-time nodes compensate their own f̂: the default model is not theirs
+        # and does not refuse a seed-arm real-time run
+        r = op.post("/runs", json={**RUN, "kind": "realtime", "duration_s": 2.0})
+        assert r.status_code == 201, r.text
+        rt = wait_run(op, r.json()["id"], timeout=120)
+        assert "plant_model" not in rt["config"], rt["config"]
     finally:
         op.delete("/models/default")
 

@@ -193,7 +193,9 @@ def create_run(body: RunCreate, ctx: CtxDep, who: OperatorDep) -> dict[str, Any]
     _attach_trajectory(request, body, ctx)
     if body.kind == "realtime":
         _check_realtime_request(request, s)
-    if model is not None:
+    # The default model is for lock-step runs: the real-time nodes compensate their own
+    # f̂ (f_model), so a default that does not cover the run's arm must not refuse them.
+    if model is not None and (body.kind != "realtime" or body.model_id is not None):
         request["plant_model"] = {"id": model["id"], "coefficients": model["coefficients"]}
     try:
         config = ctx.backend.validate(request)
