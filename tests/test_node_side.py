@@ -123,13 +123,17 @@ def test_row_values_is_the_row_flattened() -> None:
     assert side.theta == (0.1, -0.2, 0.3)  # the side's state, read-only copies
 
 
-def test_limits_nonfinite_and_unranged() -> None:
-    arm = _Arm([5.0, 0.0, 0.0])
+def _unranged_side(arm: _Arm, current_max: dict[str, float]) -> Side:
+    """A Side with rated currents but no angle limits (the lock-step runner's)."""
     phi = controller_matrix(SEED_YAW, 0.02)
-    side = Side("leader", arm, {j: PlainJointController(phi, "leader") for j in JOINTS3},
+    return Side("leader", arm, {j: PlainJointController(phi, "leader") for j in JOINTS3},
                 {j: (lambda th, w: 0.0) for j in JOINTS3}, 0.02,
-                {j: SEED_YAW.g_p for j in JOINTS3},
-                current_max={j: 1.0 for j in JOINTS3}, joints=JOINTS3)  # no angle limits
+                {j: SEED_YAW.g_p for j in JOINTS3}, current_max=current_max,
+                joints=JOINTS3)  # fmt: skip
+
+
+def test_limits_nonfinite_and_unranged() -> None:
+    side = _unranged_side(_Arm([5.0, 0.0, 0.0]), {j: 1.0 for j in JOINTS3})
     side.sense()
     lim = side.limit([math.inf, -math.inf, 0.5])
     assert lim.applied == (0.0, 0.0, 0.5) and lim.nonfinite and not lim.saturated
@@ -141,13 +145,7 @@ def test_limits_nonfinite_and_unranged() -> None:
 def test_limit_fast_path_matches_the_general_one() -> None:
     # Without a range guard, a list of in-rating floats is applied as it is (the lock-step
     # path); anything else takes the general path. Both must give the same Limited.
-    arm = _Arm([0.0, 0.0, 0.0])
-    phi = controller_matrix(SEED_YAW, 0.02)
-    side = Side("leader", arm, {j: PlainJointController(phi, "leader") for j in JOINTS3},
-                {j: (lambda th, w: 0.0) for j in JOINTS3}, 0.02,
-                {j: SEED_YAW.g_p for j in JOINTS3},
-                current_max={"yaw": 1.0, "shoulder": 2.0, "elbow": 0.5},
-                joints=JOINTS3)  # fmt: skip
+    side = _unranged_side(_Arm([0.0, 0.0, 0.0]), {"yaw": 1.0, "shoulder": 2.0, "elbow": 0.5})
     side.sense()
     for cmd in ([0.3, -1.9, 0.5], [1.0, 2.0, -0.5], [0.3, 2.5, 0.0], [0.1, math.nan, 0.0],
                 [1, 0, 0], [0.0, -0.0, 0.25]):
