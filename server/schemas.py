@@ -20,7 +20,7 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from encbilat.plant.nonlinear import COEFFICIENT_RANGES, JOINT_FORMS
+from encbilat.plant.nonlinear import COEFFICIENT_RANGES, JOINT_FORMS, seed_shape_missing
 from server.trajectories import FILE_NAME_PATTERN
 
 __all__ = ["MAX_DB_ID", "CableFrictionCoefficients", "DbId", "GravityFrictionCoefficients",
@@ -198,16 +198,14 @@ class ModelCoefficients(RootModel[dict[JointName, JointCoefficients]]):
     def _seed_forms(cls, data: Any) -> Any:
         if not isinstance(data, dict):
             return data
-        legacy = [j for j in JOINT_FORMS if isinstance(data.get(j), dict)
-                  and "form" not in data[j]]
-        if not legacy:
-            return data
-        missing = [j for j in JOINT_FORMS if j not in data]
-        if missing:
+        missing = seed_shape_missing(data)
+        if missing is not None:
             raise ValidationError.from_exception_data("ModelCoefficients", [InitErrorDetails(
                 type=PydanticCustomError(
                     "joint_missing", "missing; a model whose yaw/pitch omit 'form' (the "
-                    "seed's shape) has both yaw and pitch"), loc=(missing[0],), input=data)])
+                    "seed's shape) has both yaw and pitch"), loc=(missing,), input=data)])
+        legacy = [j for j in JOINT_FORMS if isinstance(data.get(j), dict)
+                  and "form" not in data[j]]
         return {**data, **{j: {"form": JOINT_FORMS[j], **data[j]} for j in legacy}}
 
 

@@ -158,14 +158,6 @@ class PlainJointController:
         self._tau_peer = float(msg.tau_e)
         self._have_peer = True
 
-    def xi(self, theta_own: float, omega: float, f_hat: float) -> list[float]:
-        """ξ_k for the given plant signals and the latest peer message."""
-        x = self._x
-        return [
-            x[0], x[1], x[2], x[3], x[4],
-            self._theta_peer, theta_own, omega, self._tau_peer, self._tau_own, f_hat,
-        ]  # fmt: skip
-
     def step(self, theta_own: float, omega: float, f_hat: float) -> JointOutput:
         """ψ_k = Φ ξ_k; keeps x_{k+1} and τ̂_e,own,k; returns the joint output."""
         t0 = _perf()

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, ClassVar
 
@@ -55,6 +56,7 @@ __all__ = [
     "coefficients_form",
     "model_from_dict",
     "model_from_json",
+    "seed_shape_missing",
 ]
 
 _atan = math.atan
@@ -281,6 +283,23 @@ def coefficients_form(joint: str, coeffs: Any) -> str:
     return str(form)
 
 
+def seed_shape_missing(coefficients: Mapping[str, Any]) -> str | None:
+    """The seed joint a model in the seed's form-less shape lacks: such a model (a ``yaw``
+    or ``pitch`` entry without ``"form"``) has both, as every model had before arms could
+    have other joints. None: the model is complete or not of that shape.
+
+    Example:
+        >>> seed_shape_missing({"yaw": {"a_c": 0.1}}), seed_shape_missing({"elbow": {}})
+        ('pitch', None)
+    """
+    if any(isinstance(coefficients.get(j), dict) and "form" not in coefficients[j]
+           for j in JOINT_FORMS):  # fmt: skip
+        for j in JOINT_FORMS:
+            if j not in coefficients:
+                return j
+    return None
+
+
 def check_joint_coefficients(joint: str, coeffs: Any) -> FModel:
     """Validate one joint's coefficients by their form (finite, complete, in range);
     returns the model. The form is ``coeffs["form"]`` (see :func:`coefficients_form`).
@@ -337,10 +356,8 @@ def check_model_coefficients(coefficients: Any) -> dict[str, FModel]:
         raise ConfigError("coefficients: expected a non-empty object {joint: {\"form\": ..., "
                           "<coefficient>: number}}")
     out = {j: check_joint_coefficients(j, c) for j, c in coefficients.items()}
-    if any(isinstance(coefficients[j], dict) and "form" not in coefficients[j]
-           for j in JOINT_FORMS if j in coefficients):
-        for j in JOINT_FORMS:
-            if j not in coefficients:
-                raise ConfigError(f"coefficients.{j}: missing; a model whose yaw/pitch omit "
-                                  f"'form' (the seed's shape) has both {sorted(JOINT_FORMS)}")
+    missing = seed_shape_missing(coefficients)
+    if missing is not None:
+        raise ConfigError(f"coefficients.{missing}: missing; a model whose yaw/pitch omit "
+                          f"'form' (the seed's shape) has both {sorted(JOINT_FORMS)}")
     return out

@@ -15,12 +15,6 @@ from server.schemas import DbId, ModelCreate
 router = APIRouter(prefix="/models", tags=["models"])
 
 
-def check_model(coefficients: Any) -> None:
-    """Raise ConfigError naming the field unless every joint is complete and in range
-    for its form (``{joint: {"form": ..., ...}}``; yaw/pitch may omit the form)."""
-    check_model_coefficients(coefficients)
-
-
 @router.get("")
 def list_models(db: DbDep, _: ViewerDep) -> list[dict[str, Any]]:
     """Every stored plant model (newest first)."""
@@ -84,7 +78,7 @@ def make_default(model_id: DbId, ctx: CtxDep, who: OperatorDep) -> dict[str, Any
             return False
         # A model stored before validation existed may be incomplete: it must not
         # become the f̂ of every later trial.
-        check_model(model.get("coefficients"))
+        check_model_coefficients(model.get("coefficients"))
         crud.set_default_model(db, model_id)
         crud.audit(db, actor=who.actor, action="model.default", target=str(model_id))
         return True
